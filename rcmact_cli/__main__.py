@@ -1,0 +1,3 @@
+from rcmact_cli.cli import main
+
+main()

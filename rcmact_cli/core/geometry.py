@@ -1,0 +1,167 @@
+"""Rigid transforms as small pure functions named after the math.
+
+Convention (paper Sec. III-B): an episode's robot frame C_tau relates to the common
+frame C0 by p(tau) = R p(0) + d. Positions in mm. Inputs are never modified.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rcmact_cli.core.errors import GeometryError
+
+
+def apply(R: np.ndarray, d: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """p -> R p + d for points p of shape (..., 3)."""
+    return np.asarray(p) @ np.asarray(R).T + np.asarray(d)
+
+
+def apply_inverse(R: np.ndarray, d: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """p -> R^T (p - d): the paper's remap into C0 (eq. 3)."""
+    return (np.asarray(p) - np.asarray(d)) @ np.asarray(R)
+
+
+def inverse(R: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, d)^-1 = (R^T, -R^T d)."""
+    R = np.asarray(R)
+    return R.T.copy(), -R.T @ np.asarray(d)
+
+
+def compose(R1, d1, R2, d2) -> tuple[np.ndarray, np.ndarray]:
+    """(R1, d1) o (R2, d2): p -> R1 (R2 p + d2) + d1."""
+    return np.asarray(R1) @ np.asarray(R2), np.asarray(R1) @ np.asarray(d2) + np.asarray(d1)
+
+
+def so3_exp(rotvec: np.ndarray) -> np.ndarray:
+    """Rotation matrix of an axis-angle vector (Rodrigues)."""
+    w = np.asarray(rotvec, dtype=np.float64)
+    th = float(np.linalg.norm(w))
+    if th < 1e-15:
+        return np.eye(3)
+    k = w / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Axis-angle vector of a rotation matrix."""
+    R = np.asarray(R, dtype=np.float64)
+    c = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
+    th = float(np.arccos(c))
+    if th < 1e-12:
+        return np.zeros(3)
+    if np.pi - th < 1e-6:  # near pi: axis from the symmetric part
+        M = (R + np.eye(3)) / 2
+        k = np.sqrt(np.clip(np.diag(M), 0, None))
+        i = int(np.argmax(k))
+        k = M[i] / k[i]
+        return th * k / np.linalg.norm(k)
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return th * w / (2 * np.sin(th))
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """Angle of a rotation in degrees."""
+    return float(np.degrees(np.linalg.norm(so3_log(R))))
+
+
+def random_rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
+    """A rotation about a uniformly random axis by an angle uniform in [0, max_deg]."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    return so3_exp(axis * np.radians(rng.uniform(0.0, max_deg)))
+
+
+def rotation_between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking direction u onto direction v."""
+    u = np.asarray(u, float) / np.linalg.norm(u)
+    v = np.asarray(v, float) / np.linalg.norm(v)
+    axis = np.cross(u, v)
+    s, c = np.linalg.norm(axis), float(np.dot(u, v))
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        perp = np.cross(u, [1.0, 0, 0] if abs(u[0]) < 0.9 else [0, 1.0, 0])
+        return so3_exp(np.pi * perp / np.linalg.norm(perp))
+    return so3_exp(axis / s * np.arctan2(s, c))
+
+
+def check_configuration(x: np.ndarray, min_separation: float = 0.5,
+                        min_height_ratio: float = 0.05) -> None:
+    """Refuse point sets a rigid fit cannot use.
+
+    Raises GeometryError if two points lie closer than `min_separation` (mm), or, for
+    three or more points, if they are nearly collinear: the spread across the best line
+    (second singular value of the centred points) is below `min_height_ratio` of the
+    spread along it. The test is relative, unlike an absolute float-eps rank test, which
+    lets near-collinear fiducials through (see docs/pipeline.md).
+    """
+    x = np.asarray(x, dtype=np.float64)
+    n = len(x)
+    for i in range(n):
+        for j in range(i + 1, n):
+            dist = float(np.linalg.norm(x[i] - x[j]))
+            if dist < min_separation:
+                raise GeometryError(f"points {i} and {j} are {dist:.3f} mm apart "
+                                    f"(need >= {min_separation} mm)")
+    if n >= 3:
+        s = np.linalg.svd(x - x.mean(0), compute_uv=False)
+        if s[1] < min_height_ratio * s[0]:
+            raise GeometryError(f"points are collinear (spread ratio {s[1] / s[0]:.4f} "
+                                f"< {min_height_ratio})")
+
+
+def kabsch(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rigid (R, d) with y ~ R x + d (Kabsch/Umeyama, no scale).
+
+    The reflection fix (S = diag(1, 1, -1) when det(U V^T) < 0) is routine for three
+    points, whose centred covariance is always rank 2; it returns the nearest proper
+    rotation rather than signalling an error.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    mx, my = x.mean(0), y.mean(0)
+    H = (y - my).T @ (x - mx)  # (3, 3) cross-covariance
+    U, _, Vt = np.linalg.svd(H)
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1.0
+    R = U @ S @ Vt
+    return R, my - R @ mx
+
+
+def fit_rigid(x: np.ndarray, y: np.ndarray, R_prior: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid (R, d) with y ~ R x + d from 1, 2 or >= 3 point pairs.
+
+    1 point: translation only; R = R_prior (identity by default).
+    2 points: R is fixed except for the rotation about the line through the points;
+    that free rotation is taken from the prior: R = rotation_between(R_prior a, b) R_prior,
+    a and b the point-to-point directions.
+    >= 3 points: Kabsch.
+    """
+    x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+    y = np.asarray(y, dtype=np.float64).reshape(-1, 3)
+    if x.shape != y.shape or len(x) == 0:
+        raise GeometryError(f"need matching non-empty point sets, got {x.shape} and {y.shape}")
+    R0 = np.eye(3) if R_prior is None else np.asarray(R_prior, dtype=np.float64)
+    if len(x) == 1:
+        return R0.copy(), y[0] - R0 @ x[0]
+    check_configuration(x)
+    if len(x) == 2:
+        R = rotation_between(R0 @ (x[1] - x[0]), y[1] - y[0]) @ R0
+        return R, y.mean(0) - R @ x.mean(0)
+    return kabsch(x, y)
+
+
+def residuals(R: np.ndarray, d: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Per-point residual vectors y - (R x + d), shape (n, 3)."""
+    return np.asarray(y) - apply(R, d, x)
+
+
+def distance_mismatch(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """|‖x_i - x_j‖ - ‖y_i - y_j‖| for all pairs i < j: what 3 points can say about fit quality."""
+    x, y = np.asarray(x), np.asarray(y)
+    n = len(x)
+    return np.array([abs(np.linalg.norm(x[i] - x[j]) - np.linalg.norm(y[i] - y[j]))
+                     for i in range(n) for j in range(i + 1, n)])
