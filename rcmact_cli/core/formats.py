@@ -289,3 +289,10 @@ def read_phantom(path: str | Path) -> dict[str, Any]:
         raise InputError("every fiducial p must be 3 finite numbers", path, "fiducials")
     d["fiducials"] = fids
     return d
+
+
+# --- synced / calibrated root attributes (added for the policy; the sync stage writes them) ---
+A_RATE_HZ = "rate_hz"  # float: rows per second of the synced grid
+A_RESAMPLED = "resampled"  # bool: rows were resampled onto a uniform grid
+A_CAMERAS = "cameras"  # JSON list of camera names, e.g. '["left", "right"]'
+A_TASK_START = "task_start_index"  # int: first row after the last fiducial touch (default 0)
