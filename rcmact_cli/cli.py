@@ -87,6 +87,103 @@ def parse_size(text: Optional[str]) -> Optional[tuple[int, int]]:
 
 # ==== ingest / sync / calibrate ======================================================
 # (data stages)
+from rcmact_cli.stages import calibrate as calibrate_stage  # noqa: E402
+from rcmact_cli.stages import ingest as ingest_stage  # noqa: E402
+from rcmact_cli.stages import sync as sync_stage  # noqa: E402
+
+IC, SC, CC = ingest_stage.IngestConfig, sync_stage.SyncConfig, calibrate_stage.CalibrateConfig
+
+
+@app.command()
+@command
+def ingest(
+    inputs: List[Path] = typer.Argument(..., help=fh(IC, "inputs"), show_default=False),
+    out: Path = typer.Option(Path("ingested"), "--out", "-o", help=fh(IC, "out")),
+    strict: bool = typer.Option(False, "--strict", help=fh(IC, "strict")),
+    topic_map: Optional[Path] = typer.Option(None, "--topic-map", help=fh(IC, "topic_map")),
+    json_out: bool = JSON_OPT,
+) -> None:
+    """Validate raw recordings (HDF5 or ROS bags) and write canonical episode files."""
+    cfg = IC(inputs=tuple(inputs), out=out, strict=strict, topic_map=topic_map)
+    with progress_bar(not json_out) as bar:
+        res = ingest_stage.run(cfg, bar)
+    if json_out:
+        return print_json(res)
+    console.print(table(f"ingested {len(res.episodes)} episode(s) into {res.out}",
+                        ["episode", "duration s", "proprio Hz", "left Hz", "right Hz",
+                         "frame gaps", "jitter ms", "fiducials"],
+                        [[e["episode_id"], e["duration_s"], e["streams"]["proprio"]["rate_hz"],
+                          e["streams"]["left"]["rate_hz"], e["streams"]["right"]["rate_hz"],
+                          e["streams"]["left"]["gaps"] + e["streams"]["right"]["gaps"],
+                          e["streams"]["proprio"]["jitter_ms"], e["n_fiducials"]]
+                         for e in res.episodes]))
+    for r in res.rejected:
+        warn(f"skipped {r['error']}")
+
+
+@app.command()
+@command
+def sync(
+    episodes: Path = typer.Argument(Path("ingested"), help=fh(SC, "episodes")),
+    out: Path = typer.Option(Path("synced"), "--out", "-o", help=fh(SC, "out")),
+    rate: float = typer.Option(30.0, "--rate", help=fh(SC, "rate")),
+    image_size: Optional[str] = typer.Option(None, "--image-size", metavar="WxH",
+                                             help=fh(SC, "image_size")),
+    no_resample: bool = typer.Option(False, "--no-resample", help="Pair streams by index as "
+                                     "if aligned (the paper's w/o-resample ablation)."),
+    slop_ms: Optional[float] = typer.Option(None, "--slop-ms", help=fh(SC, "slop_ms")),
+    json_out: bool = JSON_OPT,
+) -> None:
+    """Put all streams of every episode on one clock."""
+    cfg = SC(episodes=episodes, out=out, rate=rate, image_size=parse_size(image_size),
+             resample=not no_resample, slop_ms=slop_ms)
+    with progress_bar(not json_out) as bar:
+        res = sync_stage.run(cfg, bar)
+    if json_out:
+        return print_json(res)
+    rows = []
+    for e in res.episodes:
+        te = e["time_error_ms"]
+        rows.append([e["episode_id"], e["rows"], sum(e["rejected_rows"].values()),
+                     sum(e["source_frame_gaps"].values()), te["left"]["p50"], te["left"]["p95"],
+                     te["right"]["p95"], te["left-right"]["p95"]])
+    console.print(table(f"synced {len(res.episodes)} episode(s) into {res.out} "
+                        f"({'resampled at %g Hz' % cfg.rate if cfg.resample else 'paired by index'})",
+                        ["episode", "rows", "rejected", "source gaps", "left p50 ms",
+                         "left p95 ms", "right p95 ms", "L-R p95 ms"], rows))
+
+
+@app.command()
+@command
+def calibrate(
+    episodes: Path = typer.Argument(Path("synced"), help=fh(CC, "episodes")),
+    out: Path = typer.Option(Path("calibrated"), "--out", "-o", help=fh(CC, "out")),
+    reference: Optional[Path] = typer.Option(None, "--reference", help=fh(CC, "reference")),
+    reference_episode: Optional[str] = typer.Option(None, "--reference-episode",
+                                                    help=fh(CC, "reference_episode")),
+    fiducials: int = typer.Option(3, "--fiducials", help=fh(CC, "fiducials")),
+    json_out: bool = JSON_OPT,
+) -> None:
+    """Realign every episode into the common frame C0 from its fiducials."""
+    cfg = CC(episodes=episodes, out=out, reference=reference,
+             reference_episode=reference_episode, fiducials=fiducials)
+    with progress_bar(not json_out) as bar:
+        res = calibrate_stage.run(cfg, bar)
+    if json_out:
+        return print_json(res)
+    print_calibration(res)
+
+
+def print_calibration(res) -> None:
+    rows = [[e["episode_id"], e["offset_mm"], e["offset_deg"], e["fre_rms_mm"] * 1000,
+             max(e["loo_mm"]) if e["loo_mm"] else None,
+             max(e["distance_mismatch_mm"]) * 1000 if e["distance_mismatch_mm"] else None,
+             (e["truth_error"] or {}).get("translation_error_mm")]
+            for e in res.episodes]
+    console.print(table(f"calibrated {len(res.episodes)} episode(s) into {res.out}; C0 = {res.reference}",
+                        ["episode", "offset mm", "offset deg", "FRE rms um", "LOO max mm",
+                         "dist mismatch um", "vs truth mm"], rows))
+    console.print(f"[dim]{res.note}[/]")
 
 # ==== simulate =======================================================================
 # (simulator commands)

@@ -1,0 +1,201 @@
+"""Calibrate: per-episode RCM realignment into the common frame C0 (paper Sec. III-B).
+
+For each episode, solve p_i(tau) = R p_i(0) + d from the fiducials touched at its start
+(eq. 2), store (R, d) and the residuals, and remap every position of states and actions by
+p' = R^T (p - d) (eq. 3). Theta (instrument roll) and the gripper are left unchanged: the
+roll is measured about the instrument's own shaft, which the frame change does not alter
+to first order for the few-degree offsets a re-docked RCM produces (docs/pipeline.md).
+
+C0 is, in order of precedence: --reference phantom.json; --reference-episode ID; a
+phantom.json in the input directory (carried there by ingest and sync); the first episode.
+
+What three fiducials can say about the fit (docs/pipeline.md): the residuals of the
+3-point fit (FRE) and the pairwise distance mismatches carry the same 3 degrees of
+freedom. A true leave-one-out prediction is not identifiable from the remaining two points
+(the rotation about their axis is free), so the leave-one-out figure reported here is the
+2-point reduced model's prediction error, with that rotation taken from the reference: it
+bounds the calibration error from above rather than measuring it.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from rcmact_cli.core import formats as F
+from rcmact_cli.core import geometry as G
+from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
+from rcmact_cli.core.errors import ConfigError, GeometryError, InputError
+from rcmact_cli.stages.ingest import PHANTOM_FILE
+
+STAGE = "calibrate"
+SUMMARY = "calibration.json"
+
+
+@dataclass(frozen=True)
+class CalibrateConfig:
+    episodes: Path = doc(Path("synced"), help="Directory of synced episodes (rcmact sync output).")
+    out: Path = doc(Path("calibrated"), help="Output directory for calibrated episodes.")
+    reference: Optional[Path] = doc(None, help="phantom.json giving the fiducials in C0.")
+    reference_episode: Optional[str] = doc(None, help="Episode id whose fiducials define C0.")
+    fiducials: int = doc(3, help="Fiducials to use (1: translation only; 2: rotation about "
+                                 "their axis from the reference; 3: full rigid fit).")
+
+    def __post_init__(self):
+        if self.fiducials not in (1, 2, 3):
+            raise ConfigError("fiducials", self.fiducials, "use 1, 2 or 3 fiducials")
+        if self.reference is not None and self.reference_episode is not None:
+            raise ConfigError("reference_episode", self.reference_episode,
+                              "give --reference or --reference-episode, not both")
+
+
+@dataclass
+class CalibrateResult:
+    out: Path
+    reference: str  # where C0 came from
+    note: str  # what the chosen fiducial count can identify
+    episodes: list[dict] = field(default_factory=list)
+
+
+NOTES = {
+    1: "1 fiducial: translation only; rotation assumed equal to the reference (identity)",
+    2: "2 fiducials: rotation about the line through them is not observable and is taken "
+       "from the reference (minimal rotation aligning the pair)",
+    3: "3 fiducials: full rigid fit; leave-one-out uses the 2-point reduced model, an upper bound",
+}
+
+
+def load_fiducials(f, path: Path) -> dict[int, np.ndarray]:
+    ids = f[F.FID_IDS][()]
+    p = f[F.FID_P][()]
+    return {int(i): p[k] for k, i in enumerate(ids)}
+
+
+def resolve_reference(cfg: CalibrateConfig, files: list[Path]) -> tuple[dict[int, np.ndarray], str]:
+    if cfg.reference is not None:
+        return F.read_phantom(cfg.reference)["fiducials"], str(cfg.reference)
+    if cfg.reference_episode is None and (cfg.episodes / PHANTOM_FILE).is_file():
+        ph = cfg.episodes / PHANTOM_FILE
+        return F.read_phantom(ph)["fiducials"], str(ph)
+    for p in files:
+        with F.open_h5(p) as f:
+            eid = F.episode_id(f)
+            if cfg.reference_episode is None or eid == cfg.reference_episode:
+                return load_fiducials(f, p), f"episode {eid}"
+    raise InputError(f"no episode with id {cfg.reference_episode!r}", cfg.episodes,
+                     "--reference-episode")
+
+
+def calibrate_points(ref: dict[int, np.ndarray], meas: dict[int, np.ndarray], n: int,
+                     path: Path) -> dict:
+    """Fit (R, d) from the first n shared fiducial ids; residuals and diagnostics."""
+    ids = sorted(set(ref) & set(meas))
+    if len(ids) < n:
+        raise InputError(f"only {len(ids)} fiducial id(s) shared with the reference "
+                         f"({sorted(meas)} vs {sorted(ref)}), need {n}", path, "/" + F.FID_IDS)
+    ids = ids[:n]
+    x = np.stack([ref[i] for i in ids])  # C0
+    y = np.stack([meas[i] for i in ids])  # robot frame
+    try:
+        G.check_configuration(x)
+        G.check_configuration(y)
+        R, d = G.fit_rigid(x, y)
+    except GeometryError as e:
+        raise InputError(f"fiducials unusable for a rigid fit: {e}", path, "/" + F.FID_P) from None
+    res = G.residuals(R, d, x, y)
+    out = {"ids": ids, "R": R, "d": d, "residuals": res,
+           "fre_rms_mm": float(np.sqrt((res ** 2).sum(1).mean())),
+           "offset_mm": float(np.linalg.norm(d)), "offset_deg": G.rotation_angle_deg(R),
+           "distance_mismatch_mm": G.distance_mismatch(x, y).tolist(), "loo_mm": []}
+    if n == 3:  # leave one out under the 2-point reduced model
+        for k in range(3):
+            keep = [j for j in range(3) if j != k]
+            Rk, dk = G.fit_rigid(x[keep], y[keep])
+            out["loo_mm"].append(float(np.linalg.norm(G.apply(Rk, dk, x[k]) - y[k])))
+    return out
+
+
+def _truth_error(f, R: np.ndarray, d: np.ndarray) -> Optional[dict]:
+    """Recovered vs true transform, where the simulator recorded the truth."""
+    if "truth/rcm_R" not in f or "truth/rcm_d" not in f:
+        return None
+    Rt, dt = f["truth/rcm_R"][()], f["truth/rcm_d"][()]
+    if Rt.shape != (3, 3) or dt.shape != (3,):
+        return None
+    return {"rotation_error_deg": G.rotation_angle_deg(R.T @ Rt),
+            "translation_error_mm": float(np.linalg.norm(d - dt))}
+
+
+def calibrate_episode(src: Path, dst: Path, ref: dict, ref_source: str, cfg: CalibrateConfig,
+                      config_json: dict) -> dict:
+    with F.open_h5(src, [F.SYNCED_FORMAT]) as f:
+        fit = calibrate_points(ref, load_fiducials(f, src), cfg.fiducials, src)
+        R, d = fit["R"], fit["d"]
+        qpos, action = f[F.S_QPOS][()], f[F.S_ACTION][()]
+        prov = F.Provenance(format=F.CALIBRATED_FORMAT, stage=STAGE, config=config_json,
+                            inputs=[F.input_record(src)])
+        with F.create_h5(dst, prov) as g:
+            for k, v in f.attrs.items():
+                if k not in prov.to_attrs():
+                    g.attrs[k] = v
+            g.attrs["synced_config"] = f.attrs.get(F.A_CONFIG, "{}")
+            for k in f:
+                if k not in ("observations", F.S_ACTION):
+                    f.copy(f[k], g, name=k)
+            f.copy(f[F.S_IMAGES], g, name=F.S_IMAGES)
+            for key, arr in ((F.S_QPOS, qpos), (F.S_ACTION, action)):
+                remapped = arr.copy()
+                remapped[:, :3] = G.apply_inverse(R, d, arr[:, :3])
+                g[key] = remapped
+            g[F.S_ROBOT_QPOS] = qpos
+            g[F.S_ROBOT_ACTION] = action
+            c = g.create_group(F.S_CALIB)
+            c["R"], c["d"], c["residuals"] = R, d, fit["residuals"]
+            c["ids"] = np.asarray(fit["ids"], np.int64)
+            c["reference_ids"] = np.asarray(sorted(ref), np.int64)
+            c["reference_p"] = np.stack([ref[i] for i in sorted(ref)])
+            c.attrs["reference"] = ref_source
+            c.attrs["n_fiducials"] = cfg.fiducials
+            c.attrs["note"] = NOTES[cfg.fiducials]
+            c.attrs["fre_rms_mm"] = fit["fre_rms_mm"]
+            truth = _truth_error(f, R, d)
+            if truth:
+                c.attrs["truth_error"] = json.dumps(truth)
+        return {"episode_id": F.episode_id(f), "file": dst.name,
+                "offset_mm": fit["offset_mm"], "offset_deg": fit["offset_deg"],
+                "fre_rms_mm": fit["fre_rms_mm"], "loo_mm": fit["loo_mm"],
+                "distance_mismatch_mm": fit["distance_mismatch_mm"], "R": R, "d": d,
+                "truth_error": truth}
+
+
+def run(cfg: CalibrateConfig, progress: Optional[ProgressFn] = None) -> CalibrateResult:
+    """Calibrate every synced episode of `cfg.episodes` into `cfg.out`."""
+    progress = progress_or_default(progress)
+    if cfg.out.resolve() == cfg.episodes.resolve():
+        raise InputError("output directory is the input directory; choose another --out", cfg.out)
+    files = F.list_h5(cfg.episodes, "synced episodes")
+    for p in files:
+        with F.open_h5(p, [F.SYNCED_FORMAT]):
+            pass
+    ref, ref_source = resolve_reference(cfg, files)
+    config_json = {"reference": ref_source, "fiducials": cfg.fiducials}
+    result = CalibrateResult(out=cfg.out, reference=ref_source, note=NOTES[cfg.fiducials])
+    for i, p in enumerate(files):
+        progress("calibrate", i, len(files))
+        result.episodes.append(calibrate_episode(p, cfg.out / p.name, ref, ref_source, cfg,
+                                                 config_json))
+    progress("calibrate", len(files), len(files))
+    ph = cfg.episodes / PHANTOM_FILE
+    if ph.is_file():
+        with F.atomic_path(cfg.out / PHANTOM_FILE) as tmp:
+            shutil.copyfile(ph, tmp)
+    F.write_json(cfg.out / SUMMARY, {F.A_FORMAT: "rcmact-calibration", F.A_VERSION: F.FORMAT_VERSION,
+                                     F.A_STAGE: STAGE, F.A_CONFIG: config_json, "note": result.note,
+                                     "reference_fiducials": {str(k): v for k, v in ref.items()},
+                                     "episodes": result.episodes})
+    return result

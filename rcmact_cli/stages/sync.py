@@ -1,0 +1,277 @@
+"""Sync: put proprioception, commands and both cameras on one clock.
+
+Default (resampling): a uniform grid at `rate` Hz over the span every stream covers. Each
+grid time takes the nearest left and right frame; a row whose nearest frame in either
+camera lies further than `slop` is rejected and counted. Proprio is interpolated at the
+grid times (positions linearly, theta after unwrapping, the gripper as its previous
+value); the action at t is the commanded target in force at t if /command exists, else
+the state one grid step later.
+
+`resample=False` is the paper's "w/o Resample" ablation: streams are paired by index as if
+they were aligned; the time errors that pairing makes are still measured and reported.
+
+Frames are decoded, resized and written in blocks, so memory is bounded by the block size.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import h5py
+import numpy as np
+
+from rcmact_cli.core import formats as F
+from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
+from rcmact_cli.core.errors import ConfigError, InputError
+from rcmact_cli.core.images import frames_encoding, read_frame, resize
+from rcmact_cli.stages.ingest import PHANTOM_FILE
+
+STAGE = "sync"
+REPORT = "sync_report.json"
+BLOCK_BYTES = 64 << 20  # frame bytes per write block, per camera
+GRIP = 4  # index of the gripper in q
+THETA = 3
+
+
+@dataclass(frozen=True)
+class SyncConfig:
+    episodes: Path = doc(Path("ingested"), help="Directory of ingested episodes (rcmact ingest output).")
+    out: Path = doc(Path("synced"), help="Output directory for synced episodes and sync_report.json.")
+    rate: float = doc(30.0, help="Grid rate in Hz.")
+    image_size: Optional[tuple[int, int]] = doc(None, help="Resize frames to WxH (default: keep).")
+    resample: bool = doc(True, help="Resample onto a uniform grid; False pairs streams by index "
+                                    "(the paper's w/o-resample ablation).")
+    slop_ms: Optional[float] = doc(None, help="Largest frame-to-grid time error kept, in ms "
+                                              "(default: 0.75 of a grid step).")
+
+    def __post_init__(self):
+        if not (0 < self.rate <= 1000):
+            raise ConfigError("rate", self.rate, "rate must be in (0, 1000] Hz")
+        if self.slop_ms is not None and self.slop_ms <= 0:
+            raise ConfigError("slop_ms", self.slop_ms, "slop must be positive")
+
+    @property
+    def slop_ns(self) -> int:
+        return int((self.slop_ms if self.slop_ms is not None else 750.0 / self.rate) * 1e6)
+
+
+@dataclass
+class SyncResult:
+    out: Path
+    episodes: list[dict] = field(default_factory=list)
+
+
+def nearest_index(t_src: np.ndarray, t_query: np.ndarray) -> np.ndarray:
+    """Index of the nearest source stamp for each query (sources sorted)."""
+    j = np.clip(np.searchsorted(t_src, t_query), 1, len(t_src) - 1)
+    left_closer = (t_query - t_src[j - 1]) <= (t_src[j] - t_query)
+    return np.where(left_closer, j - 1, j)
+
+
+def previous_index(t_src: np.ndarray, t_query: np.ndarray) -> np.ndarray:
+    """Index of the last source stamp at or before each query (clamped to 0)."""
+    return np.clip(np.searchsorted(t_src, t_query, side="right") - 1, 0, len(t_src) - 1)
+
+
+def interpolate_state(t_src: np.ndarray, q: np.ndarray, t_query: np.ndarray) -> np.ndarray:
+    """q (N, 5) at t_query: xyz and unwrapped theta linearly, gripper zero-order hold."""
+    ts = (t_src - t_src[0]).astype(np.float64)
+    tq = (t_query - t_src[0]).astype(np.float64)
+    out = np.empty((len(t_query), q.shape[1]))
+    theta = np.unwrap(q[:, THETA])
+    for k in range(q.shape[1]):
+        if k == GRIP:
+            out[:, k] = q[previous_index(t_src, t_query), k]
+        else:
+            out[:, k] = np.interp(tq, ts, theta if k == THETA else q[:, k])
+    return out
+
+
+def percentiles_ms(err_ns: np.ndarray) -> dict[str, float]:
+    a = np.abs(err_ns.astype(np.float64)) / 1e6
+    if len(a) == 0:
+        return {"p50": None, "p95": None, "max": None}
+    return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)),
+            "max": float(a.max())}
+
+
+@dataclass
+class Plan:
+    """Which source sample feeds each output row."""
+
+    t: np.ndarray  # (T,) int64 row times
+    qpos: np.ndarray  # (T, 5)
+    action: np.ndarray  # (T, 5)
+    frame_idx: dict[str, np.ndarray]  # cam -> (T,) source frame index
+    errors: dict[str, np.ndarray]  # "<cam>" (frame - row time), "left-right": (T,) int64 ns
+    rejected: dict[str, int]  # rows dropped because a camera had no frame within slop
+    grid_rows: int
+
+
+def plan_resampled(f: h5py.File, cfg: SyncConfig, path: Path) -> Plan:
+    tp = f[f"{F.PROPRIO}/{F.T_NS}"][()]
+    q = f[f"{F.PROPRIO}/{F.Q}"][()]
+    tc = {c: f[F.camera_key(c, F.T_NS)][()] for c in F.CAMERAS}
+    lo = max([tp[0]] + [t[0] for t in tc.values()])
+    hi = min([tp[-1]] + [t[-1] for t in tc.values()])
+    step = 1e9 / cfg.rate
+    grid = lo + np.round(np.arange(int(np.floor((hi - lo) / step)) + 1) * step).astype(np.int64)
+    if len(grid) < 2:
+        raise InputError(f"streams overlap for {(hi - lo) / 1e9:.3f} s, less than two grid steps "
+                         f"at {cfg.rate} Hz", path, "/proprio/t_ns, /camera/*/t_ns")
+    qpos = interpolate_state(tp, q, grid)
+    if F.COMMAND in f:
+        tcmd, qcmd = f[f"{F.COMMAND}/{F.T_NS}"][()], f[f"{F.COMMAND}/{F.Q}"][()]
+        action = qcmd[previous_index(tcmd, grid)].copy()
+        action[:, THETA] = np.unwrap(qcmd[:, THETA])[previous_index(tcmd, grid)]
+        # Keep the action's theta on the same unwrapped branch as the state's.
+        action[:, THETA] += 2 * np.pi * np.round((qpos[:, THETA] - action[:, THETA]) / (2 * np.pi))
+    else:
+        nxt = np.minimum(grid + int(round(step)), tp[-1])
+        action = interpolate_state(tp, q, nxt)
+    idx = {c: nearest_index(tc[c], grid) for c in F.CAMERAS}
+    err = {c: tc[c][idx[c]] - grid for c in F.CAMERAS}
+    keep = np.ones(len(grid), bool)
+    rejected = {}
+    for c in F.CAMERAS:
+        bad = np.abs(err[c]) > cfg.slop_ns
+        rejected[c] = int(bad.sum())
+        keep &= ~bad
+    if keep.sum() < 2:
+        raise InputError(f"fewer than two grid rows have both frames within {cfg.slop_ns / 1e6:.1f} ms",
+                         path, "/camera/*/t_ns")
+    err["left-right"] = tc["left"][idx["left"]] - tc["right"][idx["right"]]
+    return Plan(t=grid[keep], qpos=qpos[keep], action=action[keep],
+                frame_idx={c: idx[c][keep] for c in F.CAMERAS},
+                errors={k: v[keep] for k, v in err.items()}, rejected=rejected, grid_rows=len(grid))
+
+
+def plan_by_index(f: h5py.File, path: Path) -> Plan:
+    tp = f[f"{F.PROPRIO}/{F.T_NS}"][()]
+    q = f[f"{F.PROPRIO}/{F.Q}"][()].copy()
+    q[:, THETA] = np.unwrap(q[:, THETA])
+    tc = {c: f[F.camera_key(c, F.T_NS)][()] for c in F.CAMERAS}
+    n = min([len(tp) - 1] + [len(t) for t in tc.values()])  # -1: the last state has no next
+    if F.COMMAND in f:
+        qc = f[f"{F.COMMAND}/{F.Q}"][()].copy()
+        n = min(n, len(qc))
+        qc[:, THETA] = np.unwrap(qc[:, THETA])
+        action = qc[:n]
+    else:
+        action = q[1:n + 1]
+    rows = np.arange(n)
+    err = {c: tc[c][rows] - tp[rows] for c in F.CAMERAS}
+    err["left-right"] = tc["left"][rows] - tc["right"][rows]
+    return Plan(t=tp[rows], qpos=q[:n], action=action, frame_idx={c: rows for c in F.CAMERAS},
+                errors=err, rejected={c: 0 for c in F.CAMERAS}, grid_rows=n)
+
+
+def _write_frames(src: h5py.Dataset, dst_group: h5py.Group, cam: str, idx: np.ndarray,
+                  size: Optional[tuple[int, int]], path: Path, progress, task: str, done0: int,
+                  total: int) -> tuple[int, int]:
+    enc = frames_encoding(src)
+    first = read_frame(src, int(idx[0]), enc)
+    if first is None:
+        raise InputError(f"frame {int(idx[0])} cannot be decoded", path, src.name)
+    first = resize(first, size)
+    h, w = first.shape[:2]
+    ds = F.new_frames_dataset(dst_group, cam, len(idx), h, w)
+    block = max(1, BLOCK_BYTES // first.nbytes)
+    last_j, last_img = -1, None
+    for s in range(0, len(idx), block):
+        out = np.empty((min(block, len(idx) - s), h, w, 3), np.uint8)
+        for r, j in enumerate(idx[s:s + block]):
+            j = int(j)
+            if j != last_j:  # neighbouring rows often share a frame: decode it once
+                img = read_frame(src, j, enc)
+                if img is None:
+                    raise InputError(f"frame {j} cannot be decoded", path, src.name)
+                last_j, last_img = j, resize(img, size)
+                if last_img.shape[:2] != (h, w):
+                    raise InputError(f"frame {j} is {last_img.shape[1]}x{last_img.shape[0]}, "
+                                     f"earlier frames {w}x{h}", path, src.name)
+            out[r] = last_img
+        ds[s:s + len(out)] = out
+        progress(task, done0 + s + len(out), total)
+    return w, h
+
+
+def sync_episode(src_path: Path, dst_path: Path, cfg: SyncConfig, config_json: dict,
+                 progress: ProgressFn, task: str) -> dict:
+    with F.open_h5(src_path, [F.EPISODE_FORMAT]) as f:
+        plan = plan_resampled(f, cfg, src_path) if cfg.resample else plan_by_index(f, src_path)
+        fid_t = f[F.FID_T][()]
+        task_start = int(np.searchsorted(plan.t, fid_t.max(), side="left"))
+        prov = F.Provenance(format=F.SYNCED_FORMAT, stage=STAGE, config=config_json,
+                            inputs=[F.input_record(src_path)])
+        n = len(plan.t)
+        with F.create_h5(dst_path, prov) as g:
+            F.copy_attrs(f.attrs, g.attrs, (F.A_EPISODE_ID, F.A_LENGTH_UNIT, F.A_MOTION_SCALE,
+                                            F.A_SOURCE))
+            g.attrs["rate_hz"] = float(cfg.rate) if cfg.resample else float(
+                1e9 / np.median(np.diff(plan.t)))
+            g.attrs["resampled"] = bool(cfg.resample)
+            g.attrs["cameras"] = json.dumps(list(F.CAMERAS))
+            g.attrs["task_start_index"] = min(task_start, n - 1)
+            g[F.S_T_NS] = plan.t
+            g[F.S_QPOS] = plan.qpos
+            g[F.S_ACTION] = plan.action
+            imgs = g.create_group(F.S_IMAGES)
+            sizes = {}
+            for ci, cam in enumerate(F.CAMERAS):
+                sizes[cam] = _write_frames(f[F.camera_key(cam, F.FRAMES)], imgs, cam,
+                                           plan.frame_idx[cam], cfg.image_size, src_path,
+                                           progress, task, ci * n, 2 * n)
+            if len(set(sizes.values())) != 1:
+                raise InputError(f"cameras differ in frame size {sizes}; pass --image-size", src_path,
+                                 "/camera/*/frames")
+            g.attrs["image_size"] = list(sizes["left"])
+            sg = g.create_group(F.S_SYNC)
+            for k, v in plan.errors.items():
+                sg[f"{k}_dt_ns"] = v
+            for c in F.CAMERAS:
+                sg[f"{c}_frame_index"] = plan.frame_idx[c]
+            for grp in (F.FIDUCIALS, F.PHANTOM, F.TRUTH):
+                if grp in f:
+                    f.copy(f[grp], g, name=grp)
+            report = {
+                "episode_id": F.attr_str(f.attrs[F.A_EPISODE_ID]), "file": dst_path.name,
+                "rows": n, "grid_rows": plan.grid_rows, "rejected_rows": plan.rejected,
+                "source_frame_gaps": {c: int((np.diff(f[F.camera_key(c, F.T_NS)][()]) >
+                                              1.5 * np.median(np.diff(f[F.camera_key(c, F.T_NS)][()]))).sum())
+                                      for c in F.CAMERAS},
+                "time_error_ms": {k: percentiles_ms(v) for k, v in plan.errors.items()},
+                "task_start_index": int(g.attrs["task_start_index"]),
+                "image_size": list(sizes["left"]),
+            }
+            sg.attrs["report"] = json.dumps(report, sort_keys=True)
+    return report
+
+
+def run(cfg: SyncConfig, progress: Optional[ProgressFn] = None) -> SyncResult:
+    """Sync every episode of `cfg.episodes` into `cfg.out`."""
+    progress = progress_or_default(progress)
+    if cfg.out.resolve() == cfg.episodes.resolve():
+        raise InputError("output directory is the input directory; choose another --out", cfg.out)
+    files = F.list_h5(cfg.episodes, "ingested episodes")
+    for p in files:  # check every input before writing anything
+        with F.open_h5(p, [F.EPISODE_FORMAT]):
+            pass
+    config_json = {"rate": cfg.rate, "image_size": cfg.image_size, "resample": cfg.resample,
+                   "slop_ms": cfg.slop_ns / 1e6}
+    result = SyncResult(out=cfg.out)
+    for i, p in enumerate(files):
+        result.episodes.append(sync_episode(p, cfg.out / p.name, cfg, config_json, progress,
+                                            f"sync {i + 1}/{len(files)} {p.stem}"))
+    ph = cfg.episodes / PHANTOM_FILE
+    if ph.is_file():
+        with F.atomic_path(cfg.out / PHANTOM_FILE) as tmp:
+            shutil.copyfile(ph, tmp)
+    F.write_json(cfg.out / REPORT, {F.A_FORMAT: "rcmact-sync-report", F.A_VERSION: F.FORMAT_VERSION,
+                                    F.A_STAGE: STAGE, F.A_CONFIG: config_json,
+                                    "episodes": result.episodes})
+    return result
