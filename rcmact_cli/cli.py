@@ -19,7 +19,7 @@ import typer
 from rcmact_cli import __version__
 from rcmact_cli.console import console, error, print_json, progress_bar, table, warn
 from rcmact_cli.core.config import field_help as fh
-from rcmact_cli.core.errors import RcmactError
+from rcmact_cli.core.errors import ConfigError, RcmactError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="RCM-ACT: imitation learning with dynamic RCM calibration, "
@@ -79,9 +79,9 @@ def parse_size(text: Optional[str]) -> Optional[tuple[int, int]]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise typer.BadParameter(f"expected WxH such as 128x96, got {text!r}") from None
+        raise ConfigError("image_size", text, "expected WxH such as 128x96") from None
     if w <= 0 or h <= 0:
-        raise typer.BadParameter(f"width and height must be positive, got {text!r}")
+        raise ConfigError("image_size", text, "width and height must be positive")
     return w, h
 
 

@@ -46,7 +46,7 @@ def progress_bar(enabled: bool = True, extra: str = "") -> Iterator[ProgressFn]:
                TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn()]
     if extra:
         columns.append(TextColumn(extra))
-    with Progress(*columns, console=err_console, transient=False) as bar:
+    with Progress(*columns, console=err_console, transient=True) as bar:
         tasks: dict[str, Any] = {}
 
         def update(task: str, done: int, total: int, **fields: Any) -> None:

@@ -212,11 +212,11 @@ def sync_episode(src_path: Path, dst_path: Path, cfg: SyncConfig, config_json: d
         with F.create_h5(dst_path, prov) as g:
             F.copy_attrs(f.attrs, g.attrs, (F.A_EPISODE_ID, F.A_LENGTH_UNIT, F.A_MOTION_SCALE,
                                             F.A_SOURCE))
-            g.attrs["rate_hz"] = float(cfg.rate) if cfg.resample else float(
+            g.attrs[F.A_RATE_HZ] = float(cfg.rate) if cfg.resample else float(
                 1e9 / np.median(np.diff(plan.t)))
-            g.attrs["resampled"] = bool(cfg.resample)
-            g.attrs["cameras"] = json.dumps(list(F.CAMERAS))
-            g.attrs["task_start_index"] = min(task_start, n - 1)
+            g.attrs[F.A_RESAMPLED] = bool(cfg.resample)
+            g.attrs[F.A_CAMERAS] = json.dumps(list(F.CAMERAS))
+            g.attrs[F.A_TASK_START] = min(task_start, n - 1)
             g[F.S_T_NS] = plan.t
             g[F.S_QPOS] = plan.qpos
             g[F.S_ACTION] = plan.action
@@ -245,7 +245,7 @@ def sync_episode(src_path: Path, dst_path: Path, cfg: SyncConfig, config_json: d
                                               1.5 * np.median(np.diff(f[F.camera_key(c, F.T_NS)][()]))).sum())
                                       for c in F.CAMERAS},
                 "time_error_ms": {k: percentiles_ms(v) for k, v in plan.errors.items()},
-                "task_start_index": int(g.attrs["task_start_index"]),
+                "task_start_index": int(g.attrs[F.A_TASK_START]),
                 "image_size": list(sizes["left"]),
             }
             sg.attrs["report"] = json.dumps(report, sort_keys=True)

@@ -1,0 +1,29 @@
+"""Shared fixtures: synthetic raw episodes built on the fly (nothing is downloaded)."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from rcmact_cli.io.synthetic import SyntheticSpec, write_synthetic_episode  # noqa: E402
+
+
+def make_raw_dir(root: Path, n: int = 3, spec: SyntheticSpec = SyntheticSpec(), seed: int = 0) -> Path:
+    raw = root / "raw"
+    raw.mkdir(parents=True, exist_ok=True)
+    for i in range(n):
+        write_synthetic_episode(raw / f"ep{i:03d}.h5", np.random.default_rng([seed, i]),
+                                f"ep{i:03d}", spec)
+    return raw
+
+
+@pytest.fixture
+def raw_dir(tmp_path: Path) -> Path:
+    """Three small synthetic raw episodes (JPEG frames, commands, dropped frames)."""
+    return make_raw_dir(tmp_path)

@@ -1,0 +1,40 @@
+"""CLI tests of ingest/sync/calibrate: defaults, --json, tables, --help."""
+
+from __future__ import annotations
+
+import json
+import os
+
+from typer.testing import CliRunner
+
+from rcmact_cli.cli import app
+
+runner = CliRunner()
+
+
+def test_default_directories_chain(tmp_path, raw_dir):
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        r = runner.invoke(app, ["ingest", "raw"])
+        assert r.exit_code == 0, r.output
+        assert "ep000" in r.output
+        r = runner.invoke(app, ["sync"])
+        assert r.exit_code == 0, r.output
+        r = runner.invoke(app, ["calibrate"])
+        assert r.exit_code == 0, r.output
+        assert "offset mm" in r.output and "C0 = episode ep000" in r.output
+        r = runner.invoke(app, ["calibrate", "synced", "--out", "c2", "--json"])
+        res = json.loads(r.stdout)
+        assert len(res["episodes"]) == 3 and res["episodes"][1]["offset_mm"] > 0
+    finally:
+        os.chdir(cwd)
+
+
+def test_help_lists_every_stage():
+    r = runner.invoke(app, ["--help"])
+    assert r.exit_code == 0
+    for cmd in ("ingest", "sync", "calibrate"):
+        assert cmd in r.output
+    r = runner.invoke(app, ["sync", "--help"])
+    assert "--no-resample" in r.output and "--rate" in r.output
