@@ -123,11 +123,16 @@ class TopicMap:
 class _Table:
     """A TOML table being consumed key by key, so leftovers can be reported as unknown."""
 
-    def __init__(self, data: Any, where: str, path: Path):
+    def __init__(self, data: Any, where: str, path: Path, keys: tuple[str, ...]):
         self.path, self.where = path, where
         if not isinstance(data, dict):
             raise InputError(f"must be a table, got {_tname(data)}", path, where)
         self.data = dict(data)
+        # Unknown keys first: a typo'd key should be reported as such, not as a missing one.
+        unknown = sorted(set(self.data) - set(keys))
+        if unknown:
+            raise self.err(unknown[0], f"unknown key (known here: {', '.join(keys)}; see "
+                                       "docs/rosbags.md)")
 
     def key(self, k: str) -> str:
         return f"{self.where}.{k}" if self.where else k
@@ -225,7 +230,8 @@ def _scalar_source(data: Any, where: str, path: Path, stream_type: str) -> Scala
     """Parse theta/gripper: a joint name/index shorthand, or a table."""
     if isinstance(data, (str, int)) and not isinstance(data, bool):
         data = {"joint": data}
-    t = _Table(data, where, path)
+    t = _Table(data, where, path,
+               ("topic", "type", "joint", "field", "axis", "value", "scale", "offset"))
     topic = t.topic("topic", required=False)
     joint = t.data.pop("joint", None)
     if joint is not None:
@@ -272,7 +278,7 @@ def _scalar_source(data: Any, where: str, path: Path, stream_type: str) -> Scala
 
 
 def _stream(data: Any, where: str, path: Path) -> StreamMap:
-    t = _Table(data, where, path)
+    t = _Table(data, where, path, ("topic", "type", "joints", "scale", "theta", "gripper"))
     topic = t.topic("topic")
     mtype = t.msgtype("type", STREAM_TYPES)
     joints_raw = t.pop("joints", list)
@@ -312,7 +318,7 @@ def _stream(data: Any, where: str, path: Path) -> StreamMap:
 
 
 def _camera(data: Any, where: str, path: Path) -> CameraMap:
-    t = _Table(data, where, path)
+    t = _Table(data, where, path, ("topic", "type", "K", "info_topic"))
     topic = t.topic("topic")
     mtype = t.msgtype("type", CAMERA_TYPES)
     k_raw = t.pop("K", list)
@@ -330,7 +336,8 @@ def _camera(data: Any, where: str, path: Path) -> CameraMap:
 
 
 def _fiducials(data: Any, where: str, path: Path) -> FiducialMap:
-    t = _Table(data, where, path)
+    t = _Table(data, where, path,
+               ("topic", "type", "ids", "scale", "p", "t_ns", "reference"))
     topic = t.topic("topic", required=False)
     mtype = t.msgtype("type", FIDUCIAL_TYPES, required=topic is not None)
     ids_raw = t.data.pop("ids", None)
@@ -379,7 +386,8 @@ def _fiducials(data: Any, where: str, path: Path) -> FiducialMap:
 
 def parse_topic_map(data: dict[str, Any], path: Path) -> TopicMap:
     """Validate a decoded TOML document into a TopicMap."""
-    t = _Table(data, "", path)
+    t = _Table(data, "", path, ("typestore", "motion_scale", "proprio", "command", "camera",
+                                "fiducials"))
     typestore = t.pop("typestore", str)
     if typestore is not None and typestore not in TYPESTORES:
         raise t.err("typestore", f"unknown typestore {typestore!r} (one of {', '.join(TYPESTORES)})")
@@ -389,7 +397,7 @@ def parse_topic_map(data: dict[str, Any], path: Path) -> TopicMap:
     command = None if command_raw is None else _stream(command_raw, "command", path)
     # The raw format needs both cameras and the fiducial touches; refuse a map that cannot
     # produce them here rather than after converting a long bag.
-    ct = _Table(t.pop("camera", dict, required=True), "camera", path)
+    ct = _Table(t.pop("camera", dict, required=True), "camera", path, CAMERAS)
     cameras = {name: _camera(ct.pop(name, dict, required=True), f"camera.{name}", path)
                for name in CAMERAS}
     ct.done()
