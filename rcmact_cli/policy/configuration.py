@@ -1,0 +1,132 @@
+"""The RCM-ACT policy configuration: model size, input size and optimisation, with presets.
+
+Two presets share one dataclass (lerobot's `configuration_act.py` pattern):
+
+* `cpu`   small CNN + 128-wide transformer on 64x48 stereo frames: trains at a few hundred
+          samples/s on 2 CPU cores (docs/performance.md) and still localises a mm-size ring.
+* `paper` ResNet-18-style backbone + 512-wide transformer (4 encoder / 7 decoder / 4 CVAE
+          encoder layers, all decoder layers used), the ACT size the paper trains on a GPU.
+
+Defaults that the paper fixes (Sec. IV-A "Training of Models"): chunk 90, beta 0.5,
+AdamW lr 3e-4, betas (0.9, 0.95), cosine decay, dropout 0.1, batch 32.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from rcmact_cli.core.config import doc
+from rcmact_cli.core.errors import ConfigError
+
+BACKBONES = ("small", "resnet18")
+LOSSES = ("mse", "l1")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Everything that shapes the network and its optimisation; stored in every checkpoint."""
+
+    # --- inputs and outputs
+    chunk: int = doc(90, "Actions predicted per query, in rows of the episodes' rate_hz grid (paper: 90).")
+    image_width: int = doc(64, "Width the frames are resized to before the backbone (px, cv2.INTER_AREA).")
+    image_height: int = doc(48, "Height the frames are resized to before the backbone (px).")
+    # --- backbone
+    backbone: str = doc("small", "Image backbone: 'small' (4-conv CNN, CPU) or 'resnet18' (written here, no weights).")
+    backbone_width: int = doc(32, "Channels of the first backbone stage (small: doubles once; resnet18: 64).")
+    backbone_stride: int = doc(8, "Total downsampling of the backbone (small: 4, 8 or 16; resnet18: 32).")
+    # --- transformer
+    dim_model: int = doc(128, "Transformer width.")
+    n_heads: int = doc(4, "Attention heads.")
+    dim_feedforward: int = doc(256, "Feed-forward width inside each transformer layer.")
+    n_encoder_layers: int = doc(2, "Layers of the observation encoder over [z, q_t, image tokens].")
+    n_decoder_layers: int = doc(2, "Decoder layers (all used: original ACT effectively used only the first, act#25).")
+    n_vae_layers: int = doc(1, "Layers of the CVAE encoder over [CLS, q_t, a_1..a_k] (training only).")
+    latent_dim: int = doc(32, "Size of the CVAE latent z (z = 0 at inference).")
+    dropout: float = doc(0.1, "Dropout on the residual and feed-forward paths of every transformer layer (paper: 0.1).")
+    attn_dropout: float = doc(0.0, "Dropout on attention weights (ACT: 0.1); 0 lets CPU attention use the fused kernel, ~2x faster.")
+    # --- optimisation
+    lr: float = doc(3e-4, "AdamW peak learning rate (paper: 3e-4), cosine-decayed to lr_min_ratio x lr.")
+    lr_min_ratio: float = doc(0.01, "Final learning rate of the cosine decay, as a fraction of lr.")
+    warmup_steps: int = doc(100, "Linear learning-rate warm-up steps before the cosine decay.")
+    beta1: float = doc(0.9, "AdamW beta1 (paper: 0.9).")
+    beta2: float = doc(0.95, "AdamW beta2 (paper: 0.95).")
+    weight_decay: float = doc(1e-4, "AdamW weight decay (ACT: 1e-4).")
+    grad_clip: float = doc(10.0, "Gradient-norm clip (LeRobot ACT: 10); 0 disables.")
+    batch_size: int = doc(32, "Samples per optimiser step, summed over DDP processes (paper: 32).")
+    kl_weight: float = doc(0.5, "beta, the weight of the KL term (paper: 0.5).")
+    loss: str = doc("mse", "Reconstruction loss over valid chunk entries: 'mse' (paper) or 'l1' (ACT code).")
+
+    def __post_init__(self) -> None:
+        positive = ("chunk", "image_width", "image_height", "backbone_width", "dim_model", "n_heads",
+                    "dim_feedforward", "n_encoder_layers", "n_decoder_layers", "n_vae_layers",
+                    "latent_dim", "batch_size")
+        for name in positive:
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+                raise ConfigError(name, v, "must be a positive integer")
+        if self.backbone not in BACKBONES:
+            raise ConfigError("backbone", self.backbone, f"must be one of {', '.join(BACKBONES)}")
+        if self.loss not in LOSSES:
+            raise ConfigError("loss", self.loss, f"must be one of {', '.join(LOSSES)}")
+        allowed = (4, 8, 16) if self.backbone == "small" else (32,)
+        if self.backbone_stride not in allowed:
+            raise ConfigError("backbone_stride", self.backbone_stride,
+                              f"must be one of {allowed} for backbone {self.backbone!r}")
+        if self.image_width < self.backbone_stride or self.image_height < self.backbone_stride:
+            raise ConfigError("image_width", (self.image_width, self.image_height),
+                              f"image must be at least backbone_stride={self.backbone_stride} px per side")
+        if self.dim_model % self.n_heads:
+            raise ConfigError("n_heads", self.n_heads, f"must divide dim_model={self.dim_model}")
+        if self.dim_model % 4:
+            raise ConfigError("dim_model", self.dim_model, "must be a multiple of 4 (2-D sine positions)")
+        for name in ("dropout", "attn_dropout"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ConfigError(name, getattr(self, name), "must be in [0, 1)")
+        for name in ("lr", "beta1", "beta2"):
+            v = getattr(self, name)
+            if not (v > 0 and (name == "lr" or v < 1)):
+                raise ConfigError(name, v, "must be > 0" + ("" if name == "lr" else " and < 1"))
+        for name in ("lr_min_ratio", "weight_decay", "grad_clip", "kl_weight"):
+            if getattr(self, name) < 0:
+                raise ConfigError(name, getattr(self, name), "must be >= 0")
+        if self.warmup_steps < 0:
+            raise ConfigError("warmup_steps", self.warmup_steps, "must be >= 0")
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(W, H) of the frames the model sees."""
+        return self.image_width, self.image_height
+
+    def replace(self, **changes: Any) -> "PolicyConfig":
+        """A copy with `changes` applied (None values are ignored, so CLI defaults pass through)."""
+        return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+
+PRESETS: dict[str, PolicyConfig] = {
+    "cpu": PolicyConfig(),
+    "paper": PolicyConfig(image_width=320, image_height=240, backbone="resnet18", backbone_width=64,
+                          backbone_stride=32, dim_model=512, n_heads=8, dim_feedforward=3200,
+                          n_encoder_layers=4, n_decoder_layers=7, n_vae_layers=4, attn_dropout=0.1),
+}
+
+# Default training budget per preset when neither --steps nor --epochs is given. cpu: about
+# 25 min on 2 cores at the measured throughput (docs/performance.md); paper: a GPU run.
+PRESET_STEPS: dict[str, int] = {"cpu": 6000, "paper": 20000}
+
+
+def preset(name: str, **overrides: Any) -> PolicyConfig:
+    """The named preset with `overrides` applied (None values ignored)."""
+    if name not in PRESETS:
+        raise ConfigError("preset", name, f"must be one of {', '.join(PRESETS)}")
+    return PRESETS[name].replace(**overrides)
+
+
+def policy_config_from_dict(d: dict[str, Any]) -> PolicyConfig:
+    """Rebuild a PolicyConfig from its JSON form (unknown keys are an error, not ignored)."""
+    names = {f.name for f in dataclasses.fields(PolicyConfig)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ConfigError("policy_config", unknown, "unknown policy config fields")
+    return PolicyConfig(**d)

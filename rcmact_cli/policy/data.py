@@ -1,0 +1,230 @@
+"""Training data: synced/calibrated episode files -> normalised (q_t, o_t, a_{t:t+k}) batches.
+
+Frames are decoded and resized once per episode into a uint8 .npy cache (memory-mapped,
+keyed by the episode's SHA-256 and the model image size), so a batch is a gather from
+the page cache, never a per-sample HDF5 read or resize.
+
+Only rows from the episode's `task_start_index` on are used: the fiducial touches before
+it are calibration, not task, and deployment starts the policy right after them.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import cv2
+import numpy as np
+
+from rcmact_cli.core import formats as F
+from rcmact_cli.core.errors import InputError
+
+STD_MIN = 1e-2  # std clip of the original ACT (act.md section 1): near-constant axes stay finite
+INPUT_FORMATS = (F.SYNCED_FORMAT, F.CALIBRATED_FORMAT)
+
+
+@dataclass(frozen=True)
+class EpisodeInfo:
+    """What training needs to know about one episode file, read from its attrs and shapes."""
+
+    path: Path
+    sha256: str
+    episode_id: str
+    format: str
+    resampled: bool
+    rate_hz: float
+    cameras: tuple[str, ...]
+    frame_hw: tuple[int, int]  # (H, W) of the stored frames
+    rows: int  # all rows of the file
+    task_start: int  # first task row
+    state_dim: int
+    action_dim: int
+
+    @property
+    def task_rows(self) -> int:
+        return self.rows - self.task_start
+
+
+def read_episode_info(path: Path) -> EpisodeInfo:
+    """Validate one synced/calibrated file's layout and return its summary."""
+    with F.open_h5(path, INPUT_FORMATS) as f:
+        fmt = F.attr_str(f.attrs[F.A_FORMAT])
+        for key in (F.S_QPOS, F.S_ACTION):
+            if key not in f:
+                raise InputError("dataset missing", path, key)
+        q, a = f[F.S_QPOS], f[F.S_ACTION]
+        if q.ndim != 2 or a.ndim != 2 or q.shape[0] != a.shape[0]:
+            raise InputError(f"qpos {q.shape} and action {a.shape} must be (T, D) with equal T", path, F.S_ACTION)
+        try:
+            cameras = tuple(json.loads(F.attr_str(f.attrs[F.A_CAMERAS])))
+        except (KeyError, json.JSONDecodeError):
+            raise InputError("root attr must be a JSON list of camera names", path, F.A_CAMERAS) from None
+        if not cameras:
+            raise InputError("no cameras listed", path, F.A_CAMERAS)
+        hw = None
+        for cam in cameras:
+            key = F.image_key(cam)
+            if key not in f:
+                raise InputError("camera listed in attrs but its frames are missing", path, key)
+            ds = f[key]
+            if ds.ndim != 4 or ds.shape[0] != q.shape[0] or ds.shape[3] != 3 or ds.dtype != np.uint8:
+                raise InputError(f"frames must be (T, H, W, 3) uint8 with T={q.shape[0]}, got {ds.shape} "
+                                 f"{ds.dtype}", path, key)
+            if hw is not None and ds.shape[1:3] != hw:
+                raise InputError(f"cameras differ in image size ({hw} vs {ds.shape[1:3]})", path, key)
+            hw = tuple(ds.shape[1:3])
+        if F.A_RATE_HZ not in f.attrs or not float(f.attrs[F.A_RATE_HZ]) > 0:
+            raise InputError("root attr rate_hz missing or not positive", path, F.A_RATE_HZ)
+        start = int(f.attrs.get(F.A_TASK_START, 0))
+        if not 0 <= start < q.shape[0]:
+            raise InputError(f"task_start_index {start} outside 0..{q.shape[0] - 1}", path, F.A_TASK_START)
+        return EpisodeInfo(path=Path(path), sha256=F.sha256_file(path), episode_id=F.episode_id(f), format=fmt,
+                           resampled=bool(f.attrs.get(F.A_RESAMPLED, True)),
+                           rate_hz=float(f.attrs[F.A_RATE_HZ]), cameras=cameras, frame_hw=hw,
+                           rows=int(q.shape[0]), task_start=start, state_dim=int(q.shape[1]),
+                           action_dim=int(a.shape[1]))
+
+
+def scan_episodes(paths: Sequence[Path]) -> list[EpisodeInfo]:
+    """Read and cross-check a set of episodes: one format, cameras, image size, dims and rate."""
+    if not paths:
+        raise InputError("no episode files given")
+    infos = [read_episode_info(Path(p)) for p in paths]
+    ref = infos[0]
+    for e in infos[1:]:
+        for name, what in (("format", "file format"), ("cameras", "camera set"), ("frame_hw", "image size"),
+                           ("action_dim", "action dimension"), ("state_dim", "state dimension"),
+                           ("rate_hz", "rate_hz")):
+            if getattr(e, name) != getattr(ref, name):
+                raise InputError(f"{what} {getattr(e, name)!r} differs from {getattr(ref, name)!r} of "
+                                 f"{ref.path.name}; all episodes must agree", e.path, name)
+    ids = [e.episode_id for e in infos]
+    if len(set(ids)) != len(ids):
+        dup = sorted({i for i in ids if ids.count(i) > 1})
+        raise InputError(f"duplicate episode_id {dup[0]!r}", infos[ids.index(dup[0])].path, F.A_EPISODE_ID)
+    return infos
+
+
+def method_name(infos: Sequence[EpisodeInfo]) -> str:
+    """The paper's name of the method these inputs make (Table I)."""
+    base = "RCM-ACT" if infos[0].format == F.CALIBRATED_FORMAT else "ACT"
+    return base if all(e.resampled for e in infos) else f"{base} w/o resample"
+
+
+# --- frame cache -----------------------------------------------------------------------------
+def resize_frame(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Resize an (H, W, 3) uint8 frame to size=(W, H) with area averaging (training and runtime alike)."""
+    if (img.shape[1], img.shape[0]) == tuple(size):
+        return np.ascontiguousarray(img)
+    return cv2.resize(img, tuple(size), interpolation=cv2.INTER_AREA)
+
+
+def cache_path(cache_dir: Path, info: EpisodeInfo, cam: str, size: tuple[int, int]) -> Path:
+    return Path(cache_dir) / f"{info.sha256[:20]}_{cam}_{size[0]}x{size[1]}.npy"
+
+
+def build_cache(info: EpisodeInfo, size: tuple[int, int], cache_dir: Path,
+                progress: Callable[[int, int], None] | None = None) -> dict[str, Path]:
+    """Decode and resize an episode's frames once into uint8 .npy files; reuse them when present."""
+    out = {}
+    for cam in info.cameras:
+        path = cache_path(cache_dir, info, cam, size)
+        out[cam] = path
+        if path.exists():
+            continue
+        with F.open_h5(info.path) as f, F.atomic_path(path) as tmp:
+            ds = f[F.image_key(cam)]
+            mm = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=(info.rows, size[1], size[0], 3))
+            for start in range(0, info.rows, 64):
+                block = ds[start:start + 64]  # (b, H, W, 3)
+                mm[start:start + len(block)] = np.stack([resize_frame(im, size) for im in block])
+                if progress:
+                    progress(start + len(block), info.rows)
+            mm.flush()
+            del mm
+    return out
+
+
+@dataclass
+class Episode:
+    """One episode's task rows in memory (qpos, action) with memory-mapped frames."""
+
+    info: EpisodeInfo
+    qpos: np.ndarray  # (T, S) float64, task rows only
+    action: np.ndarray  # (T, A) float64
+    frames: list[np.ndarray]  # per camera: (T_all, H, W, 3) uint8 memmap over all rows of the file
+    offset: int  # row of the first task row inside the cached frames
+
+    def __len__(self) -> int:
+        return len(self.qpos)
+
+
+def load_episode(info: EpisodeInfo, size: tuple[int, int], cache_dir: Path) -> Episode:
+    paths = build_cache(info, size, cache_dir)
+    with F.open_h5(info.path) as f:
+        qpos = f[F.S_QPOS][info.task_start:].astype(np.float64)
+        action = f[F.S_ACTION][info.task_start:].astype(np.float64)
+    frames = [np.load(paths[c], mmap_mode="r") for c in info.cameras]
+    return Episode(info, qpos, action, frames, info.task_start)
+
+
+# --- normalisation ---------------------------------------------------------------------------
+def compute_stats(episodes: Sequence[Episode], max_frames: int = 2000) -> dict[str, list[float]]:
+    """Per-dimension mean/std of qpos and action over all training frames (std >= 1e-2), and
+    per-channel image mean/std over an even subsample of the training frames (pixels in [0, 1])."""
+    q = np.concatenate([e.qpos for e in episodes])  # (sum T, S)
+    a = np.concatenate([e.action for e in episodes])  # (sum T, A)
+    total = sum(len(e) for e in episodes)
+    every = max(1, total // max_frames)
+    s1 = np.zeros(3)
+    s2 = np.zeros(3)
+    n = 0
+    for e in episodes:
+        for cam_frames in e.frames:
+            px = cam_frames[e.offset::every].reshape(-1, 3).astype(np.float64) / 255.0  # (P, 3)
+            s1 += px.sum(0)
+            s2 += (px ** 2).sum(0)
+            n += len(px)
+    img_mean = s1 / n
+    img_std = np.sqrt(np.maximum(s2 / n - img_mean ** 2, 0.0))
+    ddof = 1 if len(q) > 1 else 0  # unbiased, as the original ACT's torch.std
+    return {"qpos_mean": q.mean(0).tolist(), "qpos_std": np.maximum(q.std(0, ddof=ddof), STD_MIN).tolist(),
+            "action_mean": a.mean(0).tolist(), "action_std": np.maximum(a.std(0, ddof=ddof), STD_MIN).tolist(),
+            "image_mean": img_mean.tolist(), "image_std": np.maximum(img_std, STD_MIN).tolist()}
+
+
+class ChunkDataset:
+    """Every (episode, task row) pair as a sample; `batch(indices)` gathers normalised arrays."""
+
+    def __init__(self, episodes: Sequence[Episode], chunk: int, stats: dict[str, list[float]]):
+        self.episodes, self.chunk = list(episodes), chunk
+        self.q_mean, self.q_std = np.asarray(stats["qpos_mean"]), np.asarray(stats["qpos_std"])
+        self.a_mean, self.a_std = np.asarray(stats["action_mean"]), np.asarray(stats["action_std"])
+        self.index = np.concatenate([np.stack([np.full(len(e), i), np.arange(len(e))], 1)
+                                     for i, e in enumerate(self.episodes)]) if self.episodes else np.zeros((0, 2), int)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def batch(self, indices: Sequence[int]) -> dict[str, np.ndarray]:
+        """qpos (B, S) f32, images (B, N, H, W, 3) u8, action (B, K, A) f32, is_pad (B, K) bool."""
+        b, k = len(indices), self.chunk
+        e0 = self.episodes[0]
+        n_cam = len(e0.frames)
+        h, w = e0.frames[0].shape[1:3]
+        qpos = np.empty((b, e0.qpos.shape[1]), np.float32)
+        images = np.empty((b, n_cam, h, w, 3), np.uint8)
+        action = np.zeros((b, k, e0.action.shape[1]), np.float32)  # padded entries stay 0 (normalised mean)
+        is_pad = np.ones((b, k), bool)
+        for j, s in enumerate(indices):
+            ei, t = self.index[s]
+            e = self.episodes[ei]
+            qpos[j] = (e.qpos[t] - self.q_mean) / self.q_std
+            for c in range(n_cam):
+                images[j, c] = e.frames[c][e.offset + t]
+            a = e.action[t:t + k]  # (k', A), k' <= k at the episode end
+            action[j, :len(a)] = (a - self.a_mean) / self.a_std
+            is_pad[j, :len(a)] = False
+        return {"qpos": qpos, "images": images, "action": action, "is_pad": is_pad}
