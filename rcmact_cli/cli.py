@@ -190,6 +190,61 @@ def print_calibration(res) -> None:
 
 # ==== train ==========================================================================
 # (policy commands)
+from rcmact_cli.policy.configuration import PolicyConfig as PC, preset as policy_preset  # noqa: E402
+from rcmact_cli.stages import train as train_stage  # noqa: E402
+from rcmact_cli.stages.train import TrainConfig as TC  # noqa: E402
+
+
+@app.command()
+@command
+def train(
+    episodes: Path = typer.Argument(Path("calibrated"), help=fh(TC, "episodes")),
+    out: Path = typer.Option(..., "--out", "-o", help=fh(TC, "out")),
+    preset: str = typer.Option("cpu", "--preset", help=fh(TC, "preset")),
+    chunk: Optional[int] = typer.Option(None, "--chunk", help=fh(PC, "chunk") + " [preset: 90]"),
+    steps: Optional[int] = typer.Option(None, "--steps", help=fh(TC, "steps")),
+    epochs: Optional[int] = typer.Option(None, "--epochs", help=fh(TC, "epochs")),
+    split: Optional[str] = typer.Option(None, "--split", help=fh(TC, "split")),
+    resume: bool = typer.Option(False, "--resume", help=fh(TC, "resume")),
+    device: str = typer.Option("auto", "--device", help=fh(TC, "device")),
+    seed: int = typer.Option(0, "--seed", help=fh(TC, "seed")),
+    loss: Optional[str] = typer.Option(None, "--loss", help=fh(PC, "loss")),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", help=fh(PC, "batch_size")),
+    lr: Optional[float] = typer.Option(None, "--lr", help=fh(PC, "lr")),
+    kl_weight: Optional[float] = typer.Option(None, "--kl-weight", help=fh(PC, "kl_weight")),
+    image_size: Optional[str] = typer.Option(None, "--image-size", help="WxH: " + fh(PC, "image_width")),
+    dim_model: Optional[int] = typer.Option(None, "--dim-model", help=fh(PC, "dim_model")),
+    n_decoder_layers: Optional[int] = typer.Option(None, "--decoder-layers", help=fh(PC, "n_decoder_layers")),
+    dropout: Optional[float] = typer.Option(None, "--dropout", help=fh(PC, "dropout")),
+    val_fraction: float = typer.Option(0.1, "--val-fraction", help=fh(TC, "val_fraction")),
+    eval_every: int = typer.Option(500, "--eval-every", help=fh(TC, "eval_every")),
+    checkpoint_every: int = typer.Option(500, "--checkpoint-every", help=fh(TC, "checkpoint_every")),
+    threads: Optional[int] = typer.Option(None, "--threads", help=fh(TC, "threads")),
+    cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help=fh(TC, "cache_dir")),
+    json_out: bool = JSON_OPT,
+) -> None:
+    """Train the RCM-ACT policy (calibrated inputs) or the ACT baseline (synced inputs)."""
+    size = parse_size(image_size)
+    policy = policy_preset(preset, chunk=chunk, loss=loss, batch_size=batch_size, lr=lr, kl_weight=kl_weight,
+                           image_width=size[0] if size else None, image_height=size[1] if size else None,
+                           dim_model=dim_model, n_decoder_layers=n_decoder_layers, dropout=dropout)
+    cfg = TC(episodes=episodes, out=out, policy=policy, preset=preset, steps=steps, epochs=epochs, split=split,
+             val_fraction=val_fraction, seed=seed, resume=resume, device=device, eval_every=eval_every,
+             checkpoint_every=checkpoint_every, threads=threads, cache_dir=cache_dir)
+    extra = "loss {task.fields[loss]:.4f}  lr {task.fields[lr]:.1e}  {task.fields[sps]:.0f} samples/s"
+    with progress_bar(not json_out and int(os.environ.get("RANK", "0")) == 0, extra=extra) as bar:
+        res = train_stage.run(cfg, bar)
+    if int(os.environ.get("RANK", "0")) != 0:
+        return
+    if json_out:
+        return print_json(res)
+    console.print(table(f"trained {res.method} into {res.out}",
+                        ["steps", "epochs", "train eps", "val eps", "test eps", "params", "final loss",
+                         "best val loss", "samples/s", "minutes"],
+                        [[res.steps, res.epochs, res.n_train, res.n_val, res.n_test, res.parameters,
+                          res.final_loss, res.best_val_loss, res.samples_per_s, res.seconds / 60]]))
+    console.print(f"best checkpoint: {res.best_checkpoint}")
+
 
 # ==== evaluate / failure-classify / report / demo ====================================
 # (evaluation commands)
