@@ -78,8 +78,9 @@ def get_field(msg: Any, path: str, bag: Path, topic: str) -> float:
         m = _STEP_RE.fullmatch(step)
         name, idx = m.group(1), m.group(2)  # the map parser checked the syntax
         if not hasattr(obj, name):
-            fields = getattr(obj, "__dataclass_fields__", {})
-            raise InputError(f"field {path!r} does not exist: {type(obj).__name__} has no {name!r}"
+            fields = [k for k in getattr(obj, "__dataclass_fields__", {}) if not k.startswith("__")]
+            what = _short(getattr(obj, "__msgtype__", type(obj).__name__))
+            raise InputError(f"field {path!r} does not exist: {what} has no {name!r}"
                              f" (fields: {', '.join(fields) or 'none'})", bag, topic)
         obj = getattr(obj, name)
         if idx is not None:
