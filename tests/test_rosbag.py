@@ -417,3 +417,25 @@ def test_unreadable_bag(tmp_path: Path):
     bag = tmp_path / "junk.bag"
     bag.write_bytes(b"not a bag at all")
     assert "cannot read bag" in _convert_err(bag, ROS1_MAP, tmp_path)
+
+
+def test_cli_ingest_bag(ros1_bag, tmp_path: Path):
+    """`rcmact ingest run.bag --topic-map map.toml --out dir --json`; a bad map exits 2, one line."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from rcmact_cli.cli import app
+
+    bag, mp, _, ps = ros1_bag
+    r = CliRunner().invoke(app, ["ingest", str(bag), "--topic-map", str(mp), "--out",
+                                 str(tmp_path / "ing"), "--json"])
+    assert r.exit_code == 0, r.output
+    rows = json.loads(r.output)["episodes"]
+    assert [e["episode_id"] for e in rows] == ["run1"] and rows[0]["streams"]["proprio"]["count"] == len(ps)
+    bad = tmp_path / "bad.toml"
+    bad.write_text(ROS1_MAP.replace("[proprio]", "[propio]"))
+    r = CliRunner().invoke(app, ["ingest", str(bag), "--topic-map", str(bad), "--out",
+                                 str(tmp_path / "ing2"), "--strict"])
+    assert r.exit_code == 2
+    assert "propio" in r.output and "unknown key" in r.output and len(r.output.strip().splitlines()) == 1

@@ -31,8 +31,8 @@ from rcmact_cli.core.formats import (
     Provenance, create_h5, input_record,
 )
 from rcmact_cli.io.topicmap import (
-    CAMERA_INFO, COMPRESSED_IMAGE, IMAGE, JOINT_STATE, POINT_STAMPED, POSE_STAMPED, CameraMap,
-    FiducialMap, ScalarSource, StreamMap, TopicMap, load_topic_map,
+    IMAGE, JOINT_STATE, POINT_STAMPED, CameraMap, FiducialMap, ScalarSource, StreamMap, TopicMap,
+    load_topic_map,
 )
 
 __all__ = ["is_bag", "TopicMap", "load_topic_map", "bag_to_raw"]
@@ -212,8 +212,8 @@ class _AuxReader:
 class _CameraWriter:
     """Stream one camera's frames into /camera/<name>/frames as they arrive."""
 
-    def __init__(self, name: str, cm: CameraMap, group: h5py.Group, bag: Path):
-        self.name, self.cm, self.g, self.bag = name, cm, group, bag
+    def __init__(self, cm: CameraMap, group: h5py.Group, bag: Path):
+        self.cm, self.g, self.bag = cm, group, bag
         self.series = _Series(cm.topic, bag)
         self.ds: h5py.Dataset | None = None
         self.n = 0
@@ -488,7 +488,7 @@ def _convert(reader: Any, conns: dict[str, list[Any]], tm: TopicMap, bag: Path, 
     cams: dict[str, _CameraWriter] = {}
     infos: dict[str, _InfoReader] = {}
     for name, cm in tm.cameras.items():
-        cams[name] = cw = _CameraWriter(name, cm, f.create_group(f"{CAMERA}/{name}"), bag)
+        cams[name] = cw = _CameraWriter(cm, f.create_group(f"{CAMERA}/{name}"), bag)
         on(cm.topic, cw)
         if cm.info_topic:
             infos[name] = ir = _InfoReader(cm.info_topic, bag)
