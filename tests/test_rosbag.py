@@ -439,3 +439,67 @@ def test_cli_ingest_bag(ros1_bag, tmp_path: Path):
                                  str(tmp_path / "ing2"), "--strict"])
     assert r.exit_code == 2
     assert "propio" in r.output and "unknown key" in r.output and len(r.output.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("case,words", [
+    ("mono16", "encoding 'mono16' is not supported"),
+    ("resize", "earlier frames 32x24"),
+    ("mixed", "is png, earlier frames jpeg"),
+    ("notimage", "neither JPEG nor PNG"),
+])
+def test_bad_images(tmp_path: Path, case: str, words: str):
+    m = Msgs(ROS1)
+    recs, _ = ros1_records(m, np.random.default_rng(4))
+    out = []
+    n_left = n_right = 0
+    for topic, mtype, t, msg in recs:
+        if topic == "/cam/left/image_raw":
+            n_left += 1
+            if case == "mono16" and n_left == 3:
+                msg.encoding = "mono16"
+            if case == "resize" and n_left == 3:
+                msg = m.image(_stamp(msg), make_image(0, h=12, w=16), "rgb8")
+        if topic == "/cam/right/image/compressed":
+            n_right += 1
+            if case == "mixed" and n_right == 2:
+                msg = m.compressed(_stamp(msg), make_image(0), "png")
+            if case == "notimage" and n_right == 2:
+                msg.data = np.arange(100, dtype=np.uint8)
+        out.append((topic, mtype, t, msg))
+    bag = write_bag(tmp_path / "img.bag", ROS1, m, out)
+    msg = _convert_err(bag, ROS1_MAP, tmp_path)
+    assert words in msg, msg
+    assert ("/cam/left/image_raw" if case in ("mono16", "resize") else "/cam/right/image/compressed") in msg
+
+
+def test_theta_from_other_pose_topic_unwrapped_and_held(tmp_path: Path):
+    m = Msgs(MCAP)
+    ps = [BASE + i * DT for i in range(20)]
+    angles = np.linspace(-2.9, -3.5, 10)  # crosses -pi
+    os_ = [BASE - 1 + 2 * i * DT for i in range(10)]  # 30 Hz, first one before the first sample
+    recs = [("/js", "sensor_msgs/msg/JointState", t, m.joint_state(t, ["a", "b", "c"], [i, 0, 0]))
+            for i, t in enumerate(ps)]
+    recs += [("/orient", "geometry_msgs/msg/PoseStamped", t,
+              m.pose_stamped(t, (0, 0, 0), (math.sin(a / 2), 0.0, 0.0, math.cos(a / 2))))
+             for t, a in zip(os_, angles)]
+    for i in range(3):
+        t = BASE + i * DT
+        recs.append(("/l", "sensor_msgs/msg/Image", t, m.image(t, make_image(i), "rgb8")))
+        recs.append(("/r", "sensor_msgs/msg/Image", t, m.image(t, make_image(i), "rgb8")))
+    bag = write_bag(tmp_path / "th", MCAP, m, recs)
+    text = SQLITE_MAP.replace('[proprio]\ntopic = "/tip"\ntype = "geometry_msgs/msg/PoseStamped"\n'
+                              'theta = { value = 0.25 }\ngripper = { topic = "/grip", type = '
+                              '"sensor_msgs/JointState", field = "position[0]" }',
+                              '[proprio]\ntopic = "/js"\ntype = "sensor_msgs/JointState"\n'
+                              'joints = [0, 1, 2]\ntheta = { topic = "/orient", axis = [1.0, 0.0, 0.0] }\n'
+                              'gripper = { value = 1.0 }')
+    text = text.split("[fiducials]")[0] + "[fiducials]\np = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]\n"
+    out = tmp_path / "th.h5"
+    bag_to_raw(bag, _map(tmp_path, text), out)
+    check_raw(out)
+    with h5py.File(out, "r") as f:
+        q = f["proprio/q"][()]
+        assert len(q) == 20  # the first pose precedes every sample: nothing dropped
+        np.testing.assert_allclose(q[:, 3], np.repeat(angles, 2), atol=1e-9)  # held 2 samples each
+        assert q[:, 3].min() < -math.pi
+        np.testing.assert_allclose(q[:, 4], 1.0)
