@@ -1,0 +1,507 @@
+"""EyeSimEnv: the simulated rig for demonstrations and closed-loop policy rollouts.
+
+World frame = C0 (the phantom). Each episode the robot frame is p_robot = R p_C0 + d;
+targets, proprioception and fiducial touches are in the robot frame, as on the rig.
+The instrument is kinematic (a stiff position-controlled manipulator): each 60 Hz
+control period the joints move linearly to the controller's new command while MuJoCo
+integrates the rings and contacts in `substeps` physics steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from typing import Any, Optional, Sequence
+
+import numpy as np
+
+from rcmact_cli.core.config import doc
+from rcmact_cli.core.geometry import random_rotation, so3_exp, so3_log
+from rcmact_cli.sim import scene as S
+from rcmact_cli.sim.controller import ControllerLimits, RcmController, rcm_fk
+from rcmact_cli.sim.grasp import GraspCheck, GraspRules, check_closure, quat_to_mat
+
+HOME_C0 = np.array([-1.0, 0.0, 3.0])  # tip rest point in C0 between phases (mm)
+EPOCH_NS = 1_700_000_000_000_000_000  # recordings start near this wall-clock time
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Everything that shapes a simulated episode except its seed."""
+
+    image_width: int = doc(128, "Rendered image width (px).")
+    image_height: int = doc(96, "Rendered image height (px).")
+    render: bool = doc(True, "Render the cameras (off: physics only, no images).")
+    control_hz: float = doc(60.0, "Control and proprioception rate (Hz).")
+    substeps: int = doc(4, "Physics steps per control period (dt = 1 / (control_hz * substeps)).")
+    camera_hz: float = doc(30.0, "Camera frame rate (Hz).")
+    camera_jitter_ms: float = doc(1.5, "Std of each camera's timestamp jitter (ms).")
+    camera_drop_prob: float = doc(0.01, "Probability that a camera drops a frame.")
+    proprio_jitter_ms: float = doc(0.8, "Std of proprioception timestamp jitter (ms).")
+    rcm_translation_mm: float = doc(1.0, "Scale of the random per-episode robot/eye translation (mm).")
+    rcm_rotation_deg: float = doc(3.0, "Largest random per-episode robot/eye rotation (deg).")
+    drift_mm_per_sqrt_s: float = doc(0.06, "Random-walk scale of mid-episode RCM drift (mm/sqrt(s)).")
+    drift_deg_per_sqrt_s: float = doc(0.1, "Random-walk scale of the drift's rotation (deg/sqrt(s)).")
+    ring_min_gap_mm: float = doc(0.8, "Least clearance between the rings' outer edges at reset (mm).")
+    geometry: S.PhantomGeometry = field(default_factory=S.PhantomGeometry)
+    limits: ControllerLimits = field(default_factory=ControllerLimits)
+    rules: GraspRules = field(default_factory=GraspRules)
+
+    def __post_init__(self) -> None:
+        from rcmact_cli.core.errors import ConfigError
+
+        for name in ("image_width", "image_height", "substeps"):
+            if getattr(self, name) < 1:
+                raise ConfigError(name, getattr(self, name), "must be at least 1")
+        for name in ("control_hz", "camera_hz"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(name, getattr(self, name), "must be positive")
+        if not 0 <= self.camera_drop_prob < 1:
+            raise ConfigError("camera_drop_prob", self.camera_drop_prob, "must be in [0, 1)")
+
+
+@dataclass
+class Observation:
+    """What the policy sees: images (H, W, 3) uint8 RGB per camera, qpos (5,) robot frame."""
+
+    t: float  # s since reset
+    t_ns: int  # proprioception timestamp (with jitter)
+    qpos: np.ndarray  # (5,) x, y, z mm, theta rad, gripper 0..1
+    images: dict[str, np.ndarray]  # latest frame of each camera (empty when not rendering)
+    new_frames: dict[str, tuple[int, np.ndarray]]  # frames captured this step: (t_ns, image)
+
+
+@dataclass
+class StepInfo:
+    """Ground truth after a step (C0, mm)."""
+
+    t: float
+    grasped: bool
+    rings: dict[str, tuple[np.ndarray, np.ndarray]]  # name -> (pos (3,), quat (4,) wxyz)
+    contacts: dict[str, float]  # floor_count/depth/force, wall_count/depth/force
+    rcm_error_mm: float
+    tip_c0: np.ndarray
+    command: np.ndarray  # (5,) rate-limited command actually executed, robot frame
+    R: np.ndarray
+    d: np.ndarray
+    event: Optional[dict[str, Any]] = None
+
+
+class EyeSimEnv:
+    """The eye-phantom rig: reset(seed) -> Observation; step(target) -> (Observation, StepInfo)."""
+
+    def __init__(self, config: EnvConfig | None = None):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        import mujoco
+
+        self.mj = mujoco
+        self.config = cfg = config or EnvConfig()
+        self.g = cfg.geometry
+        self.dt_ctrl = 1.0 / cfg.control_hz
+        xml = S.build_mjcf(self.g, cfg.image_width, cfg.image_height, self.dt_ctrl / cfg.substeps)
+        self.model = m = mujoco.MjModel.from_xml_string(xml)
+        self.data = mujoco.MjData(m)
+        self._jq = {j: int(m.jnt_qposadr[m.joint(j).id]) for j in S.JOINTS}
+        self._jv = {j: int(m.jnt_dofadr[m.joint(j).id]) for j in S.JOINTS}
+        self._ring_q = {r: int(m.jnt_qposadr[m.joint(r).id]) for r in S.RINGS}
+        self._ring_v = {r: int(m.jnt_dofadr[m.joint(r).id]) for r in S.RINGS}
+        self._ring_body = {r: m.body(r).id for r in S.RINGS}
+        self._mocap = int(m.body_mocapid[m.body(S.RCM_BODY).id])
+        self._floor = m.geom(S.FLOOR_GEOM).id
+        self._tool_array = np.array([m.geom(n).id for n in S.INSTRUMENT_GEOMS])
+        self._renderer = None
+        self._tip_cache = None
+        self.port = self.g.port
+        self.R_nom = self.g.rcm_rotation()
+
+    # --- episode set-up --------------------------------------------------------------
+    def sample_rings(self, rng: np.random.Generator) -> dict[str, tuple[np.ndarray, float]]:
+        """Random non-overlapping ring centres (C0) and yaws, inside the microscope view."""
+        g, gap = self.g, self.config.ring_min_gap_mm
+        need = g.black.outer_radius + g.orange.outer_radius + gap
+        while True:
+            o = np.array([rng.uniform(-2.5, 2.5), rng.uniform(-1.2, 1.2)])
+            b = np.array([rng.uniform(-3.6, 3.6), rng.uniform(-2.6, 2.6)])
+            if np.linalg.norm(o - b) >= need:
+                return {"orange": (o, float(rng.uniform(0, 2 * np.pi))),
+                        "black": (b, float(rng.uniform(0, 2 * np.pi)))}
+
+    def sample_offset(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """A random robot/eye transform: rotation up to rcm_rotation_deg, |d| ~ rcm_translation_mm."""
+        c = self.config
+        R = random_rotation(rng, c.rcm_rotation_deg)
+        v = rng.normal(size=3)
+        d = v / np.linalg.norm(v) * c.rcm_translation_mm * rng.uniform(0.5, 1.0)
+        return R, d
+
+    def reset(self, seed: int | Sequence[int] | np.random.Generator,
+              rcm_offset: tuple[np.ndarray, np.ndarray] | None = None,
+              drift: bool = False, rings: dict[str, tuple[np.ndarray, float]] | None = None
+              ) -> Observation:
+        """Start an episode: new rings, robot/eye offset (R, d), tip at home, clocks at 0."""
+        mj, m, cfg = self.mj, self.model, self.config
+        rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        self.rng = rng
+        mj.mj_resetData(m, self.data)
+        d_ = self.data
+        self.rings0 = rings if rings is not None else self.sample_rings(rng)
+        R, d = rcm_offset if rcm_offset is not None else self.sample_offset(rng)
+        self.R0, self.d0 = np.asarray(R, float).copy(), np.asarray(d, float).copy()
+        self.R, self.d = self.R0.copy(), self.d0.copy()
+        self.drift = drift
+        self._drift_w = np.zeros(3)
+        self._drift_t = np.zeros(3)
+        for name, (xy, yaw) in self.rings0.items():
+            spec = self.g.black if name == "black" else self.g.orange
+            q = self._ring_q[name]
+            d_.qpos[q:q + 3] = [xy[0], xy[1], spec.wire_diameter / 2]
+            d_.qpos[q + 3:q + 7] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+        # The robot registered its RCM at the port on insertion: in its own frame that is
+        # R port + d, with its pivot axes R R_nom. The controller only knows these.
+        self.rcm_robot = self.R0 @ self.port + self.d0
+        self.R_rcm_robot = self.R0 @ self.R_nom
+        q0 = np.concatenate([self.to_robot(HOME_C0), [0.0, 0.0]])
+        self.ctrl = RcmController(self.rcm_robot, self.R_rcm_robot, cfg.limits, q0, self.dt_ctrl)
+        self._place_rcm()
+        self.grasp: dict[str, Any] | None = None  # ring, relative pose, secure, rest z
+        self._joints = self._joint_vector(self.ctrl.cmd)
+        self._set_joints(self._joints, np.zeros(6))
+        self.t, self.step_index = 0.0, 0
+        self.t0_ns = EPOCH_NS + int(rng.integers(0, 10 ** 12))
+        self._h_open = self.g.jaw_opening / 2
+        self.events: list[dict[str, Any]] = []
+        self.max_lift = 0.0
+        self.fiducials_measured: dict[int, tuple[np.ndarray, int]] = {}
+        self.motion_scale = 1 / 30  # set by whoever drives the episode through a hand device
+        self.model.body_gravcomp[:] = 0.0
+        self._cam_next = {c: float(rng.uniform(0, 1 / cfg.camera_hz)) for c in self.g.cameras}
+        self._cam_k = {c: 0 for c in self.g.cameras}
+        self._latest: dict[str, np.ndarray] = {}
+        mj.mj_forward(m, d_)
+        # Let the rings settle onto the floor before anything is observed.
+        for _ in range(int(0.3 * cfg.control_hz)):
+            mj.mj_step(m, d_, nstep=cfg.substeps)
+        self._moving_steps = 1
+        self._update_rest()
+        mj.mj_forward(m, d_)
+        return self._observe(render_all=True)
+
+    # --- frames ----------------------------------------------------------------------
+    def to_robot(self, p: np.ndarray) -> np.ndarray:
+        """C0 point(s) -> robot frame at the current (possibly drifted) offset."""
+        return np.asarray(p) @ self.R.T + self.d
+
+    def to_c0(self, p: np.ndarray) -> np.ndarray:
+        return (np.asarray(p) - self.d) @ self.R
+
+    def _place_rcm(self) -> None:
+        """Put the instrument root where the robot's RCM is in C0 (the port unless drifted)."""
+        o = self.R.T @ (self.rcm_robot - self.d)
+        Rr = self.R.T @ self.R_rcm_robot
+        q = np.zeros(4)
+        self.mj.mju_mat2Quat(q, Rr.reshape(-1))
+        self.data.mocap_pos[self._mocap] = o
+        self.data.mocap_quat[self._mocap] = q
+        self._rcm_c0, self._Rrcm_c0 = o, Rr
+
+    def _joint_vector(self, cmd: np.ndarray) -> np.ndarray:
+        pitch, yaw, depth, roll = self.ctrl.joints(cmd)
+        h = self.g.jaw_opening / 2 * (1.0 - cmd[4])
+        if self.grasp is not None:
+            h = max(h, self.grasp["spec"].wire_diameter / 2)  # the wire holds the jaws apart
+        return np.array([pitch, yaw, depth, roll, h, h])
+
+    def _set_joints(self, qj: np.ndarray, vj: np.ndarray) -> None:
+        for k, j in enumerate(S.JOINTS):
+            self.data.qpos[self._jq[j]] = qj[k]
+            self.data.qvel[self._jv[j]] = vj[k]
+
+    def tip_pose_c0(self, qj: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Tip position and frame (c, w, s columns) in C0 for joint vector qj (current by default)."""
+        qj = self._joints if qj is None else qj
+        key = (tuple(qj[:4]), tuple(self._rcm_c0))
+        if self._tip_cache is not None and self._tip_cache[0] == key:
+            return self._tip_cache[1]
+        out = rcm_fk(self._rcm_c0, self._Rrcm_c0, qj[0], qj[1], qj[2], qj[3])
+        self._tip_cache = (key, out)
+        return out
+
+    def ring_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        q = self._ring_q[name]
+        return self.data.qpos[q:q + 3].copy(), self.data.qpos[q + 3:q + 7].copy()
+
+    # --- stepping --------------------------------------------------------------------
+    def step(self, target: np.ndarray, render: bool = True) -> tuple[Observation, StepInfo]:
+        """Send one tip target (5,) in the robot frame; advance one control period."""
+        mj, m, d_, cfg = self.mj, self.model, self.data, self.config
+        if self.drift:
+            self._advance_drift()
+        cmd = self.ctrl.update(np.asarray(target, float))
+        q_prev = self._joints
+        q_new = self._joint_vector(cmd)
+        self._floor_near = True
+        if self._physics_needed():
+            # Rings in motion: integrate them while the joints sweep linearly to q_new.
+            self._set_joints(q_prev, (q_new - q_prev) / self.dt_ctrl)
+            if self.grasp is not None:
+                self._carry(q_prev, q_new)
+            mj.mj_step(m, d_, nstep=cfg.substeps)
+            self._joints = q_new
+            self._set_joints(q_new, np.zeros(6))
+            if self.grasp is not None:
+                self._carry(q_new, q_new)
+            self._update_rest()
+        else:
+            # Both rings rest and nothing can touch them (instrument-ring contact is the
+            # grasp model's): physics would leave them where they are, so only the
+            # kinematic instrument moves; contact forces are solved only near the floor.
+            self._joints = q_new
+            self._set_joints(q_new, np.zeros(6))
+            if self.grasp is not None:
+                self._carry(q_new, q_new)
+            self._floor_near = bool(self.tip_pose_c0()[0][2] < self.g.pad_length + 0.2)
+            if self._floor_near:
+                mj.mj_forward(m, d_)
+        self.t += self.dt_ctrl
+        self.step_index += 1
+        event = self._grasp_logic(q_prev, q_new)
+        mj.mj_kinematics(m, d_)
+        contacts = self._contacts()
+        obs = self._observe(render_all=False, render=render and cfg.render)
+        info = StepInfo(self.t, self.grasp is not None,
+                        {r: self.ring_pose(r) for r in S.RINGS}, contacts, self.rcm_error(),
+                        self.tip_pose_c0()[0], cmd, self.R.copy(), self.d.copy(), event)
+        return obs, info
+
+    def _physics_needed(self) -> bool:
+        """Integrate only while a ring can move: falling/settling, or carried near the other ring."""
+        if self._moving_steps > 0:
+            return True
+        if self.grasp is None:
+            return False
+        bp = self.ring_pose("black")[0]
+        op = self.ring_pose("orange")[0]
+        near = np.hypot(*(bp[:2] - op[:2])) < self.g.orange.outer_radius + self.g.black.outer_radius + 0.5
+        return bool(near and bp[2] < 1.0)
+
+    def _update_rest(self) -> None:
+        """Count down to rest: rings slower than 0.05 mm/s and 0.05 rad/s for 0.1 s are frozen."""
+        v = np.concatenate([self.data.qvel[self._ring_v[r]:self._ring_v[r] + 6] for r in S.RINGS
+                            if self.grasp is None or self.grasp["ring"] != r])
+        if len(v) and np.abs(v).max() > 0.05:
+            self._moving_steps = max(self._moving_steps, int(0.1 * self.config.control_hz))
+        else:
+            self._moving_steps -= 1
+            if self._moving_steps <= 0:
+                self._moving_steps = 0
+                for r in S.RINGS:
+                    if self.grasp is None or self.grasp["ring"] != r:
+                        self.data.qvel[self._ring_v[r]:self._ring_v[r] + 6] = 0.0
+
+    def _advance_drift(self) -> None:
+        c, rng, dt = self.config, self.rng, self.dt_ctrl
+        self._drift_t = self._drift_t + rng.normal(size=3) * c.drift_mm_per_sqrt_s * np.sqrt(dt)
+        self._drift_w = self._drift_w + rng.normal(size=3) * np.radians(c.drift_deg_per_sqrt_s) * np.sqrt(dt)
+        self.R = so3_exp(self._drift_w) @ self.R0
+        self.d = self.d0 + self._drift_t
+        self._place_rcm()
+
+    def _carry(self, qa: np.ndarray, qb: np.ndarray) -> None:
+        """Hold the grasped ring rigidly in the jaws: pose at qa, velocity toward qb's pose."""
+        gr = self.grasp
+        pa, Ra = self.tip_pose_c0(qa)
+        pb, Rb = self.tip_pose_c0(qb)
+        Rl, pl = gr["R_rel"], gr["p_rel"]
+        ra, rRa = pa + Ra @ pl, Ra @ Rl
+        rb, rRb = pb + Rb @ pl, Rb @ Rl
+        q = self._ring_q[gr["ring"]]
+        v = self._ring_v[gr["ring"]]
+        quat = np.zeros(4)
+        self.mj.mju_mat2Quat(quat, rRa.reshape(-1))
+        self.data.qpos[q:q + 3] = ra
+        self.data.qpos[q + 3:q + 7] = quat
+        w_world = so3_log(rRb @ rRa.T) / self.dt_ctrl
+        self.data.qvel[v:v + 3] = (rb - ra) / self.dt_ctrl
+        self.data.qvel[v + 3:v + 6] = rRa.T @ w_world  # free-joint angular velocity is local
+
+    def _grasp_logic(self, q_prev: np.ndarray, q_new: np.ndarray) -> dict[str, Any] | None:
+        """Closure, release and slip of the black ring (only it is graspable: the task's ring)."""
+        r_w = self.g.black.wire_diameter / 2
+        h_prev, h_cmd = q_prev[4], self.g.jaw_opening / 2 * (1.0 - self.ctrl.cmd[4])
+        if h_cmd >= h_prev:
+            self._h_open = max(h_cmd, r_w)
+        if self.grasp is None:
+            if h_prev > r_w >= h_cmd:
+                tip, tipR = self.tip_pose_c0(q_new)
+                pos, quat = self.ring_pose("black")
+                chk = check_closure(self.g, self.g.black, pos, quat_to_mat(quat), tip, tipR,
+                                    self._h_open, self.config.rules)
+                ev = {"type": "close", "t": self.t, **chk.to_dict()}
+                self.events.append(ev)
+                if chk.grasped:
+                    self._attach(chk, pos, quat, tip, tipR)
+                return ev
+            return None
+        gr = self.grasp
+        pos, _ = self.ring_pose("black")
+        lift = float(pos[2] - gr["rest_z"])
+        self.max_lift = max(self.max_lift, lift)
+        if h_cmd > r_w + 1e-6:
+            return self._release("open", lift)
+        if not gr["secure"] and lift > self.config.rules.slip_lift_mm:
+            return self._release("slip", lift)
+        return None
+
+    def _attach(self, chk: GraspCheck, pos, quat, tip, tipR) -> None:
+        R_ring = quat_to_mat(quat)
+        self.grasp = {"ring": "black", "spec": self.g.black, "secure": chk.secure,
+                      "R_rel": tipR.T @ R_ring, "p_rel": tipR.T @ (pos - tip), "rest_z": float(pos[2])}
+        self.model.body_gravcomp[self._ring_body["black"]] = 1.0
+        self._joints = self._joint_vector(self.ctrl.cmd)
+        self._set_joints(self._joints, np.zeros(6))
+
+    def _release(self, kind: str, lift: float) -> dict[str, Any]:
+        v = self._ring_v["black"]
+        self.data.qvel[v:v + 6] = 0.0
+        self.model.body_gravcomp[self._ring_body["black"]] = 0.0
+        self.grasp = None
+        self._joints = self._joint_vector(self.ctrl.cmd)
+        self._set_joints(self._joints, np.zeros(6))
+        self._moving_steps = int(0.3 * self.config.control_hz)  # let it fall and settle
+        ev = {"type": kind, "t": self.t, "lift_mm": lift}
+        self.events.append(ev)
+        return ev
+
+    # --- measurements ----------------------------------------------------------------
+    def rcm_error(self) -> float:
+        """Distance (mm) from the port to the shaft line, read from the MuJoCo state."""
+        d_ = self.data
+        bid = self.model.body("insert_link").id
+        o = d_.xpos[bid]
+        u = d_.xmat[bid].reshape(3, 3)[:, 2]
+        v = self.port - o
+        return float(np.linalg.norm(v - (v @ u) * u))
+
+    def _contacts(self) -> dict[str, float]:
+        """Instrument contacts with the retina floor (MuJoCo) and the inner wall (analytic)."""
+        d_, m = self.data, self.model
+        cnt, depth, force = 0, 0.0, 0.0
+        if self._floor_near and d_.ncon:
+            geoms = d_.contact.geom[:d_.ncon]  # (ncon, 2)
+            tool = np.isin(geoms, self._tool_array).any(1) & (geoms == self._floor).any(1)
+            f6 = np.zeros(6)
+            for i in np.flatnonzero(tool):
+                cnt += 1
+                depth = max(depth, -float(d_.contact.dist[i]))
+                self.mj.mj_contactForce(m, d_, int(i), f6)
+                force += abs(float(f6[0]))
+        # Inner wall: the pad corners against the sphere (the wall is visual-only in MuJoCo).
+        tip, R = self.tip_pose_c0()
+        g = self.g
+        wc, wd = 0, 0.0
+        h = self._joints[4] + g.pad_thickness
+        for sc in (-1, 1):
+            for ss in (-1, 1):
+                p = tip + R[:, 0] * sc * h + R[:, 2] * ss * g.pad_length / 2
+                pen = float(np.linalg.norm(p - g.eye_centre)) - g.eye_inner_radius
+                if pen > 0:
+                    wc += 1
+                    wd = max(wd, pen)
+        # Wall force: a stiff phantom wall, 50 mN/mm (documented estimate; no wall physics).
+        return {"floor_count": cnt, "floor_depth": depth, "floor_force": force,
+                "wall_count": wc, "wall_depth": wd, "wall_force": 50.0 * wd}
+
+    def qpos_robot(self) -> np.ndarray:
+        """The proprioceptive state: forward kinematics in the robot frame."""
+        tip, _ = self.tip_pose_c0()
+        h = self._joints[4]
+        grip = 1.0 - 2 * h / self.g.jaw_opening
+        return np.concatenate([self.to_robot(tip), [self._joints[3], grip]])
+
+    def _observe(self, render_all: bool, render: bool = True) -> Observation:
+        cfg = self.config
+        jit = int(self.rng.normal() * cfg.proprio_jitter_ms * 1e6)
+        t_ns = self.t0_ns + int(round(self.t * 1e9)) + jit
+        new: dict[str, tuple[int, np.ndarray]] = {}
+        if render and cfg.render:
+            for cam in self.g.cameras:
+                if render_all or self.t >= self._cam_next[cam]:
+                    t_cap = self._cam_next[cam]
+                    self._cam_k[cam] += 1
+                    self._cam_next[cam] = t_cap + 1.0 / cfg.camera_hz
+                    if render_all:
+                        self._latest[cam] = self._render(cam)
+                        continue
+                    if self.rng.random() < cfg.camera_drop_prob:
+                        continue  # dropped frame: the stream has a gap
+                    img = self._render(cam)
+                    self._latest[cam] = img
+                    cj = int(self.rng.normal() * cfg.camera_jitter_ms * 1e6)
+                    new[cam] = (self.t0_ns + int(round(t_cap * 1e9)) + cj, img)
+        else:
+            for cam in self.g.cameras:  # cameras keep running while nobody records them
+                while self.t >= self._cam_next[cam]:
+                    self._cam_next[cam] += 1.0 / cfg.camera_hz
+        return Observation(self.t, t_ns, self.qpos_robot(), dict(self._latest), new)
+
+    def _render(self, cam: str) -> np.ndarray:
+        if self._renderer is None:
+            self._renderer = self.mj.Renderer(self.model, self.config.image_height,
+                                              self.config.image_width)
+        self._renderer.update_scene(self.data, camera=cam)
+        return self._renderer.render().copy()
+
+    def render(self) -> dict[str, np.ndarray]:
+        """Images of the current state from every camera, (H, W, 3) uint8 RGB."""
+        self.mj.mj_kinematics(self.model, self.data)
+        return {cam: self._render(cam) for cam in self.g.cameras}
+
+    def warnings(self) -> dict[str, int]:
+        """MuJoCo warning counters that fired (should stay empty)."""
+        return {str(self.mj.mjtWarning(i)).split(".")[-1]: int(w.number)
+                for i, w in enumerate(self.data.warning) if w.number}
+
+    def outcome(self):
+        """The true task outcome now (sim/grasp.py rules)."""
+        from rcmact_cli.sim.grasp import task_outcome
+
+        bp, bq = self.ring_pose("black")
+        return task_outcome(self.g, self.events, bp, bq, self.ring_pose("orange")[0],
+                            self.grasp is not None, self.max_lift)
+
+    # --- the scripted episode-start calibration --------------------------------------
+    def touch_fiducials(self, rng: np.random.Generator, noise_mm: float = 0.01,
+                        speed: float = 1.0) -> dict[int, tuple[np.ndarray, int]]:
+        """Touch each fiducial under the RCM and return {id: (p robot frame (3,), t_ns)}.
+
+        The same motion the expert makes: approach 1 mm off the wall along the inward
+        normal, touch, dwell, back off, then return home. The measured point is the
+        tip's forward kinematics plus N(0, noise_mm) per axis (touch repeatability).
+        """
+        from rcmact_cli.sim.expert import min_jerk_path
+
+        out: dict[int, tuple[np.ndarray, int]] = {}
+        theta = float(self.ctrl.cmd[3])
+        for fid, p in self.g.fiducials().items():
+            inward = self.g.eye_centre - p
+            inward /= np.linalg.norm(inward)
+            a = p + 1.0 * inward
+            cur = self.to_c0(self.ctrl.cmd[:3])
+            self._follow(min_jerk_path([cur, a], [2.0 / speed], self.dt_ctrl), theta)
+            self._follow(min_jerk_path([a, p], [0.8 / speed], self.dt_ctrl), theta)
+            self._follow(min_jerk_path([p, p], [0.2], self.dt_ctrl), theta)
+            meas = self.qpos_robot()[:3] + rng.normal(size=3) * noise_mm
+            t_ns = self.t0_ns + int(round(self.t * 1e9))
+            self._follow(min_jerk_path([p, p], [0.2], self.dt_ctrl), theta)
+            self._follow(min_jerk_path([p, a], [0.6 / speed], self.dt_ctrl), theta)
+            out[fid] = (meas, t_ns)
+        cur = self.to_c0(self.ctrl.cmd[:3])
+        self._follow(min_jerk_path([cur, HOME_C0], [2.0 / speed], self.dt_ctrl), theta)
+        self._follow(min_jerk_path([HOME_C0, HOME_C0], [0.3], self.dt_ctrl), theta)
+        self.fiducials_measured = out
+        return out
+
+    def _follow(self, path, theta: float) -> None:
+        for p in path:
+            self.step(np.concatenate([self.to_robot(p), [theta, 0.0]]), render=False)

@@ -1,0 +1,141 @@
+"""The scripted surgeon: fiducial touches, then grasp the black ring and place it in the orange one.
+
+Human-like but uniform enough to imitate from 30 demonstrations: every episode uses the
+same strategy (vertical approach from a fixed hover height, grasp on the rim point whose
+radial direction is across the shaft, vertical lift, carry, vertical lower, release),
+with minimum-jerk segments (Flash & Hogan 1985), a per-episode speed factor, hand tremor
+scaled down by the motion-scaling factor, small overshoot corrections, a randomised
+grasp point and small roll and placement errors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+
+from rcmact_cli.core.config import doc
+from rcmact_cli.sim.controller import roll_for_closing_axis
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """How the scripted expert moves."""
+
+    speed_min: float = doc(0.85, "Slowest per-episode speed factor (1 = nominal timing).")
+    speed_max: float = doc(1.15, "Fastest per-episode speed factor.")
+    motion_scale_min: float = doc(1 / 35, "Smallest per-episode motion-scaling factor (instrument/hand).")
+    motion_scale_max: float = doc(1 / 25, "Largest per-episode motion-scaling factor.")
+    hand_tremor_mm: float = doc(0.15, "Hand tremor amplitude before motion scaling (mm; ~0.18 mm RMS in surgeons).")
+    overshoot_mm: float = doc(0.12, "Largest overshoot at the end of a reach, corrected after (mm).")
+    grasp_spread_deg: float = doc(20.0, "Grasp point spread on the rim about the nominal point (deg).")
+    roll_noise_deg: float = doc(1.5, "Std of the roll error at the grasp (deg).")
+    place_noise_mm: float = doc(0.08, "Std of the placement error over the orange ring (mm).")
+    hover_height_mm: float = doc(2.5, "Tip height for approach, lift and carry (mm above the floor).")
+    grasp_clearance_mm: float = doc(0.05, "Tip height above the wire centre at the grasp (mm).")
+    release_height_mm: float = doc(0.3, "Height of the ring above the floor at release (mm).")
+    fiducial_noise_mm: float = doc(0.01, "Std of the fiducial touch measurement per axis (mm).")
+
+
+def min_jerk_path(points: Sequence[np.ndarray], durations: Sequence[float], dt: float) -> np.ndarray:
+    """Samples every dt of minimum-jerk segments through `points` (the start point excluded)."""
+    out = []
+    for a, b, T in zip(points[:-1], points[1:], durations):
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        n = max(1, int(round(T / dt)))
+        tau = np.arange(1, n + 1) / n
+        s = 10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5  # (n,)
+        out.append(a + (b - a) * s[:, None])
+    return np.concatenate(out) if out else np.zeros((0, len(points[0])))
+
+
+def grasp_plan(env, rng: np.random.Generator, cfg: ExpertConfig) -> dict[str, Any]:
+    """Where and how the expert grasps and places (C0): grasp point, roll, drop point."""
+    g = env.g
+    bc = env.ring_pose("black")[0]
+    oc = env.ring_pose("orange")[0]
+    # Nominal grasp point: the rim point whose radial direction is across the shaft, so the
+    # jaws can close radially with the shaft in its natural tilt.
+    psi = np.arctan2(bc[1] - env.port[1], bc[0] - env.port[0])
+    phi = psi + np.pi / 2 + np.radians(rng.uniform(-cfg.grasp_spread_deg, cfg.grasp_spread_deg))
+    radial = np.array([np.cos(phi), np.sin(phi), 0.0])
+    z_g = g.black.wire_diameter / 2 + cfg.grasp_clearance_mm
+    G = np.array([bc[0], bc[1], z_g]) + g.black.centre_radius * radial
+    s = G - env.port
+    s /= np.linalg.norm(s)
+    tangent = np.cross([0.0, 0.0, 1.0], radial)
+    c = np.cross(s, tangent)
+    c /= np.linalg.norm(c)
+    theta = roll_for_closing_axis(env.port, env.R_nom, G, c, near=0.0)
+    theta += np.radians(rng.normal() * cfg.roll_noise_deg)
+    target_xy = oc[:2] + (G[:2] - bc[:2]) + rng.normal(size=2) * cfg.place_noise_mm
+    return {"grasp_point": G, "theta": float(theta), "drop_xy": target_xy, "phi": float(phi)}
+
+
+def plan_task(env, rng: np.random.Generator, cfg: ExpertConfig) -> tuple[np.ndarray, dict[str, Any]]:
+    """The task-part target trajectory (n, 5) in C0 (theta rad, gripper 0..1) and its plan."""
+    dt = env.dt_ctrl
+    plan = grasp_plan(env, rng, cfg)
+    speed = rng.uniform(cfg.speed_min, cfg.speed_max)
+    G, th, T = plan["grasp_point"], plan["theta"], plan["drop_xy"]
+    zh, zg = cfg.hover_height_mm, G[2]
+    zr = zg + cfg.release_height_mm
+    start = np.concatenate([env.to_c0(env.ctrl.cmd[:3]), env.ctrl.cmd[3:5]])
+
+    def q(xy, z, theta, grip):
+        return np.array([xy[0], xy[1], z, theta, grip])
+
+    def overshoot(frm, to):
+        v = np.asarray(to[:2]) - np.asarray(frm[:2])
+        return to[:2] + v / max(np.linalg.norm(v), 1e-9) * rng.uniform(0.3, 1.0) * cfg.overshoot_mm
+
+    hover_g = q(G[:2], zh, th, 0)
+    wps = [start, q(overshoot(start, G), zh, th, 0), hover_g, q(G[:2], zg, th, 0), q(G[:2], zg, th, 0),
+           q(G[:2], zg, th, 1), q(G[:2], zg, th, 1), q(G[:2], zh, th, 1),
+           q(overshoot(G, T), zh, th, 1), q(T, zh, th, 1), q(T, zr, th, 1), q(T, zr, th, 1),
+           q(T, zr, th, 0), q(T, zr, th, 0), q(T, zh, th, 0), q(start[:2], start[2], th, 0)]
+    base = [3.0, 0.6, 2.5, 0.3, 0.8, 0.3, 2.0, 3.5, 0.6, 2.0, 0.3, 0.6, 0.5, 1.5, 2.0]
+    traj = min_jerk_path(wps, [b / speed for b in base], dt)  # (n, 5)
+    # Hand tremor, seen through the motion scaling: a few 7-12 Hz sinusoids per axis.
+    t = np.arange(len(traj)) * dt
+    amp = cfg.hand_tremor_mm * env.motion_scale / np.sqrt(3)
+    for _ in range(3):
+        f = rng.uniform(7, 12, size=3)
+        ph = rng.uniform(0, 2 * np.pi, size=3)
+        traj[:, :3] += amp * np.sin(2 * np.pi * f * t[:, None] + ph)
+    plan.update(speed=float(speed), duration_s=float(len(traj) * dt))
+    return traj, plan
+
+
+def run_expert_episode(env, seed, cfg: ExpertConfig | None = None, recorder=None,
+                       rcm_offset=None, drift: bool = False, settle_s: float = 0.5,
+                       render: bool = True) -> dict[str, Any]:
+    """Reset, touch the fiducials, perform the task; returns the outcome and plan.
+
+    With a recorder, the streams cover the task part (after the fiducial touches, which
+    go to /fiducials with their own times), as a policy rollout does.
+    """
+    cfg = cfg or ExpertConfig()
+    rng = np.random.default_rng(seed)
+    env.reset(rng, rcm_offset=rcm_offset, drift=drift)
+    env.motion_scale = float(rng.uniform(cfg.motion_scale_min, cfg.motion_scale_max))
+    fids = env.touch_fiducials(rng, cfg.fiducial_noise_mm)
+    traj_c0, plan = plan_task(env, rng, cfg)
+    # The surgeon steers by what they see; the instrument moves in the robot frame of the
+    # episode's start (drift, when on, is not compensated).
+    traj = traj_c0.copy()
+    traj[:, :3] = traj_c0[:, :3] @ env.R0.T + env.d0
+    hold = np.repeat(traj[-1:], int(settle_s / env.dt_ctrl), axis=0)
+    traj = np.concatenate([traj, hold])
+    hand0 = traj[0, :3].copy()
+    if recorder is not None:
+        recorder.start(env, fids)
+    for target in traj:
+        obs, info = env.step(target, render=render)
+        if recorder is not None:
+            hand = np.concatenate([(target[:3] - hand0) / env.motion_scale, target[3:]])
+            recorder.add(obs, info, target, hand)
+    outcome = env.outcome()
+    return {"outcome": outcome, "plan": plan, "motion_scale": env.motion_scale,
+            "task_duration_s": plan["duration_s"], "fiducials": fids}
