@@ -129,8 +129,9 @@ class _Joints:
         return [float(pos[i]) for i in idx]
 
 
-def twist_angle(q_xyzw: tuple[float, float, float, float], axis: tuple[float, float, float]) -> float:
-    """Rotation angle (rad, in (-pi, pi]) of a unit quaternion about a unit axis (swing-twist split)."""
+def twist_angle(q_xyzw: tuple[float, float, float, float],
+                axis: tuple[float, float, float]) -> float:
+    """Rotation angle (rad, in (-pi, pi]) of a unit quaternion about a unit axis (swing-twist)."""
     x, y, z, w = q_xyzw
     proj = x * axis[0] + y * axis[1] + z * axis[2]
     a = 2.0 * math.atan2(proj, w)
@@ -180,7 +181,8 @@ class _StreamReader:
         self.series = _Series(sm.topic, bag)
         self.xyz = _Joints(sm.joints, bag, sm.topic) if sm.type == JOINT_STATE else None
         # Same-topic channels are read from each message; others come from their own topic.
-        self.local = [(i, _Scalar(src, bag, sm.topic)) for i, src in ((3, sm.theta), (4, sm.gripper))
+        self.local = [(i, _Scalar(src, bag, sm.topic))
+                      for i, src in ((3, sm.theta), (4, sm.gripper))
                       if src.topic is None and src.value is None]
 
     def __call__(self, msg: Any) -> None:

@@ -31,7 +31,7 @@ FIDUCIAL_TYPES = (POINT_STAMPED, POSE_STAMPED)
 TYPESTORES = ("ros1_noetic", "ros2_foxy", "ros2_galactic", "ros2_humble", "ros2_iron",
               "ros2_jazzy", "ros2_kilted")
 
-# A field path: dotted attribute names, each optionally indexed, e.g. `pose.position.x`, `position[4]`.
+# A field path: dotted names, each optionally indexed, e.g. `pose.position.x`, `position[4]`.
 _FIELD_RE = re.compile(r"^[A-Za-z_]\w*(\[\d+\])?(\.[A-Za-z_]\w*(\[\d+\])?)*$")
 
 
@@ -56,7 +56,7 @@ class ScalarSource:
     type: str | None = None  # that topic's message type (ROS2 spelling)
     joint: str | int | None = None  # JointState joint name, or 0-based index into position[]
     field: str | None = None  # field path into the message, e.g. 'position[4]'
-    axis: tuple[float, float, float] | None = None  # PoseStamped: rotation angle about this unit axis
+    axis: tuple[float, float, float] | None = None  # PoseStamped: rotation angle about this axis
     value: float | None = None  # a constant (the rig has no such channel)
     scale: float = 1.0  # multiply the raw value by this (e.g. deg -> rad: 0.0174533)
     offset: float = 0.0  # then add this
@@ -64,7 +64,7 @@ class ScalarSource:
 
 @dataclass(frozen=True)
 class StreamMap:
-    """A state stream (proprio or command): x, y, z from one topic, theta and gripper from sources."""
+    """A state stream (proprio or command): x, y, z from one topic; theta, gripper from sources."""
 
     topic: str  # topic giving x, y, z; its header stamps are the stream's t_ns
     type: str  # JointState or PoseStamped (ROS2 spelling)
@@ -93,7 +93,7 @@ class FiducialMap:
     ids: str | tuple[int, ...] | None = None  # 'frame_id' (trailing integer of header.frame_id),
     #   or a list (message i -> ids[i]); None -> 0, 1, 2, ... in message order
     scale: float = 1.0  # multiply positions by this to get mm
-    p: tuple[tuple[float, float, float], ...] | None = None  # listed tip positions (robot frame, after scale)
+    p: tuple[tuple[float, float, float], ...] | None = None  # listed tips (robot frame, x scale)
     t_ns: tuple[int, ...] | None = None  # listed touch times; None -> first proprio stamp
     reference: tuple[tuple[float, float, float], ...] | None = None  # C0 fiducials (mm), same order
 
@@ -111,7 +111,7 @@ class TopicMap:
     path: str = ""  # the TOML file this came from (for error messages)
 
     def topics(self) -> dict[str, str]:
-        """Every topic the map reads -> its expected message type ('' where any stamped type will do)."""
+        """Every topic the map reads -> its expected message type (ROS2 spelling)."""
         out: dict[str, str] = {}
         for topic, mtype in _all_topic_uses(self):
             if not out.get(topic):
@@ -238,7 +238,8 @@ def _scalar_source(data: Any, where: str, path: Path, stream_type: str) -> Scala
         joint = _joint(joint, t, "joint")
     field = t.pop("field", str)
     if field is not None and not _FIELD_RE.match(field):
-        raise t.err("field", f"not a field path (like 'position[4]' or 'pose.position.x'): {field!r}")
+        raise t.err("field", f"not a field path (like 'position[4]' or 'pose.position.x'): "
+                             f"{field!r}")
     axis = t.data.pop("axis", None)
     if axis is not None:
         axis = _vec3(axis, t, "axis")
@@ -259,17 +260,19 @@ def _scalar_source(data: Any, where: str, path: Path, stream_type: str) -> Scala
         default = JOINT_STATE if joint is not None else POSE_STAMPED if axis is not None else None
         allowed = {"joint": (JOINT_STATE,), "axis": (POSE_STAMPED,)}.get(
             chosen[0], (JOINT_STATE, POSE_STAMPED, POINT_STAMPED))
-        mtype = t.msgtype("type", allowed, required=default is None and field is not None) or default
+        mtype = t.msgtype("type", allowed, required=default is None) or default
     else:
         if "type" in t.data:
-            raise t.err("type", "`type` belongs with `topic` (without one the stream's topic is used)")
+            raise t.err("type", "`type` belongs with `topic` (without one the stream's topic "
+                                "is used)")
         mtype = None
         src_type = stream_type
         if joint is not None and src_type != JOINT_STATE:
             raise t.err("joint", f"the stream topic is {_short(src_type)}, which has no joints; "
                                  "name a JointState `topic`")
         if axis is not None and src_type != POSE_STAMPED:
-            raise t.err("axis", f"the stream topic is {_short(src_type)}, which has no orientation; "
+            raise t.err("axis", f"the stream topic is {_short(src_type)}, which has no "
+                                f"orientation; "
                                 "name a PoseStamped `topic`")
     src = ScalarSource(topic=topic, type=mtype, joint=joint, field=field, axis=axis, value=value,
                        scale=t.number("scale", 1.0), offset=t.number("offset", 0.0))
@@ -390,7 +393,8 @@ def parse_topic_map(data: dict[str, Any], path: Path) -> TopicMap:
                                 "fiducials"))
     typestore = t.pop("typestore", str)
     if typestore is not None and typestore not in TYPESTORES:
-        raise t.err("typestore", f"unknown typestore {typestore!r} (one of {', '.join(TYPESTORES)})")
+        raise t.err("typestore", f"unknown typestore {typestore!r} (one of "
+                                 f"{', '.join(TYPESTORES)})")
     motion_scale = t.number("motion_scale", positive=True)
     proprio = _stream(t.pop("proprio", dict, required=True), "proprio", path)
     command_raw = t.pop("command", dict)
