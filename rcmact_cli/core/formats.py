@@ -13,6 +13,7 @@ import hashlib
 import json
 import os
 import tempfile
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Iterator
@@ -102,6 +103,18 @@ def sha256_file(path: str | Path, block: int = 8 << 20) -> str:
             while chunk := f.read(block):
                 h.update(chunk)
     return h.hexdigest()
+
+
+_hash_pool: ThreadPoolExecutor | None = None
+
+
+def sha256_async(path: str | Path) -> Future:
+    """Start hashing a file in a background thread (hashlib releases the GIL), so a stage
+    can hash its input while it reads and writes it: provenance costs no extra wall time."""
+    global _hash_pool
+    if _hash_pool is None:
+        _hash_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sha256")
+    return _hash_pool.submit(sha256_file, path)
 
 
 def input_record(path: str | Path, sha256: str | None = None) -> dict[str, str]:

@@ -34,6 +34,7 @@ from rcmact_cli.core.errors import ConfigError, GeometryError, InputError
 from rcmact_cli.stages.ingest import PHANTOM_FILE
 
 STAGE = "calibrate"
+PROVENANCE_ATTRS = (F.A_FORMAT, F.A_VERSION, F.A_STAGE, F.A_RCMACT_VERSION, F.A_CONFIG, F.A_INPUTS)
 SUMMARY = "calibration.json"
 
 
@@ -133,15 +134,14 @@ def _truth_error(f, R: np.ndarray, d: np.ndarray) -> Optional[dict]:
 
 def calibrate_episode(src: Path, dst: Path, ref: dict, ref_source: str, cfg: CalibrateConfig,
                       config_json: dict) -> dict:
+    digest = F.sha256_async(src)
     with F.open_h5(src, [F.SYNCED_FORMAT]) as f:
         fit = calibrate_points(ref, load_fiducials(f, src), cfg.fiducials, src)
         R, d = fit["R"], fit["d"]
         qpos, action = f[F.S_QPOS][()], f[F.S_ACTION][()]
-        prov = F.Provenance(format=F.CALIBRATED_FORMAT, stage=STAGE, config=config_json,
-                            inputs=[F.input_record(src)])
-        with F.create_h5(dst, prov) as g:
+        with F.create_h5(dst) as g:
             for k, v in f.attrs.items():
-                if k not in prov.to_attrs():
+                if k not in PROVENANCE_ATTRS:
                     g.attrs[k] = v
             g.attrs["synced_config"] = f.attrs.get(F.A_CONFIG, "{}")
             for k in f:
@@ -166,6 +166,9 @@ def calibrate_episode(src: Path, dst: Path, ref: dict, ref_source: str, cfg: Cal
             truth = _truth_error(f, R, d)
             if truth:
                 c.attrs["truth_error"] = json.dumps(truth)
+            F.write_provenance(g, F.Provenance(format=F.CALIBRATED_FORMAT, stage=STAGE,
+                                               config=config_json,
+                                               inputs=[F.input_record(src, digest.result())]))
         return {"episode_id": F.episode_id(f), "file": dst.name,
                 "offset_mm": fit["offset_mm"], "offset_deg": fit["offset_deg"],
                 "fre_rms_mm": fit["fre_rms_mm"], "loo_mm": fit["loo_mm"],

@@ -96,12 +96,19 @@ def _convert_bag(bag: Path, cfg: IngestConfig, tmpdir: Path) -> Path:
     return out
 
 
-def _write_episode(src: h5py.File, dst_path: Path, prov: F.Provenance) -> None:
-    with F.create_h5(dst_path, prov) as dst:
+def _write_episode(src: h5py.File, dst_path: Path, config_json: dict, source: Path,
+                   digest) -> str:
+    """Copy the streams object by object; provenance last, once the source hash is known."""
+    with F.create_h5(dst_path) as dst:
         F.copy_attrs(src.attrs, dst.attrs, COPIED_ATTRS)
         for g in COPIED_GROUPS:
             if g in src:
                 src.copy(src[g], dst, name=g)
+        sha = digest.result()
+        F.write_provenance(dst, F.Provenance(format=F.EPISODE_FORMAT, stage=STAGE,
+                                             config=config_json,
+                                             inputs=[F.input_record(source, sha)]))
+    return sha
 
 
 def run(cfg: IngestConfig, progress: Optional[ProgressFn] = None) -> IngestResult:
@@ -136,7 +143,7 @@ def _ingest(cfg: IngestConfig, sources: list[Path], result: IngestResult,
                     raise InputError(f"episode_id {info.episode_id!r} already used by "
                                      f"{seen[info.episode_id]}", src, F.A_EPISODE_ID)
                 seen[info.episode_id] = src
-                valid.append((src, h5path, info, F.sha256_file(src)))
+                valid.append((src, h5path, info, F.sha256_async(src)))
             except InputError as e:
                 if cfg.strict:
                     raise
@@ -145,13 +152,11 @@ def _ingest(cfg: IngestConfig, sources: list[Path], result: IngestResult,
         if not valid:
             raise InputError(f"no valid episodes among {len(sources)} input(s); first problem: "
                              f"{result.rejected[0]['error']}")
-        for i, (src, h5path, info, sha) in enumerate(valid):
+        for i, (src, h5path, info, digest) in enumerate(valid):
             progress("write", i, len(valid))
             name = safe_name(info.episode_id) + ".h5"
-            prov = F.Provenance(format=F.EPISODE_FORMAT, stage=STAGE, config=config_json,
-                                inputs=[F.input_record(src, sha)])
             with F.open_h5(h5path) as f:
-                _write_episode(f, cfg.out / name, prov)
+                sha = _write_episode(f, cfg.out / name, config_json, src, digest)
             result.episodes.append(manifest_row(info, src, sha, name))
         progress("write", len(valid), len(valid))
     _carry_phantom(sources, cfg.out)

@@ -202,14 +202,13 @@ def _write_frames(src: h5py.Dataset, dst_group: h5py.Group, cam: str, idx: np.nd
 
 def sync_episode(src_path: Path, dst_path: Path, cfg: SyncConfig, config_json: dict,
                  progress: ProgressFn, task: str) -> dict:
+    digest = F.sha256_async(src_path)
     with F.open_h5(src_path, [F.EPISODE_FORMAT]) as f:
         plan = plan_resampled(f, cfg, src_path) if cfg.resample else plan_by_index(f, src_path)
         fid_t = f[F.FID_T][()]
         task_start = int(np.searchsorted(plan.t, fid_t.max(), side="left"))
-        prov = F.Provenance(format=F.SYNCED_FORMAT, stage=STAGE, config=config_json,
-                            inputs=[F.input_record(src_path)])
         n = len(plan.t)
-        with F.create_h5(dst_path, prov) as g:
+        with F.create_h5(dst_path) as g:
             F.copy_attrs(f.attrs, g.attrs, (F.A_EPISODE_ID, F.A_LENGTH_UNIT, F.A_MOTION_SCALE,
                                             F.A_SOURCE))
             g.attrs[F.A_RATE_HZ] = float(cfg.rate) if cfg.resample else float(
@@ -249,6 +248,8 @@ def sync_episode(src_path: Path, dst_path: Path, cfg: SyncConfig, config_json: d
                 "image_size": list(sizes["left"]),
             }
             sg.attrs["report"] = json.dumps(report, sort_keys=True)
+            F.write_provenance(g, F.Provenance(format=F.SYNCED_FORMAT, stage=STAGE, config=config_json,
+                                               inputs=[F.input_record(src_path, digest.result())]))
     return report
 
 
