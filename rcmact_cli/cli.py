@@ -187,6 +187,46 @@ def print_calibration(res) -> None:
 
 # ==== simulate =======================================================================
 # (simulator commands)
+from rcmact_cli.stages import simulate as simulate_stage  # noqa: E402
+
+DC = simulate_stage.DemosConfig
+
+
+@simulate_app.command("demos")
+@command
+def simulate_demos(
+    episodes: int = typer.Option(30, "--episodes", "-n", help=fh(DC, "episodes")),
+    seed: int = typer.Option(0, "--seed", help=fh(DC, "seed")),
+    out: Path = typer.Option(Path("raw"), "--out", "-o", help=fh(DC, "out")),
+    workers: int = typer.Option(1, "--workers", "-j", help=fh(DC, "workers")),
+    image_size: Optional[str] = typer.Option("128x96", "--image-size", metavar="WxH",
+                                             help="Rendered image size, width x height (px)."),
+    encoding: str = typer.Option("jpeg", "--encoding", help=fh(DC, "encoding")),
+    jpeg_quality: int = typer.Option(90, "--jpeg-quality", help=fh(DC, "jpeg_quality")),
+    camera_hz: float = typer.Option(30.0, "--camera-hz", help=fh(DC, "camera_hz")),
+    rcm_translation: float = typer.Option(1.0, "--rcm-translation", help=fh(DC, "rcm_translation_mm")),
+    rcm_rotation: float = typer.Option(3.0, "--rcm-rotation", help=fh(DC, "rcm_rotation_deg")),
+    drift: bool = typer.Option(False, "--drift/--no-drift", help=fh(DC, "drift")),
+    first_index: int = typer.Option(0, "--first-index", help=fh(DC, "first_index")),
+    json_out: bool = JSON_OPT,
+) -> None:
+    """Record scripted-expert demonstrations on the simulated eye phantom (raw format + phantom.json)."""
+    w, h = parse_size(image_size)
+    cfg = DC(out=out, episodes=episodes, seed=seed, first_index=first_index, workers=workers,
+             image_width=w, image_height=h, encoding=encoding, jpeg_quality=jpeg_quality,
+             camera_hz=camera_hz, rcm_translation_mm=rcm_translation,
+             rcm_rotation_deg=rcm_rotation, drift=drift)
+    with progress_bar(not json_out) as bar:
+        res = simulate_stage.run(cfg, bar)
+    if json_out:
+        return print_json(res)
+    console.print(table(f"simulated {len(res.episodes)} episode(s) into {res.out} "
+                        f"(expert success {res.success_rate:.0%})",
+                        ["episode", "outcome", "task s", "left frames", "right frames",
+                         "motion scale", "MB"],
+                        [[r["episode_id"], r["cause"], r["task_s"], r["frames"]["left"],
+                          r["frames"]["right"], r["motion_scale"], r["size_mb"]]
+                         for r in res.episodes]))
 
 # ==== train ==========================================================================
 # (policy commands)
@@ -232,8 +272,9 @@ def train(
              val_fraction=val_fraction, seed=seed, resume=resume, device=device, eval_every=eval_every,
              checkpoint_every=checkpoint_every, threads=threads, cache_dir=cache_dir)
     extra = "loss {task.fields[loss]:.4f}  lr {task.fields[lr]:.1e}  {task.fields[sps]:.0f} samples/s"
-    with progress_bar(not json_out and int(os.environ.get("RANK", "0")) == 0, extra=extra) as bar:
-        res = train_stage.run(cfg, bar)
+    show = not json_out and int(os.environ.get("RANK", "0")) == 0
+    with progress_bar(show, extra=extra) as bar:
+        res = train_stage.run(cfg, bar if show else None)
     if int(os.environ.get("RANK", "0")) != 0:
         return
     if json_out:

@@ -1,0 +1,148 @@
+"""Simulate demos: scripted-expert episodes on the eye phantom, written as raw recordings.
+
+`OUT/ep_<index>.h5` per episode (format rcmact-raw, with /truth) and `OUT/phantom.json`
+(the fiducials in C0 and the phantom geometry). Episode i of seed s draws everything from
+np.random.default_rng([s, i]), so files do not depend on --workers or on other episodes.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Optional
+
+from rcmact_cli.core import formats as F
+from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
+from rcmact_cli.core.errors import ConfigError
+
+STAGE = "simulate demos"
+PHANTOM_FILE = "phantom.json"
+
+
+@dataclass(frozen=True)
+class DemosConfig:
+    """Configuration of `rcmact simulate demos`."""
+
+    out: Path = doc(Path("raw"), "Output directory for the raw episode files and phantom.json.")
+    episodes: int = doc(30, "Number of episodes.")
+    seed: int = doc(0, "Base seed; episode i uses default_rng([seed, i]).")
+    first_index: int = doc(0, "Index of the first episode (to extend a set without redoing it).")
+    workers: int = doc(1, "Parallel worker processes (output is identical for any count).")
+    image_width: int = doc(128, "Image width (px).")
+    image_height: int = doc(96, "Image height (px).")
+    encoding: str = doc("jpeg", "Frame storage: 'jpeg' (vlen bytes) or 'raw' (uint8 arrays).")
+    jpeg_quality: int = doc(90, "JPEG quality (1-100).")
+    camera_hz: float = doc(30.0, "Camera frame rate (Hz).")
+    rcm_translation_mm: float = doc(1.0, "Scale of the random per-episode robot/eye translation (mm).")
+    rcm_rotation_deg: float = doc(3.0, "Largest random per-episode robot/eye rotation (deg).")
+    drift: bool = doc(False, "Add slow mid-episode RCM drift (a random walk).")
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1:
+            raise ConfigError("episodes", self.episodes, "must be at least 1")
+        if self.first_index < 0:
+            raise ConfigError("first_index", self.first_index, "must be >= 0")
+        if self.workers < 1:
+            raise ConfigError("workers", self.workers, "must be at least 1")
+        if self.image_width < 16 or self.image_height < 16:
+            raise ConfigError("image_size", (self.image_width, self.image_height),
+                              "must be at least 16x16")
+        if self.encoding not in ("jpeg", "raw"):
+            raise ConfigError("encoding", self.encoding, "must be 'jpeg' or 'raw'")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ConfigError("jpeg_quality", self.jpeg_quality, "must be in 1..100")
+        if self.camera_hz <= 0:
+            raise ConfigError("camera_hz", self.camera_hz, "must be positive")
+        if self.rcm_translation_mm < 0 or self.rcm_rotation_deg < 0:
+            raise ConfigError("rcm_translation_mm", (self.rcm_translation_mm, self.rcm_rotation_deg),
+                              "offsets must be >= 0")
+
+
+@dataclass
+class DemosResult:
+    out: Path
+    phantom: Path
+    episodes: list[dict[str, Any]] = field(default_factory=list)  # one summary row each
+    success_rate: float = 0.0
+
+
+def env_config(cfg: DemosConfig):
+    from rcmact_cli.sim.env import EnvConfig
+
+    return EnvConfig(image_width=cfg.image_width, image_height=cfg.image_height,
+                     camera_hz=cfg.camera_hz, rcm_translation_mm=cfg.rcm_translation_mm,
+                     rcm_rotation_deg=cfg.rcm_rotation_deg)
+
+
+def episode_id(cfg: DemosConfig, index: int) -> str:
+    return f"sim-s{cfg.seed}-e{index:03d}"
+
+
+def simulate_episode(cfg: DemosConfig, index: int, env=None) -> dict[str, Any]:
+    """Simulate and write episode `index`; returns its summary row."""
+    from rcmact_cli.sim.env import EyeSimEnv
+    from rcmact_cli.sim.expert import run_expert_episode
+    from rcmact_cli.sim.recorder import Recorder
+
+    env = env or EyeSimEnv(env_config(cfg))
+    rec = Recorder(cfg.encoding, cfg.jpeg_quality)
+    res = run_expert_episode(env, [cfg.seed, index], recorder=rec, drift=cfg.drift)
+    out = res["outcome"]
+    path = cfg.out / f"ep_{index:03d}.h5"
+    prov = F.Provenance(format=F.RAW_FORMAT, stage=STAGE, config=cfg, inputs=[])
+    rec.write(path, episode_id(cfg, index), prov, out.to_dict(),
+              extra={"plan": res["plan"], "seed": [cfg.seed, index]})
+    return {"episode_id": episode_id(cfg, index), "path": str(path), "success": out.success,
+            "cause": out.cause, "task_s": round(res["task_duration_s"], 2),
+            "frames": {c: len(v) for c, v in rec.frames.items()},
+            "motion_scale": res["motion_scale"], "size_mb": round(path.stat().st_size / 2 ** 20, 2)}
+
+
+def _worker(cfg: DemosConfig, indices: list[int]) -> list[dict[str, Any]]:
+    from rcmact_cli.sim.env import EyeSimEnv
+
+    env = EyeSimEnv(env_config(cfg))
+    return [simulate_episode(cfg, i, env) for i in indices]
+
+
+def write_phantom_file(cfg: DemosConfig) -> Path:
+    from rcmact_cli.sim.recorder import phantom_geometry_dict
+    from rcmact_cli.sim.scene import PhantomGeometry
+
+    g = PhantomGeometry()
+    path = cfg.out / PHANTOM_FILE
+    F.write_phantom(path, g.fiducials(), phantom_geometry_dict(g))
+    return path
+
+
+def run(cfg: DemosConfig, progress: Optional[ProgressFn] = None) -> DemosResult:
+    """Simulate cfg.episodes expert episodes into cfg.out."""
+    progress = progress_or_default(progress)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    phantom = write_phantom_file(cfg)
+    indices = list(range(cfg.first_index, cfg.first_index + cfg.episodes))
+    rows: list[dict[str, Any]] = []
+    task = "simulating episodes"
+    progress(task, 0, len(indices))
+    if cfg.workers == 1:
+        from rcmact_cli.sim.env import EyeSimEnv
+
+        env = EyeSimEnv(env_config(cfg))
+        for k, i in enumerate(indices):
+            rows.append(simulate_episode(cfg, i, env))
+            progress(task, k + 1, len(indices))
+    else:
+        import multiprocessing as mp
+
+        # One episode per task so the bar moves; spawn: no GL context crosses a fork.
+        with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=mp.get_context("spawn")) as ex:
+            futs = [ex.submit(_worker, cfg, [i]) for i in indices]
+            for k, fut in enumerate(as_completed(futs)):
+                rows.extend(fut.result())
+                progress(task, k + 1, len(indices))
+    rows.sort(key=lambda r: r["episode_id"])
+    rate = sum(r["success"] for r in rows) / len(rows)
+    return DemosResult(cfg.out, phantom, rows, rate)
