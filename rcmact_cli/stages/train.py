@@ -267,15 +267,15 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
         sched.step()
         t2 = time.perf_counter()
         data_s, model_s, window_n = data_s + (t1 - t0), model_s + (t2 - t1), window_n + len(idx) * world
-        loss_val = float(losses["loss"])
+        loss_val = float(losses["loss"].detach())
         done = step + 1
         if done % config.log_every == 0 or done == total:
             now = time.perf_counter()
             sps = window_n / max(now - window_t, 1e-9)
             if rank == 0:
                 append_metrics(out / "metrics.jsonl", {
-                    "step": done, "epoch": done / per_epoch, "loss": loss_val, "recon": float(losses["recon"]),
-                    "kl": float(losses["kl"]), "lr": sched.get_last_lr()[0], "samples_per_s": sps,
+                    "step": done, "epoch": done / per_epoch, "loss": loss_val, "recon": float(losses["recon"].detach()),
+                    "kl": float(losses["kl"].detach()), "lr": sched.get_last_lr()[0], "samples_per_s": sps,
                     "data_s": data_s, "model_s": model_s})
             window_t, window_n, data_s, model_s = now, 0, 0.0, 0.0
         if done % config.eval_every == 0 or done == total:
