@@ -1,0 +1,95 @@
+"""The deployment runtime: realignment into C0 and back, query rate, delay, batched prediction."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from policy_helpers import TINY
+from rcmact_cli.core.errors import InputError
+from rcmact_cli.core.geometry import random_rotation
+from rcmact_cli.policy.checkpoint import save_checkpoint
+from rcmact_cli.policy.modeling import ACTModel
+from rcmact_cli.policy.runtime import Policy
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    torch.manual_seed(0)
+    m = ACTModel(TINY, 5, 5, 2)
+    stats = {"qpos_mean": [5, 4, 3, 0, 0.5], "qpos_std": [2, 2, 1, 0.1, 0.5], "action_mean": [5, 4, 3, 0, 0.5],
+             "action_std": [2, 2, 1, 0.1, 0.5], "image_mean": [0.5] * 3, "image_std": [0.2] * 3}
+    p = tmp_path_factory.mktemp("ck") / "best.pt"
+    save_checkpoint(p, {"policy_config": dataclasses.asdict(TINY), "model": m.state_dict(), "stats": stats,
+                        "cameras": ["left", "right"], "rate_hz": 15.0, "state_dim": 5, "action_dim": 5,
+                        "method": "RCM-ACT"})
+    return p
+
+
+def obs(q, seed=0):
+    rng = np.random.default_rng(seed)
+    return {"qpos": np.asarray(q, float),
+            "images": {c: rng.integers(0, 256, (96, 128, 3), dtype=np.uint8) for c in ("left", "right")}}
+
+
+def test_realignment_round_trip_and_act_maps_back_to_the_robot_frame(ckpt):
+    rng = np.random.default_rng(3)
+    R, d = random_rotation(rng, 30.0), np.array([1.0, -2.0, 0.5])
+    pol = Policy.load(ckpt)
+    pol.reset(transform=(R, d))
+    q_c0 = np.array([5.0, 4.0, 3.0, 0.2, 1.0])
+    q_robot = q_c0.copy()
+    q_robot[:3] = R @ q_c0[:3] + d  # p_robot = R p_C0 + d
+    assert np.allclose(pol.to_c0(q_robot), q_c0) and np.allclose(pol.to_robot(q_c0), q_robot)
+    o = obs(q_robot)
+    target = pol.act(o, 0.0)
+    chunk = pol.predict_chunk(q_c0[None], {c: im[None] for c, im in o["images"].items()})[0]  # (K, 5) in C0
+    expect = chunk[0].copy()
+    expect[:3] = R @ chunk[0, :3] + d
+    assert np.allclose(target, expect)
+    assert target[3] == pytest.approx(chunk[0, 3])  # theta and gripper are not rotated
+    # the same scene in an identity-calibrated episode gives the C0 answer directly
+    pol.reset()
+    assert np.allclose(pol.act(obs(q_c0), 0.0), chunk[0])
+
+
+def test_query_rate_is_separate_from_the_control_rate(ckpt):
+    pol = Policy.load(ckpt, query_hz=5.0)
+    calls = []
+    real = pol.predict_chunk
+    pol.predict_chunk = lambda q, im: calls.append(1) or real(q, im)
+    pol.reset()
+    for i in range(9):  # 15 Hz control for 0.6 s -> queries at 0, 0.2, 0.4
+        pol.act(obs([5, 4, 3, 0, 0]), i / 15.0)
+    assert len(calls) == 3
+    assert len(pol.buffer.chunks) == 3
+
+
+def test_ensembling_blends_chunks_and_none_uses_the_latest(ckpt):
+    outs = {}
+    for w in ("exp", "none"):
+        pol = Policy.load(ckpt, query_hz=15.0, weighting=w)
+        pol.reset()
+        outs[w] = [pol.act(obs([5, 4, 3, 0, 0], seed=i), i / 15.0) for i in range(3)]
+    assert np.allclose(outs["exp"][0], outs["none"][0])  # one chunk: identical
+    assert not np.allclose(outs["exp"][2], outs["none"][2])  # three chunks: blended
+
+
+def test_inference_delay_holds_the_pose_until_the_chunk_arrives(ckpt):
+    pol = Policy.load(ckpt, inference_delay_s=0.1)
+    pol.reset()
+    q = np.array([5.0, 4.0, 3.0, 0.0, 0.0])
+    assert np.allclose(pol.act(obs(q), 0.0), q)
+    assert not np.allclose(pol.act(obs(q), 0.1), q)
+
+
+def test_observation_errors(ckpt):
+    pol = Policy.load(ckpt)
+    with pytest.raises(InputError, match="lacks camera"):
+        pol.act({"qpos": np.zeros(5), "images": {"left": np.zeros((24, 32, 3), np.uint8)}}, 0.0)
+    pol.reset()
+    with pytest.raises(InputError, match="uint8"):
+        pol.act({"qpos": np.zeros(5), "images": {c: np.zeros((24, 32, 3)) for c in ("left", "right")}}, 0.0)
+    with pytest.raises(InputError, match="qpos must be"):
+        pol.predict_chunk(np.zeros((2, 3)), {})
