@@ -122,10 +122,11 @@ def calibrate_points(ref: dict[int, np.ndarray], meas: dict[int, np.ndarray], n:
 
 
 def _truth_error(f, R: np.ndarray, d: np.ndarray) -> Optional[dict]:
-    """Recovered vs true transform, where the simulator recorded the truth."""
-    if "truth/rcm_R" not in f or "truth/rcm_d" not in f:
+    """Recovered vs true episode-start transform, where the simulator recorded the truth."""
+    attrs = f[F.TRUTH].attrs if F.TRUTH in f else {}
+    if "R0" not in attrs or "d0" not in attrs:
         return None
-    Rt, dt = f["truth/rcm_R"][()], f["truth/rcm_d"][()]
+    Rt, dt = np.asarray(attrs["R0"]), np.asarray(attrs["d0"])
     if Rt.shape != (3, 3) or dt.shape != (3,):
         return None
     return {"rotation_error_deg": G.rotation_angle_deg(R.T @ Rt),
