@@ -24,7 +24,9 @@ TINY = PolicyConfig(chunk=8, image_width=32, image_height=24, backbone_width=8, 
 
 def make_episode(path: Path, rng: np.random.Generator, episode_id: str, rows: int = 40, hw=(24, 32),
                  fmt: str = F.CALIBRATED_FORMAT, cameras: Sequence[str] = ("left", "right"),
-                 task_start: int = 4, rate_hz: float = 15.0, resampled: bool = True, dim: int = 5) -> Path:
+                 task_start: int = 4, rate_hz: float = 15.0, resampled: bool = True, dim: int = 5,
+                 ring_px: float = 2.0) -> Path:
+    """One episode; `ring_px` is the ring's outer radius in pixels (an annulus from 2.5 px up)."""
     h, w = hw
     ring = rng.uniform([0.2, 0.2], [0.8, 0.8])  # (u, v) in image fractions
     target = np.array([ring[0] * 10.0, ring[1] * 8.0, 2.0])  # mm
@@ -40,8 +42,9 @@ def make_episode(path: Path, rng: np.random.Generator, episode_id: str, rows: in
     yy, xx = np.mgrid[0:h, 0:w]
     images = {}
     for c, cam in enumerate(cameras):
-        cx, cy = ring[0] * w + (2 if c else 0), ring[1] * h
-        blob = ((xx - cx) ** 2 + (yy - cy) ** 2) < 4.0
+        cx, cy = ring[0] * w + (w / 16 if c else 0), ring[1] * h
+        r2 = (xx - cx) ** 2 + (yy - cy) ** 2
+        blob = (r2 < ring_px ** 2) & ((r2 >= (ring_px / 2) ** 2) if ring_px >= 2.5 else True)
         base = np.full((rows, h, w, 3), 170, np.uint8)
         base[:, blob] = 20
         base += rng.integers(0, 8, base.shape, dtype=np.uint8)
