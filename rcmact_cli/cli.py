@@ -289,6 +289,134 @@ def train(
 
 # ==== evaluate / failure-classify / report / demo ====================================
 # (evaluation commands)
+from rcmact_cli.stages import evaluate as evaluate_stage  # noqa: E402
+from rcmact_cli.stages import rollout as rollout_stage  # noqa: E402
+
+RC, EC = rollout_stage.RolloutConfig, evaluate_stage.EvaluateConfig
+
+
+@simulate_app.command("rollout")
+@command
+def simulate_rollout(
+    run: Path = typer.Argument(..., help=fh(RC, "run"), show_default=False),
+    out: Path = typer.Option(Path("rollouts"), "--out", "-o", help=fh(RC, "out")),
+    trials: int = typer.Option(20, "--trials", "-n", help=fh(RC, "trials")),
+    seed: int = typer.Option(1000, "--seed", help=fh(RC, "seed")),
+    workers: int = typer.Option(1, "--workers", "-j", help=fh(RC, "workers")),
+    drift: bool = typer.Option(False, "--drift", help=fh(RC, "drift")),
+    time_limit: float = typer.Option(25.0, "--time-limit", help=fh(RC, "time_limit_s")),
+    query_hz: float = typer.Option(5.0, "--query-hz", help=fh(RC, "query_hz")),
+    control_hz: float = typer.Option(15.0, "--control-hz", help=fh(RC, "control_hz")),
+    delay_ms: float = typer.Option(80.0, "--inference-delay-ms", help=fh(RC, "inference_delay_ms")),
+    weighting: str = typer.Option("exp", "--weighting", help=fh(RC, "weighting")),
+    m: float = typer.Option(0.8, "--buffer-m", help=fh(RC, "m")),
+    n_chunks: int = typer.Option(3, "--buffer-n", help=fh(RC, "n_chunks")),
+    fiducials: Optional[int] = typer.Option(None, "--fiducials", help=fh(RC, "fiducials")),
+    image_size: Optional[str] = typer.Option(None, "--image-size", metavar="WxH", help=fh(RC, "image_size")),
+    video: bool = typer.Option(False, "--video", help=fh(RC, "video")),
+    json_out: bool = JSON_OPT,
+) -> None:
+    """Deploy a trained policy in closed loop on the simulated rig, recording every trial."""
+    cfg = RC(run=run, out=out, trials=trials, seed=seed, workers=workers, drift=drift,
+             time_limit_s=time_limit, query_hz=query_hz, control_hz=control_hz,
+             inference_delay_ms=delay_ms, weighting=weighting, m=m, n_chunks=n_chunks,
+             fiducials=fiducials, image_size=parse_size(image_size), video=video)
+    with progress_bar(not json_out) as bar:
+        res = rollout_stage.run(cfg, bar)
+    if json_out:
+        return print_json(res)
+    rows = [[t["trial"], t["outcome"].get("success", False), t["outcome"].get("grasped", False),
+             t["outcome"].get("cause") or t.get("reason"), t["outcome"].get("completion_time_s")]
+            for t in res.trials]
+    console.print(table(f"{res.method}: {res.successes}/{len(res.trials)} full-task successes "
+                        f"-> {res.out}", ["trial", "success", "grasped", "outcome", "time s"], rows))
+
+
+@app.command()
+@command
+def evaluate(
+    run: Path = typer.Argument(..., help=fh(EC, "run"), show_default=False),
+    episodes: Optional[Path] = typer.Option(None, "--episodes", help=fh(EC, "episodes")),
+    rollouts: Optional[Path] = typer.Option(None, "--rollouts", help=fh(EC, "rollouts")),
+    query_hz: float = typer.Option(5.0, "--query-hz", help=fh(EC, "query_hz")),
+    weighting: str = typer.Option("exp", "--weighting", help=fh(EC, "weighting")),
+    m: float = typer.Option(0.8, "--buffer-m", help=fh(EC, "m")),
+    n_chunks: int = typer.Option(3, "--buffer-n", help=fh(EC, "n_chunks")),
+    all_episodes: bool = typer.Option(False, "--all-episodes", help=fh(EC, "all_episodes")),
+    json_out: bool = JSON_OPT,
+) -> None:
+    """Score a run offline against held-out expert episodes and/or its closed-loop rollouts."""
+    cfg = EC(run=run, episodes=episodes, rollouts=rollouts, query_hz=query_hz,
+             weighting=weighting, m=m, n_chunks=n_chunks, all_episodes=all_episodes)
+    with progress_bar(not json_out) as bar:
+        res = evaluate_stage.run(cfg, bar)
+    if json_out:
+        return print_json(res)
+    print_evaluation(res)
+
+
+def print_evaluation(res) -> None:
+    if res.offline:
+        a = res.offline["aggregate"]
+        rows = [[e["episode_id"], e["mse"], e["grasp_deviation_mm"], e["grasp_deviation_xy_mm"],
+                 e["grasp_deviation_z_mm"], e["grasping_latency_frames"]] for e in res.offline["episodes"]]
+        rows.append(["mean", a["mse"]["mean"], a["grasp_deviation_mm"]["mean"],
+                     a["grasp_deviation_xy_mm"]["mean"], a["grasp_deviation_z_mm"]["mean"],
+                     a["grasping_latency_frames"]["mean"]])
+        title = f"{res.method}: offline evaluation" + (" (IN-SAMPLE)" if res.offline["in_sample"] else "")
+        console.print(table(title, ["episode", "MSE", "grasp dev mm", "xy mm", "z mm", "latency frames"], rows))
+    if res.deployment:
+        t, ct = res.deployment["totals"], res.deployment["completion_time_s"]
+        console.print(table(f"{res.method}: deployment over {t['n']} trials",
+                            ["grasp", "reach", "full-task", "time median s", "IQR s"],
+                            [[f"{t['grasp']}/{t['n']}", f"{t['reach']}/{t['n']}", f"{t['success']}/{t['n']}",
+                              ct["median"], None if ct["q1"] is None else f"{ct['q1']:.1f}-{ct['q3']:.1f}"]]))
+    for p in res.written:
+        console.print(f"[dim]wrote {p}[/]")
+
+
+# -- failure-classify and report (stages/failure_classify.py, stages/report.py) --
+from rcmact_cli.stages import failure_classify as failure_stage  # noqa: E402
+
+FC = failure_stage.FailureConfig
+
+
+@app.command("failure-classify")
+@command
+def failure_classify(
+    rollouts: Path = typer.Argument(..., help=fh(FC, "rollouts"), show_default=False),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help=fh(FC, "out")),
+    slip_min: float = typer.Option(0.4, "--slip-min-mm", help=fh(FC, "slip_min_mm")),
+    slip_max: float = typer.Option(1.1, "--slip-max-mm", help=fh(FC, "slip_max_mm")),
+    vertical: float = typer.Option(20.0, "--vertical-deg", help=fh(FC, "vertical_deg")),
+    approach: float = typer.Option(1.0, "--approach-mm", help=fh(FC, "approach_mm")),
+    misreach_min: float = typer.Option(0.3, "--misreach-min-mm", help=fh(FC, "misreach_min_mm")),
+    misreach_max: float = typer.Option(0.8, "--misreach-max-mm", help=fh(FC, "misreach_max_mm")),
+    drift: float = typer.Option(0.2, "--drift-mm", help=fh(FC, "drift_mm")),
+    drop_yaw: float = typer.Option(10.0, "--drop-yaw-deg", help=fh(FC, "drop_yaw_deg")),
+    lift: float = typer.Option(0.2, "--lift-mm", help=fh(FC, "lift_mm")),
+    lost: float = typer.Option(0.3, "--lost-mm", help=fh(FC, "lost_mm")),
+    json_out: bool = JSON_OPT,
+) -> None:
+    """Label every failed rollout trial (slippage, mis-reach, drop, other) from its recorded data."""
+    cfg = FC(rollouts=rollouts, out=out, slip_min_mm=slip_min, slip_max_mm=slip_max,
+             vertical_deg=vertical, approach_mm=approach, misreach_min_mm=misreach_min,
+             misreach_max_mm=misreach_max, drift_mm=drift, drop_yaw_deg=drop_yaw, lift_mm=lift,
+             lost_mm=lost)
+    with progress_bar(not json_out) as bar:
+        res = failure_stage.run(cfg, bar)
+    if json_out:
+        return print_json(res)
+    console.print(table(f"{res.n_failed} failed of {res.n_trials} trials ({res.n_success} successes)",
+                        ["trial", "label", "evidence", "simulator cause", "agree"],
+                        [[t["trial"], t["label"], t["summary"], t["true_cause"], t["agree"]]
+                         for t in res.trials]))
+    conf = res.confusion
+    console.print(table(f"classifier vs simulator truth: agreement {conf['agreement']:.0%} "
+                        f"(rows: true class, columns: label)",
+                        ["true \\ label", *(failure_stage.SHORT[lab] for lab in conf["labels"])],
+                        [[failure_stage.SHORT[lab], *row] for lab, row in zip(conf["labels"], conf["matrix"])]))
+    console.print(f"[dim]wrote {res.out}[/]")
 
 
 def main() -> None:

@@ -53,6 +53,7 @@ ROLLOUTS_FORMAT = "rcmact-rollouts"
 SUCCESS, SLIPPAGE, MISREACH, DROP, OTHER = ("success", "grasp_slippage", "lateral_misreach",
                                             "post_grasp_drop", "other")
 LABELS = (SUCCESS, SLIPPAGE, MISREACH, DROP, OTHER)
+SHORT = {SUCCESS: "success", SLIPPAGE: "slippage", MISREACH: "mis-reach", DROP: "drop", OTHER: "other"}
 # The simulator's outcome causes (sim/grasp.py task_outcome) as the paper's modes: closing on
 # air above the wire is what the paper sees as slippage off the rim; a pad on or beside the
 # wire is the lateral mis-reach; a lifted ring slipping from an insecure grip is the drop.
