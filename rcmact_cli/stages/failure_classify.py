@@ -23,7 +23,9 @@ Definitions (defaults are the paper's numbers; docs/evaluation.md):
                         vertical through the scleral port, so "vertical" is the approach path)
   in-plane distance     tip to ring centre, in the ring plane
   jaws outside          the nearest wire point is not between the pads: |e_c| > h_open - r_wire
-                        (across the closing axis) or |e_w| > pad_width / 2 + r_wire
+                        (across the closing axis) or |e_w| > pad_width / 2 + r_wire; a mis-reach
+                        also needs the wire level with the pads, |e_s| <= pad_length / 2
+                        (e = wire point - tip in the tip frame; h_open = jaw half gap at closing)
   lifted / lost         the ring rose `lift_mm` above its rest height with the gripper closed,
                         then moved `lost_mm` away from the jaws before they opened
   grip orientation      in-plane angle between the closing axis and the rim's radial direction
@@ -295,7 +297,8 @@ def classify_trial(cfg: FailureConfig, g, trial: dict[str, Any]) -> dict[str, An
     if cfg.slip_min_mm <= h <= cfg.slip_max_mm and near_vertical:
         return {"label": SLIPPAGE, "evidence": ev,
                 "summary": f"closed {h:.2f} mm above the rim, {app_txt}"}
-    if h < cfg.slip_min_mm and cfg.misreach_min_mm <= rho <= cfg.misreach_max_mm and c["jaws_outside_annulus"]:
+    at_rim = abs(c["e_s_mm"]) <= g.pad_length / 2  # the wire is level with the pads
+    if at_rim and cfg.misreach_min_mm <= rho <= cfg.misreach_max_mm and c["jaws_outside_annulus"]:
         note = (f"; RCM drift {c['drift_at_closure_mm']:.2f} mm > {cfg.drift_mm:g} mm"
                 if c["drift_at_closure_mm"] > cfg.drift_mm else
                 f"; RCM drift {c['drift_at_closure_mm']:.2f} mm")
