@@ -1,0 +1,245 @@
+"""Evaluate: the paper's Table I metrics, offline and in deployment (Sec. IV-B).
+
+Offline (`--episodes`): on the run's held-out episodes, the policy is run along each expert
+episode's recorded observations, with the same query rate and action buffer as in
+deployment, and its executed action trajectory is compared with the expert's:
+  MSE        (1/T) sum_t ||a_pred,t - a_expert,t||^2 over the 5-D action, each dimension
+             divided by the training std (normalised units, eq. 5);
+  grasp deviation  ||p_policy - p_expert|| (mm) of the commanded tip position at each one's
+             grasp frame, the first frame its gripper command exceeds 0.5 (eq. 6), with its
+             in-plane (xy) and depth (z) parts;
+  grasping latency |t_policy,grasp - t_expert,grasp| in frames (eq. 7).
+Positions are compared in the frame of the episode file (C0 for calibrated episodes).
+
+Deployment (`--rollouts`): from the trial files' /truth: black-ring grasps, orange-ring
+reaches, full-task successes and completion time (median, IQR over successes).
+  reach: at some control step the tip is inside the orange ring's hole in plane
+         (centre distance < inner radius) and below the hover height (z < 1.5 mm above
+         the floor), with the black ring held or not (Table I caption: reach is counted
+         independently of grasp success).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+import h5py
+import numpy as np
+
+from rcmact_cli.core import formats as F
+from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
+from rcmact_cli.core.errors import ConfigError, InputError
+from rcmact_cli.stages.rollout import INDEX, ROLLOUTS_FORMAT, WEIGHTINGS, read_run
+
+STAGE = "evaluate"
+GRIP_CLOSED = 0.5
+REACH_MAX_Z_MM = 1.5
+METRICS = ("mse", "grasp_deviation_mm", "grasp_deviation_xy_mm", "grasp_deviation_z_mm",
+           "grasping_latency_frames")
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    run: Path = doc(help="Training run directory.")
+    episodes: Optional[Path] = doc(None, help="Episode directory for offline evaluation (the run's "
+                                              "held-out episodes are looked up in it).")
+    rollouts: Optional[Path] = doc(None, help="Rollout directory (rcmact simulate rollout) to score.")
+    query_hz: float = doc(5.0, help="Policy query rate in offline replay (as deployed).")
+    weighting: str = doc("exp", help="Buffer weighting: exp, act or none.")
+    m: float = doc(0.8, help="Buffer decay m.")
+    n_chunks: int = doc(3, help="Chunks kept in the buffer, N.")
+    all_episodes: bool = doc(False, help="Evaluate every episode found, not only the held-out "
+                                         "ones (flagged in-sample in the output).")
+
+    def __post_init__(self):
+        if self.episodes is None and self.rollouts is None:
+            raise ConfigError("episodes", None, "give --episodes DIR, --rollouts DIR, or both")
+        if self.weighting not in WEIGHTINGS:
+            raise ConfigError("weighting", self.weighting, f"use one of {', '.join(WEIGHTINGS)}")
+
+
+@dataclass
+class EvaluateResult:
+    run: Path
+    method: str
+    offline: Optional[dict] = None
+    deployment: Optional[dict] = None
+    written: list[Path] = field(default_factory=list)
+
+
+def stats(values: list[Optional[float]]) -> dict[str, Any]:
+    v = np.array([x for x in values if x is not None], float)
+    if len(v) == 0:
+        return {"mean": None, "median": None, "std": None, "min": None, "max": None, "n": 0,
+                "q1": None, "q3": None}
+    return {"mean": float(v.mean()), "median": float(np.median(v)), "std": float(v.std()),
+            "min": float(v.min()), "max": float(v.max()), "n": int(len(v)),
+            "q1": float(np.percentile(v, 25)), "q3": float(np.percentile(v, 75))}
+
+
+def grasp_frame(gripper: np.ndarray) -> Optional[int]:
+    """The first frame the gripper command closes (> 0.5), None if it never does."""
+    idx = np.flatnonzero(np.asarray(gripper) > GRIP_CLOSED)
+    return int(idx[0]) if len(idx) else None
+
+
+def episode_metrics(pred: np.ndarray, expert: np.ndarray, a_std: np.ndarray) -> dict[str, Any]:
+    """Table I offline metrics of one episode from (T, 5) predicted and expert actions."""
+    err = (pred - expert) / a_std  # (T, 5) normalised
+    out: dict[str, Any] = {"mse": float((err ** 2).sum(1).mean()), "frames": int(len(pred))}
+    ge, gp = grasp_frame(expert[:, 4]), grasp_frame(pred[:, 4])
+    out.update(expert_grasp_frame=ge, policy_grasp_frame=gp)
+    if ge is None or gp is None:
+        out.update({k: None for k in METRICS[1:]})
+        return out
+    delta = pred[gp, :3] - expert[ge, :3]
+    out.update(grasp_deviation_mm=float(np.linalg.norm(delta)),
+               grasp_deviation_xy_mm=float(np.linalg.norm(delta[:2])),
+               grasp_deviation_z_mm=float(abs(delta[2])), grasping_latency_frames=abs(gp - ge))
+    return out
+
+
+def replay_episode(policy, path: Path, progress: ProgressFn, task: str) -> dict[str, Any]:
+    """Run the policy along one recorded episode; returns its metrics."""
+    with F.open_h5(path, [F.SYNCED_FORMAT, F.CALIBRATED_FORMAT]) as f:
+        cams = json.loads(F.attr_str(f.attrs[F.A_CAMERAS]))
+        missing = [c for c in policy.cameras if c not in cams]
+        if missing:
+            raise InputError(f"episode lacks camera(s) {missing} the policy uses", path, F.A_CAMERAS)
+        rate = float(f.attrs[F.A_RATE_HZ])
+        if abs(rate - policy.rate_hz) > 1e-6:
+            raise InputError(f"episode is on a {rate:g} Hz grid, the policy was trained at "
+                             f"{policy.rate_hz:g} Hz", path, F.A_RATE_HZ)
+        s = int(f.attrs.get(F.A_TASK_START, 0))
+        qpos, expert = f[F.S_QPOS][s:], f[F.S_ACTION][s:]
+        images = {c: f[F.image_key(c)] for c in policy.cameras}
+        policy.reset(None)  # the file's own frame: C0 for calibrated, robot for synced files
+        pred = np.empty_like(expert)
+        for i in range(len(qpos)):
+            obs = {"qpos": qpos[i], "images": {c: images[c][s + i] for c in policy.cameras}}
+            pred[i] = policy.act(obs, i / rate)
+            if i % 50 == 0:
+                progress(task, i, len(qpos))
+        row = episode_metrics(pred, expert, policy.a_std)
+        row.update(episode_id=F.episode_id(f), file=str(path))
+        return row
+
+
+def evaluate_offline(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -> dict[str, Any]:
+    from rcmact_cli.policy.runtime import Policy
+
+    run_cfg = info["config"]
+    files = {}
+    for p in F.list_h5(cfg.episodes, "episodes"):
+        with F.open_h5(p, [F.SYNCED_FORMAT, F.CALIBRATED_FORMAT]) as f:
+            files[F.episode_id(f)] = p
+    split = run_cfg.get("split", {})
+    held_out = list(split.get("test") or [])
+    in_sample = False
+    if cfg.all_episodes:
+        chosen = sorted(files)
+        in_sample = bool(set(chosen) & set(split.get("train", [])))
+    else:
+        if not held_out:
+            held_out = list(split.get("val") or [])
+        chosen = [e for e in held_out if e in files]
+        if not chosen:
+            raise InputError(f"none of the run's held-out episodes {held_out} is in this directory "
+                             "(use --all-episodes to evaluate in-sample)", cfg.episodes)
+    policy = Policy.load(info["checkpoint"], query_hz=cfg.query_hz, weighting=cfg.weighting,
+                         m=cfg.m, n_chunks=cfg.n_chunks)
+    rows = [replay_episode(policy, files[e], progress, f"offline {k + 1}/{len(chosen)} {e}")
+            for k, e in enumerate(chosen)]
+    agg = {k: stats([r[k] for r in rows]) for k in METRICS}
+    return {F.A_FORMAT: "rcmact-eval-offline", F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
+            "run": str(cfg.run), "method": run_cfg.get("method"),
+            "checkpoint": F.input_record(info["checkpoint"]),
+            "buffer": {"weighting": cfg.weighting, "m": cfg.m, "n_chunks": cfg.n_chunks},
+            "query_hz": cfg.query_hz, "fiducials": info["fiducials"],
+            "chunk": run_cfg.get("policy", {}).get("chunk"), "in_sample": in_sample,
+            "n_no_grasp": sum(r["policy_grasp_frame"] is None for r in rows),
+            "inputs": [F.input_record(files[e]) for e in chosen],
+            "episodes": rows, "aggregate": agg}
+
+
+def reached_orange(truth: dict[str, np.ndarray], orange_inner_radius: float) -> bool:
+    tip, orange = truth["tip"], truth["rings/orange/pos"]
+    inside = np.hypot(*(tip[:, :2] - orange[:, :2]).T) < orange_inner_radius
+    return bool((inside & (tip[:, 2] < REACH_MAX_Z_MM)).any())
+
+
+def score_trial(path: Path) -> dict[str, Any]:
+    """Deployment columns of one recorded trial, from its /truth."""
+    from rcmact_cli.sim.recorder import read_truth
+
+    with F.open_h5(path, [F.RAW_FORMAT]) as f:
+        if F.TRUTH not in f:
+            raise InputError("has no /truth group: not a simulated rollout", path, "/truth")
+        truth = read_truth(f)
+        geometry = json.loads(F.attr_str(f[F.PHANTOM].attrs.get("geometry", "null")) or "null")
+    outcome = truth.get("outcome", {})
+    r_orange = _orange_inner_radius(geometry)
+    return {"grasped": bool(outcome.get("grasped")), "reached": reached_orange(truth, r_orange),
+            "success": bool(outcome.get("success")), "cause": outcome.get("cause"),
+            "completion_time_s": outcome.get("completion_time_s")}
+
+
+def _orange_inner_radius(geometry: Optional[dict]) -> float:
+    if geometry and "orange_ring" in geometry:
+        return geometry["orange_ring"]["inner_diameter_mm"] / 2
+    from rcmact_cli.sim.scene import PhantomGeometry
+
+    return PhantomGeometry().orange.inner_diameter / 2
+
+
+def evaluate_deployment(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -> dict[str, Any]:
+    index = F.read_json(cfg.rollouts / INDEX, "rollouts index (rollouts.json)")
+    if index.get(F.A_FORMAT) != ROLLOUTS_FORMAT:
+        raise InputError(f"format is {index.get(F.A_FORMAT)!r}, expected {ROLLOUTS_FORMAT!r}",
+                         cfg.rollouts / INDEX, F.A_FORMAT)
+    if info["phantom_id"] and index.get("phantom_id") and index["phantom_id"] != info["phantom_id"]:
+        raise InputError(f"rollouts come from phantom {index['phantom_id']}, the run was trained on "
+                         f"phantom {info['phantom_id']}", cfg.rollouts / INDEX, "phantom_id")
+    trials = []
+    for k, t in enumerate(index["trials"]):
+        progress("score rollouts", k, len(index["trials"]))
+        row = {"trial": t["trial"], "file": t.get("file"), "seed": t.get("seed"),
+               "crashed": bool(t.get("crashed")), "reason": t.get("reason")}
+        if t.get("crashed") or not t.get("file"):
+            row.update(grasped=False, reached=False, success=False, completion_time_s=None,
+                       cause="crashed")
+        else:
+            row.update(score_trial(cfg.rollouts / t["file"]))
+        trials.append(row)
+    rconf = index.get(F.A_CONFIG, {})
+    times = [t["completion_time_s"] for t in trials if t["success"]]
+    return {F.A_FORMAT: "rcmact-eval-deployment", F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
+            "run": str(cfg.run), "method": info["config"].get("method"), "rollouts": str(cfg.rollouts),
+            "buffer": {"weighting": rconf.get("weighting"), "m": rconf.get("m"),
+                       "n_chunks": rconf.get("n_chunks")},
+            "fiducials": rconf.get("fiducials") or info["fiducials"], "drift": bool(rconf.get("drift")),
+            "chunk": info["config"].get("policy", {}).get("chunk"),
+            "n_trials": len(trials), "trials": trials,
+            "totals": {"grasp": sum(t["grasped"] for t in trials),
+                       "reach": sum(t["reached"] for t in trials),
+                       "success": sum(t["success"] for t in trials), "n": len(trials)},
+            "completion_time_s": {k: stats(times)[k] for k in ("median", "q1", "q3", "n")}}
+
+
+def run(cfg: EvaluateConfig, progress: Optional[ProgressFn] = None) -> EvaluateResult:
+    """Score the run offline and/or in deployment; write RUN/eval/*.json."""
+    progress = progress_or_default(progress)
+    info = read_run(cfg.run)
+    res = EvaluateResult(run=cfg.run, method=info["config"].get("method", "?"))
+    if cfg.episodes is not None:
+        res.offline = evaluate_offline(cfg, info, progress)
+        F.write_json(cfg.run / "eval" / "offline.json", res.offline)
+        res.written.append(cfg.run / "eval" / "offline.json")
+    if cfg.rollouts is not None:
+        res.deployment = evaluate_deployment(cfg, info, progress)
+        F.write_json(cfg.run / "eval" / "deployment.json", res.deployment)
+        res.written.append(cfg.run / "eval" / "deployment.json")
+    return res
