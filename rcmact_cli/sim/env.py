@@ -24,6 +24,7 @@ from rcmact_cli.sim.grasp import GraspCheck, GraspRules, check_closure, quat_to_
 
 HOME_C0 = np.array([-1.0, 0.0, 3.0])  # tip rest point in C0 between phases (mm)
 EPOCH_NS = 1_700_000_000_000_000_000  # recordings start near this wall-clock time
+PHANTOM_STIFFNESS = 50.0  # mN/mm, contact force model of the phantom surfaces
 
 
 @dataclass(frozen=True)
@@ -34,7 +35,7 @@ class EnvConfig:
     image_height: int = doc(96, "Rendered image height (px).")
     render: bool = doc(True, "Render the cameras (off: physics only, no images).")
     control_hz: float = doc(60.0, "Control and proprioception rate (Hz).")
-    substeps: int = doc(4, "Physics steps per control period (dt = 1 / (control_hz * substeps)).")
+    substeps: int = doc(12, "Physics steps per control period (dt = 1 / (control_hz * substeps)).")
     camera_hz: float = doc(30.0, "Camera frame rate (Hz).")
     camera_jitter_ms: float = doc(1.5, "Std of each camera's timestamp jitter (ms).")
     camera_drop_prob: float = doc(0.01, "Probability that a camera drops a frame.")
@@ -174,7 +175,7 @@ class EyeSimEnv:
         self.max_lift = 0.0
         self.fiducials_measured: dict[int, tuple[np.ndarray, int]] = {}
         self.motion_scale = 1 / 30  # set by whoever drives the episode through a hand device
-        self.model.body_gravcomp[:] = 0.0
+        self.model.body_gravcomp[[self._ring_body[r] for r in S.RINGS]] = 1e-12
         self._cam_next = {c: float(rng.uniform(0, 1 / cfg.camera_hz)) for c in self.g.cameras}
         self._cam_k = {c: 0 for c in self.g.cameras}
         self._latest: dict[str, np.ndarray] = {}
@@ -240,7 +241,6 @@ class EyeSimEnv:
         cmd = self.ctrl.update(np.asarray(target, float))
         q_prev = self._joints
         q_new = self._joint_vector(cmd)
-        self._floor_near = True
         if self._physics_needed():
             # Rings in motion: integrate them while the joints sweep linearly to q_new.
             self._set_joints(q_prev, (q_new - q_prev) / self.dt_ctrl)
@@ -255,14 +255,11 @@ class EyeSimEnv:
         else:
             # Both rings rest and nothing can touch them (instrument-ring contact is the
             # grasp model's): physics would leave them where they are, so only the
-            # kinematic instrument moves; contact forces are solved only near the floor.
+            # kinematic instrument moves.
             self._joints = q_new
             self._set_joints(q_new, np.zeros(6))
             if self.grasp is not None:
                 self._carry(q_new, q_new)
-            self._floor_near = bool(self.tip_pose_c0()[0][2] < self.g.pad_length + 0.2)
-            if self._floor_near:
-                mj.mj_forward(m, d_)
         self.t += self.dt_ctrl
         self.step_index += 1
         event = self._grasp_logic(q_prev, q_new)
@@ -314,6 +311,13 @@ class EyeSimEnv:
         pb, Rb = self.tip_pose_c0(qb)
         Rl, pl = gr["R_rel"], gr["p_rel"]
         ra, rRa = pa + Ra @ pl, Ra @ Rl
+        # The held ring tilts with the shaft as the tip pivots about the RCM. If that would
+        # push its rim into the floor, the floor wins: the ring slides up in the grip.
+        spec = gr["spec"]
+        low = ra[2] - spec.centre_radius * np.sqrt(max(0.0, 1 - rRa[2, 2] ** 2)) - spec.wire_diameter / 2
+        if low < 0:
+            ra = ra + np.array([0.0, 0.0, -low])
+            gr["p_rel"] = pl = Ra.T @ (ra - pa)
         rb, rRb = pb + Rb @ pl, Rb @ Rl
         q = self._ring_q[gr["ring"]]
         v = self._ring_v[gr["ring"]]
@@ -364,7 +368,7 @@ class EyeSimEnv:
     def _release(self, kind: str, lift: float) -> dict[str, Any]:
         v = self._ring_v["black"]
         self.data.qvel[v:v + 6] = 0.0
-        self.model.body_gravcomp[self._ring_body["black"]] = 0.0
+        self.model.body_gravcomp[self._ring_body["black"]] = 1e-12
         self.grasp = None
         self._joints = self._joint_vector(self.ctrl.cmd)
         self._set_joints(self._joints, np.zeros(6))
@@ -384,33 +388,35 @@ class EyeSimEnv:
         return float(np.linalg.norm(v - (v @ u) * u))
 
     def _contacts(self) -> dict[str, float]:
-        """Instrument contacts with the retina floor (MuJoCo) and the inner wall (analytic)."""
-        d_, m = self.data, self.model
-        cnt, depth, force = 0, 0.0, 0.0
-        if self._floor_near and d_.ncon:
-            geoms = d_.contact.geom[:d_.ncon]  # (ncon, 2)
-            tool = np.isin(geoms, self._tool_array).any(1) & (geoms == self._floor).any(1)
-            f6 = np.zeros(6)
-            for i in np.flatnonzero(tool):
-                cnt += 1
-                depth = max(depth, -float(d_.contact.dist[i]))
-                self.mj.mj_contactForce(m, d_, int(i), f6)
-                force += abs(float(f6[0]))
-        # Inner wall: the pad corners against the sphere (the wall is visual-only in MuJoCo).
-        tip, R = self.tip_pose_c0()
+        """Instrument contacts with the retina floor and the inner wall, per step.
+
+        The instrument is kinematic and collides with nothing in MuJoCo, so contact is
+        measured on the geometry: the 16 pad-box corners and the shaft's distal end
+        against the floor plane z = 0 and the inner sphere. Depth in mm; force from a
+        compliant phantom surface of PHANTOM_STIFFNESS mN/mm (an estimate for a
+        silicone phantom, not a measurement), summed over touching points.
+        """
         g = self.g
-        wc, wd = 0, 0.0
-        h = self._joints[4] + g.pad_thickness
-        for sc in (-1, 1):
-            for ss in (-1, 1):
-                p = tip + R[:, 0] * sc * h + R[:, 2] * ss * g.pad_length / 2
-                pen = float(np.linalg.norm(p - g.eye_centre)) - g.eye_inner_radius
-                if pen > 0:
-                    wc += 1
-                    wd = max(wd, pen)
-        # Wall force: a stiff phantom wall, 50 mN/mm (documented estimate; no wall physics).
-        return {"floor_count": cnt, "floor_depth": depth, "floor_force": force,
-                "wall_count": wc, "wall_depth": wd, "wall_force": 50.0 * wd}
+        tip, R = self.tip_pose_c0()
+        h = self._joints[4]
+        c, w, s = R[:, 0], R[:, 1], R[:, 2]
+        pts = [tip - s * (g.pad_length / 2 + 0.05) - g.shaft_radius * np.array([0, 0, 1.0])]
+        for side in (-1, 1):
+            for dc in (0.0, g.pad_thickness):
+                for dw in (-1, 1):
+                    for ds in (-1, 1):
+                        pts.append(tip + c * side * (h + dc) + w * dw * g.pad_width / 2
+                                   + s * ds * g.pad_length / 2)
+        P = np.array(pts)  # (17, 3)
+        floor_pen = np.maximum(0.0, -P[:, 2])
+        wall_pen = np.maximum(0.0, np.linalg.norm(P - g.eye_centre, axis=1) - g.eye_inner_radius)
+        out = {}
+        for name, pen in (("floor", floor_pen), ("wall", wall_pen)):
+            touching = pen > 0
+            out[f"{name}_count"] = int(touching.sum())
+            out[f"{name}_depth"] = float(pen.max())
+            out[f"{name}_force"] = float(PHANTOM_STIFFNESS * pen.sum())
+        return out
 
     def qpos_robot(self) -> np.ndarray:
         """The proprioceptive state: forward kinematics in the robot frame."""

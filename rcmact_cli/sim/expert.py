@@ -34,7 +34,7 @@ class ExpertConfig:
     place_noise_mm: float = doc(0.08, "Std of the placement error over the orange ring (mm).")
     hover_height_mm: float = doc(2.5, "Tip height for approach, lift and carry (mm above the floor).")
     grasp_clearance_mm: float = doc(0.05, "Tip height above the wire centre at the grasp (mm).")
-    release_height_mm: float = doc(0.3, "Height of the ring above the floor at release (mm).")
+    release_height_mm: float = doc(0.05, "Tip height above the grasp height at release; the ring is set down on the floor first (mm).")
     fiducial_noise_mm: float = doc(0.01, "Std of the fiducial touch measurement per axis (mm).")
 
 

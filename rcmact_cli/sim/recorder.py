@@ -7,7 +7,7 @@ holds what only a simulator knows, per control step (C0, mm):
   t_ns (T,), R (T,3,3), d (T,3)        robot/eye transform (drift trajectory)
   tip (T,3), grasped (T,) int8, rcm_error (T,) mm
   rings/<name>/pos (T,3), rings/<name>/quat (T,4) wxyz
-  contacts/<floor|wall>_<count|depth|force> (T,)   depth mm, force mN (g mm/s^2 / 1000)
+  contacts/<floor|wall>_<count|depth|force> (T,)   depth mm, force mN (stiffness model)
   attrs: R0, d0, outcome (JSON), events (JSON), plan (JSON), seed (JSON)
 """
 
@@ -141,8 +141,8 @@ class Recorder:
             _ds(f, f"{F.TRUTH}/contacts/{k}", np.asarray(T[k], np.int32))
         for k in ("floor_depth", "wall_depth"):
             _ds(f, f"{F.TRUTH}/contacts/{k}", np.asarray(T[k], np.float64))
-        for k in ("floor_force", "wall_force"):  # g mm/s^2 -> mN
-            _ds(f, f"{F.TRUTH}/contacts/{k}", np.asarray(T[k], np.float64) / 1000.0)
+        for k in ("floor_force", "wall_force"):  # mN
+            _ds(f, f"{F.TRUTH}/contacts/{k}", np.asarray(T[k], np.float64))
         tr.attrs["R0"] = env.R0
         tr.attrs["d0"] = env.d0
         tr.attrs["drift"] = bool(env.drift)

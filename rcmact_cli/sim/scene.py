@@ -162,7 +162,9 @@ def _torus_mesh(ring: RingSpec, n_major: int = 48, n_minor: int = 8) -> str:
 def _ring_xml(ring: RingSpec, collide_segments: int) -> str:
     """A free ring body: a visual torus mesh and a collision polygon of capsules."""
     rc, rw = ring.centre_radius, ring.wire_diameter / 2
-    lines = [f'<body name="{ring.name}" pos="0 0 {rw:.6g}">', f'  <freejoint name="{ring.name}"/>',
+    # gravcomp: a nonzero value at compile time makes MuJoCo keep its gravity-compensation
+    # pass, so the simulator can switch it to 1 at run time while the ring is held.
+    lines = [f'<body name="{ring.name}" pos="0 0 {rw:.6g}" gravcomp="1e-12">', f'  <freejoint name="{ring.name}"/>',
              f'  <geom name="{ring.name}_vis" type="mesh" mesh="{ring.name}_torus" class="ringvis" '
              f'rgba="{_f(ring.rgba)}"/>']
     ang = np.linspace(0, 2 * np.pi, collide_segments + 1)
@@ -207,12 +209,16 @@ def build_mjcf(g: PhantomGeometry, width: int = 128, height: int = 96,
     half_gap = g.jaw_opening / 2
     pad = f'size="{g.pad_thickness / 2:.6g} {g.pad_width / 2:.6g} {g.pad_length / 2:.6g}"'
     # Contact settings (docs/simulator.md, reference notes sec. 1): solref >= 2 dt, a
-    # 10 um compliant layer, elliptic cones. Instrument-ring contacts are excluded
-    # (contype/conaffinity bits): the geometric grasp model in sim/grasp.py replaces them.
+    # 10 um compliant layer, elliptic cones. impratio stays 1: nothing is pinched by
+    # physics, and impratio 10 made a ring landing on its edge gain ~100 mm/s in one
+    # step in 2 of 60 expert episodes (measured). Instrument-ring contacts are excluded
+    # The instrument collides with nothing in MuJoCo: it is kinematic (a stiff position-
+    # controlled robot), jaw-ring contact is the grasp model's (sim/grasp.py), and its
+    # contacts with floor and wall are measured analytically (env._contacts).
     return f"""<mujoco model="rcmact_eye_phantom">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{timestep:.9g}" gravity="0 0 -9810" integrator="implicitfast" cone="elliptic"
-          impratio="10" iterations="30" ls_iterations="20"/>
+          impratio="1" iterations="30" ls_iterations="20"/>
   <size memory="8M"/>
   <statistic extent="30" center="0 0 6"/>
   <visual>
@@ -227,7 +233,7 @@ def build_mjcf(g: PhantomGeometry, width: int = 128, height: int = 96,
     <default class="ringvis"><geom contype="0" conaffinity="0" group="1" mass="0"/></default>
     <default class="ringcol"><geom type="capsule" contype="1" conaffinity="1" group="3" density="0.0078"
                                    rgba="0 0 0 0"/></default>
-    <default class="tool"><geom contype="2" conaffinity="0" group="2" density="0.008"/></default>
+    <default class="tool"><geom contype="0" conaffinity="0" group="2" density="0.008"/></default>
   </default>
   <asset>
     <mesh name="wall" vertex="{verts}" face="{faces}"/>
@@ -240,7 +246,7 @@ def build_mjcf(g: PhantomGeometry, width: int = 128, height: int = 96,
   <worldbody>
     <light name="microscope" pos="0 0 60" dir="0 0 -1" castshadow="false" diffuse="0.5 0.5 0.5"/>
     <geom name="{FLOOR_GEOM}" type="plane" size="{g.floor_radius:.6g} {g.floor_radius:.6g} 0.1"
-          contype="1" conaffinity="3" rgba="0 0 0 0" group="3"/>
+          contype="1" conaffinity="1" rgba="0 0 0 0" group="3"/>
     <geom name="retina" type="cylinder" pos="0 0 -0.05" size="{g.floor_radius:.6g} 0.05"
           class="visual" material="retina"/>
     <geom name="wall" type="mesh" mesh="wall" class="visual" rgba="0.92 0.85 0.8 1"/>

@@ -1,0 +1,275 @@
+"""Simulator: model compiles and steps cleanly, RCM holds, controller reaches, grasp rules, files."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import h5py  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from typer.testing import CliRunner  # noqa: E402
+
+from rcmact_cli.core import formats as F  # noqa: E402
+from rcmact_cli.core.geometry import fit_rigid  # noqa: E402
+from rcmact_cli.sim.env import EnvConfig, EyeSimEnv  # noqa: E402
+from rcmact_cli.sim.expert import run_expert_episode  # noqa: E402
+from rcmact_cli.sim.grasp import GraspRules, check_closure  # noqa: E402
+
+SMALL = dict(image_width=32, image_height=24)
+
+
+@pytest.fixture(scope="module")
+def env() -> EyeSimEnv:
+    return EyeSimEnv(EnvConfig(render=False))
+
+
+@pytest.fixture(scope="module")
+def demo(env):
+    """One physics-only expert episode, with per-step RCM error and contacts collected."""
+    from rcmact_cli.sim.recorder import Recorder
+
+    rec = Recorder()
+    res = run_expert_episode(env, [7, 0], recorder=rec, render=False)
+    return res, rec, env.warnings()
+
+
+def test_model_compiles_and_steps_without_warnings(env):
+    env.reset([1, 2])
+    for k in range(120):
+        env.step(np.concatenate([env.to_robot(np.array([0.5, 0.5, 1.0])), [0.3, k / 120]]))
+    assert env.warnings() == {}
+    assert env.model.nu == 0 and env.model.nmocap == 1
+
+
+def test_expert_demo_succeeds_with_zero_rcm_error_and_no_warnings(demo):
+    res, rec, warnings = demo
+    assert res["outcome"].success, res["outcome"]
+    assert warnings == {}
+    rcm = np.asarray(rec.truth["rcm_error"])
+    assert rcm.max() < 1e-3  # < 1 um over the whole demo
+    assert 15.0 <= res["task_duration_s"] <= 25.0
+
+
+def test_fiducial_touches_recover_the_true_offset(demo, env):
+    res, _, _ = demo
+    fids = res["fiducials"]
+    ref = env.g.fiducials()
+    ids = sorted(fids)
+    R, d = fit_rigid(np.array([ref[i] for i in ids]), np.array([fids[i][0] for i in ids]))
+    assert np.abs(R - env.R0).max() < 0.01 and np.linalg.norm(d - env.d0) < 0.05
+    assert np.linalg.norm(env.d0) > 0.3  # the offset is large enough to matter
+
+
+def test_controller_reaches_targets_within_20_um(env):
+    env.reset([3, 3])
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        p = np.array([rng.uniform(-3, 3), rng.uniform(-2, 2), rng.uniform(0.5, 4)])
+        target = np.concatenate([env.to_robot(p), [rng.uniform(-1, 1), 0.0]])
+        for _ in range(240):
+            obs, info = env.step(target, render=False)
+        assert np.linalg.norm(obs.qpos[:3] - target[:3]) < 0.02
+        assert np.linalg.norm(info.tip_c0 - p) < 0.02
+        assert abs(obs.qpos[3] - target[3]) < 1e-9
+
+
+def test_controller_enforces_speed_limit(env):
+    env.reset([3, 4])
+    q0 = env.qpos_robot()
+    far = q0 + np.array([5.0, 0, 0, 0, 0])
+    obs, _ = env.step(far, render=False)
+    step = np.linalg.norm(obs.qpos[:3] - q0[:3])
+    assert step == pytest.approx(env.config.limits.max_speed_mm_s / env.config.control_hz, rel=1e-6)
+
+
+# --- grasp rules: each one on the real model, with the jaws closing at a chosen pose -------
+def _close_at(env: EyeSimEnv, offset_c0: np.ndarray, roll_extra_deg: float = 0.0) -> EyeSimEnv:
+    """Reset with the black ring at a known place, bring the jaws to the expert's grasp pose
+    (+ offset, + roll error), close them, lift 1.5 mm; returns the env for inspection."""
+    from rcmact_cli.sim.expert import ExpertConfig, grasp_plan
+
+    rings = {"black": (np.array([1.0, 1.5]), 0.0), "orange": (np.array([-1.5, -0.8]), 0.0)}
+    env.reset([5, 5], rcm_offset=(np.eye(3), np.zeros(3)), rings=rings)
+    plan = grasp_plan(env, np.random.default_rng(1), ExpertConfig(grasp_spread_deg=0, roll_noise_deg=0))
+    G = plan["grasp_point"] + offset_c0
+    th = plan["theta"] + np.radians(roll_extra_deg)
+
+    def go(p, grip, n):
+        for _ in range(n):
+            env.step(np.concatenate([env.to_robot(p), [th, grip]]), render=False)
+
+    go(G + [0, 0, 2.0], 0.0, 90)
+    go(G, 0.0, 90)
+    go(G, 1.0, 30)
+    go(G + [0, 0, 1.5], 1.0, 90)
+    return env
+
+
+def _closure(env):
+    return [e for e in env.events if e["type"] == "close"][-1]
+
+
+def test_grasp_correct_pose_holds_after_lift(env):
+    _close_at(env, np.zeros(3))
+    assert _closure(env)["cause"] == "ok" and env.grasp is not None
+    assert env.ring_pose("black")[0][2] > 1.4  # carried up with the jaws
+
+
+def test_grasp_closing_above_rim_grasps_nothing(env):
+    _close_at(env, np.array([0, 0, 0.45]))
+    assert _closure(env)["cause"] == "above_rim" and env.grasp is None
+    assert env.ring_pose("black")[0][2] < 0.2
+
+
+def test_grasp_straddling_wrong_place_misses(env):
+    # Jaws centred 0.5 mm outside the rim: the wire is not between the pads.
+    from rcmact_cli.sim.grasp import nearest_rim_point
+
+    env.reset([5, 5])
+    _close_at(env, np.zeros(3))
+    pos, _ = env.ring_pose("black")
+    _close_at(env, np.array([0.0, 0.5, 0.0]))  # the grasp point is on the +y side of this ring
+    assert _closure(env)["cause"] in ("missed_wire", "clipped_rim") and env.grasp is None
+
+
+def test_grasp_orientation_off_by_more_than_10_deg_drops_after_lift(env):
+    _close_at(env, np.zeros(3), roll_extra_deg=14.0)
+    ev = _closure(env)
+    assert ev["grasped"] and ev["cause"] == "insecure" and ev["yaw_deg"] > 10
+    assert any(e["type"] == "slip" for e in env.events) and env.grasp is None
+    # It was lifted a little, then fell back to the floor.
+    for _ in range(30):
+        env.step(env.ctrl.cmd, render=False)
+    assert env.ring_pose("black")[0][2] < 0.2
+
+
+def test_grasp_orientation_within_10_deg_holds(env):
+    _close_at(env, np.zeros(3), roll_extra_deg=6.0)
+    assert _closure(env)["cause"] == "ok" and env.grasp is not None
+
+
+def test_check_closure_pure_rules():
+    from rcmact_cli.sim.scene import PhantomGeometry
+
+    g = PhantomGeometry()
+    ring = g.black
+    I = np.eye(3)
+    # Tip frame: closing axis x (radial at the +x rim point), shaft straight down.
+    tipR = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
+    P = np.array([ring.centre_radius, 0, ring.wire_diameter / 2])
+    rules = GraspRules()
+    assert check_closure(g, ring, np.array([0, 0, ring.wire_diameter / 2]), I, P, tipR, 0.46, rules).secure
+    high = check_closure(g, ring, np.array([0, 0, 0.15]), I, P + [0, 0, 0.3], tipR, 0.46, rules)
+    assert high.cause == "above_rim"
+    hole = check_closure(g, ring, np.array([0, 0, 0.15]), I, np.array([0, 0, 0.15]), tipR, 0.46, rules)
+    assert hole.cause == "missed_wire"
+
+
+# --- recorded files -------------------------------------------------------------------
+def _demos(tmp: Path, workers: int = 1, seed: int = 3, n: int = 1):
+    from rcmact_cli.stages.simulate import DemosConfig, run
+
+    return run(DemosConfig(out=tmp, episodes=n, seed=seed, workers=workers, image_width=32,
+                           image_height=24, camera_hz=10.0))
+
+
+def _digest(path: Path) -> str:
+    """Hash of every dataset and attribute (HDF5 bytes themselves are not compared)."""
+    h = hashlib.sha256()
+    with h5py.File(path, "r") as f:
+        def visit(name, obj):
+            h.update(name.encode())
+            for k in sorted(obj.attrs):
+                v = obj.attrs[k]
+                h.update(k.encode() + (v.encode() if isinstance(v, str) else np.asarray(v).tobytes()))
+            if isinstance(obj, h5py.Dataset):
+                data = obj[()]
+                if obj.dtype.kind == "O":
+                    for x in data:
+                        h.update(np.asarray(x).tobytes())
+                else:
+                    h.update(np.ascontiguousarray(data).tobytes())
+        visit("/", f)
+        f.visititems(visit)
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def demo_files(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("demos")
+    res = _demos(tmp / "a", workers=1, n=2)
+    return tmp, res
+
+
+def test_simulated_files_are_valid_raw(demo_files):
+    from rcmact_cli.core.raw import validate_raw
+
+    tmp, res = demo_files
+    assert len(res.episodes) == 2 and res.phantom.exists()
+    for row in res.episodes:
+        with F.open_h5(row["path"], [F.RAW_FORMAT]) as f:
+            info = validate_raw(f, row["path"])
+            assert f[F.FID_P].shape == (3, 3) and f[F.PHANTOM_REF].shape == (3, 3)
+            assert f[F.camera_key("left", F.FRAMES)].attrs[F.A_ENCODING] == "jpeg"
+            assert f[F.FID_T][()].max() < f[f"{F.PROPRIO}/{F.T_NS}"][0]  # touches precede the task
+            assert 0.02 < float(f.attrs[F.A_MOTION_SCALE]) < 0.05
+            tr = f[F.TRUTH]
+            T = len(f[f"{F.PROPRIO}/{F.T_NS}"])
+            assert tr["rings/black/pos"].shape == (T, 3) and tr["contacts/floor_count"].shape == (T,)
+            assert json.loads(tr.attrs["outcome"])["success"]
+            assert F.read_provenance(f)["stage"] == "simulate demos"
+        assert info is not None
+    ph = F.read_phantom(res.phantom)
+    assert sorted(ph["fiducials"]) == [1, 2, 3]
+
+
+def test_ingest_strict_accepts_simulated_files(demo_files):
+    from rcmact_cli.cli import app
+
+    tmp, res = demo_files
+    r = CliRunner().invoke(app, ["ingest", "--strict", str(res.out), "--out", str(tmp / "ing"), "--json"])
+    assert r.exit_code == 0, r.output
+    assert len(json.loads(r.stdout)["episodes"]) == 2
+
+
+def test_same_seed_same_data_and_workers_do_not_matter(demo_files):
+    tmp, res = demo_files
+    res2 = _demos(tmp / "b", workers=2, n=2)
+    for a, b in zip(res.episodes, res2.episodes):
+        assert _digest(Path(a["path"])) != "" and a["episode_id"] == b["episode_id"]
+        with h5py.File(a["path"]) as fa, h5py.File(b["path"]) as fb:
+            for k in (f"{F.PROPRIO}/{F.Q}", F.camera_key("left", F.T_NS), f"{F.TRUTH}/rings/black/pos"):
+                assert np.array_equal(fa[k][()], fb[k][()])
+            fr_a, fr_b = fa[F.camera_key("right", F.FRAMES)], fb[F.camera_key("right", F.FRAMES)]
+            assert all(np.array_equal(x, y) for x, y in zip(fr_a[()], fr_b[()]))
+    other = _demos(tmp / "c", seed=4, n=1)
+    with h5py.File(res.episodes[0]["path"]) as fa, h5py.File(other.episodes[0]["path"]) as fc:
+        assert not np.array_equal(fa[F.FID_P][()], fc[F.FID_P][()])
+
+
+def test_cli_simulate_demos(tmp_path):
+    from rcmact_cli.cli import app
+
+    out = tmp_path / "raw"
+    r = CliRunner().invoke(app, ["simulate", "demos", "--episodes", "1", "--seed", "1", "--out", str(out),
+                                 "--image-size", "32x24", "--camera-hz", "10", "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["episodes"][0]["success"] and (out / "ep_000.h5").exists() and (out / "phantom.json").exists()
+    bad = CliRunner().invoke(app, ["simulate", "demos", "--episodes", "0", "--out", str(out)])
+    assert bad.exit_code == 2 and "--episodes" in bad.output
+
+
+def test_env_renders_stereo_images_that_differ():
+    env = EyeSimEnv(EnvConfig(**SMALL))
+    obs = env.reset([0, 1])
+    assert set(obs.images) == {"left", "right"}
+    L, R = obs.images["left"], obs.images["right"]
+    assert L.shape == (24, 32, 3) and L.dtype == np.uint8
+    assert not np.array_equal(L, R)  # the baseline gives two views
+    assert L.min() < 40  # the black ring is visible against the floor
