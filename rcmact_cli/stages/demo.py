@@ -1,0 +1,127 @@
+"""Demo: the whole chain, each stage's files kept under one output folder.
+
+  quick (default, `make demo`): ingest -> sync -> calibrate -> train (a short budget) ->
+        evaluate offline -> closed-loop rollouts -> failure-classify -> report, on the raw
+        episodes given (sample_data/); minutes on a 2-core CPU. The policy is undertrained:
+        the quick preset shows the chain, not the paper's numbers.
+  full: first simulates 30 expert demonstrations, then trains RCM-ACT with chunk 90 for the
+        cpu preset's full budget on a 5-fold split and runs 20 closed-loop trials: the
+        reproduction recorded in docs/results.md.
+
+Every stage is called through its own `run(config)`, exactly as its command would.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
+from rcmact_cli.core.errors import ConfigError
+
+STAGES = ("simulate", "ingest", "sync", "calibrate", "train", "evaluate-offline", "rollout",
+          "evaluate-deployment", "failure-classify", "report")
+
+
+@dataclass(frozen=True)
+class Preset:
+    simulate_episodes: int  # 0: use the given raw episodes
+    train_steps: Optional[int]  # None: the policy preset's budget
+    chunk: int
+    split: Optional[str]
+    trials: int
+    time_limit_s: float
+
+
+PRESETS = {
+    "quick": Preset(simulate_episodes=0, train_steps=150, chunk=90, split=None, trials=2,
+                    time_limit_s=12.0),
+    "full": Preset(simulate_episodes=30, train_steps=None, chunk=90, split="1/5", trials=20,
+                   time_limit_s=25.0),
+}
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    raw: Optional[Path] = doc(None, help="Raw episodes to start from (quick preset; default sample_data).")
+    out: Path = doc(Path("demo_out"), help="Output folder; one sub-folder per stage.")
+    preset: str = doc("quick", help="quick (minutes, sample data) or full (the paper-scale reproduction).")
+    workers: int = doc(2, help="Processes for simulation and rollouts.")
+    seed: int = doc(0, help="Seed of the simulated demonstrations and of training.")
+    steps: Optional[int] = doc(None, help="Override the preset's training steps.")
+    trials: Optional[int] = doc(None, help="Override the preset's closed-loop trials.")
+
+    def __post_init__(self):
+        if self.preset not in PRESETS:
+            raise ConfigError("preset", self.preset, f"use one of {', '.join(PRESETS)}")
+        if self.workers < 1:
+            raise ConfigError("workers", self.workers, "need at least one worker")
+
+
+@dataclass
+class DemoResult:
+    out: Path
+    preset: str
+    seconds: dict[str, float] = field(default_factory=dict)
+    report: Any = None
+    failures: Any = None
+    evaluation: Any = None
+
+
+def run(cfg: DemoConfig, progress: Optional[ProgressFn] = None) -> DemoResult:
+    """Run every stage in order; returns timings and the final report."""
+    from rcmact_cli.policy.configuration import PRESETS as POLICY_PRESETS
+    from rcmact_cli.stages import (calibrate, evaluate, failure_classify, ingest, report, rollout,
+                                   simulate, sync, train)
+
+    progress = progress_or_default(progress)
+    p = PRESETS[cfg.preset]
+    out = cfg.out
+    res = DemoResult(out=out, preset=cfg.preset)
+    clock = time.perf_counter()
+
+    def done(stage: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        res.seconds[stage] = round(now - clock, 2)
+        clock = now
+        progress("demo", STAGES.index(stage) + 1, len(STAGES))
+
+    raw = cfg.raw or Path("sample_data")
+    if p.simulate_episodes:
+        raw = out / "raw"
+        simulate.run(simulate.DemosConfig(out=raw, episodes=p.simulate_episodes, seed=cfg.seed,
+                                          workers=cfg.workers), progress)
+    done("simulate")
+    ingest.run(ingest.IngestConfig(inputs=(raw,), out=out / "ingested", strict=True), progress)
+    done("ingest")
+    sync.run(sync.SyncConfig(episodes=out / "ingested", out=out / "synced"), progress)
+    done("sync")
+    calibrate.run(calibrate.CalibrateConfig(episodes=out / "synced", out=out / "calibrated"), progress)
+    done("calibrate")
+    run_dir = out / "runs" / "rcm-act"
+    policy = dataclasses.replace(POLICY_PRESETS["cpu"], chunk=p.chunk)
+    train.run(train.TrainConfig(episodes=out / "calibrated", out=run_dir, policy=policy,
+                                steps=cfg.steps or p.train_steps, split=p.split, seed=cfg.seed,
+                                eval_every=max(50, (cfg.steps or p.train_steps or 6000) // 10)),
+              progress)
+    done("train")
+    held_out_all = p.split is None  # no split: nothing is held out, say so (in-sample)
+    evaluate.run(evaluate.EvaluateConfig(run=run_dir, episodes=out / "calibrated",
+                                         all_episodes=held_out_all), progress)
+    done("evaluate-offline")
+    rollout.run(rollout.RolloutConfig(run=run_dir, out=out / "rollouts", trials=cfg.trials or p.trials,
+                                      workers=cfg.workers, time_limit_s=p.time_limit_s), progress)
+    done("rollout")
+    res.evaluation = evaluate.run(evaluate.EvaluateConfig(run=run_dir, rollouts=out / "rollouts"),
+                                  progress)
+    done("evaluate-deployment")
+    res.failures = failure_classify.run(failure_classify.FailureConfig(
+        rollouts=out / "rollouts", out=out / "rollouts" / "failures.json"), progress)
+    done("failure-classify")
+    res.report = report.run(report.ReportConfig(runs=(run_dir,), out=out / "report"), progress)
+    done("report")
+    return res
