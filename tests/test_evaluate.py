@@ -1,0 +1,150 @@
+"""Evaluate and rollout: hand-checked metrics, and the real chain sim -> train -> rollouts."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from rcmact_cli.cli import app
+from rcmact_cli.stages import calibrate, evaluate, ingest, rollout, simulate, sync, train
+from rcmact_cli.stages.evaluate import episode_metrics, grasp_frame, reached_orange
+from tests.policy_helpers import TINY
+
+runner = CliRunner()
+
+
+def test_grasp_frame_is_first_closing_frame():
+    assert grasp_frame(np.array([0, 0.2, 0.6, 1, 0.2, 1])) == 2
+    assert grasp_frame(np.zeros(5)) is None
+
+
+def test_episode_metrics_by_hand():
+    expert = np.zeros((6, 5))
+    expert[3:, 4] = 1.0  # expert closes at frame 3, at the origin
+    pred = np.zeros((6, 5))
+    pred[:, 0] = 0.3
+    pred[:, 2] = -0.4
+    pred[5:, 4] = 1.0  # policy closes at frame 5 at (0.3, 0, -0.4)
+    std = np.array([0.5, 1, 1, 1, 1])
+    m = episode_metrics(pred, expert, std)
+    # per frame: (0.3/0.5)^2 + 0.4^2 = 0.52; plus gripper (1)^2 on frames 3, 4
+    assert m["mse"] == pytest.approx((6 * 0.52 + 2 * 1.0) / 6)
+    assert m["grasp_deviation_mm"] == pytest.approx(0.5)
+    assert m["grasp_deviation_xy_mm"] == pytest.approx(0.3)
+    assert m["grasp_deviation_z_mm"] == pytest.approx(0.4)
+    assert m["grasping_latency_frames"] == 2
+    never = episode_metrics(np.zeros((6, 5)), expert, std)
+    assert never["grasp_deviation_mm"] is None and never["policy_grasp_frame"] is None
+
+
+def test_reach_needs_tip_inside_hole_and_low():
+    orange = np.zeros((3, 3))
+    tip = np.array([[0.5, 0, 3.0], [0.5, 0, 1.0], [3.0, 0, 0.5]])
+    truth = {"tip": tip, "rings/orange/pos": orange}
+    assert reached_orange(truth, 2.0)
+    truth = {"tip": tip[[0, 2]], "rings/orange/pos": orange[:2]}
+    assert not reached_orange(truth, 2.0)
+
+
+@pytest.fixture(scope="module")
+def chain(tmp_path_factory):
+    """Two short simulated demos -> data stages -> a tiny trained policy."""
+    tmp = tmp_path_factory.mktemp("chain")
+    simulate.run(simulate.DemosConfig(out=tmp / "raw", episodes=3, seed=7, image_width=32,
+                                      image_height=24, camera_hz=10.0))
+    ingest.run(ingest.IngestConfig(inputs=(tmp / "raw",), out=tmp / "ing", strict=True))
+    sync.run(sync.SyncConfig(episodes=tmp / "ing", out=tmp / "syn", rate=10.0))
+    calibrate.run(calibrate.CalibrateConfig(episodes=tmp / "syn", out=tmp / "cal"))
+    policy = dataclasses.replace(TINY, chunk=6)
+    train.run(train.TrainConfig(episodes=tmp / "cal", out=tmp / "run", policy=policy, steps=6,
+                                eval_every=3, val_samples=16))
+    return tmp
+
+
+def test_rollouts_record_every_trial_and_score(chain):
+    out = chain / "roll"
+    res = rollout.run(rollout.RolloutConfig(run=chain / "run", out=out, trials=2, time_limit_s=1.5,
+                                            image_size=(32, 24)))
+    assert len(res.trials) == 2 and not any(t["crashed"] for t in res.trials)
+    index = json.loads((out / "rollouts.json").read_text())
+    assert index["phantom_id"] and index["method"] == "RCM-ACT"
+    for t in index["trials"]:
+        assert (out / t["file"]).is_file()
+        # the trial's calibration recovered its own offset from the noisy touches
+        assert t["calibration"]["fre_rms_mm"] < 0.05
+    # rollouts are raw episodes: ingest --strict accepts them
+    ingest.run(ingest.IngestConfig(inputs=(out,), out=chain / "roll_ing", strict=True))
+    ev = evaluate.run(evaluate.EvaluateConfig(run=chain / "run", rollouts=out))
+    d = ev.deployment
+    assert d["n_trials"] == 2 and d["totals"]["n"] == 2
+    assert d["totals"]["success"] == sum(t["success"] for t in d["trials"])
+    assert (chain / "run" / "eval" / "deployment.json").is_file()
+
+
+def test_crashed_trial_is_a_recorded_failure(chain, monkeypatch):
+    def boom(*a, **k):
+        raise RuntimeError("renderer lost")
+
+    monkeypatch.setattr("rcmact_cli.sim.env.EyeSimEnv.touch_fiducials", boom)
+    res = rollout.run(rollout.RolloutConfig(run=chain / "run", out=chain / "crash", trials=1,
+                                            time_limit_s=1.0, image_size=(32, 24)))
+    t = res.trials[0]
+    assert t["crashed"] and "renderer lost" in t["reason"] and t["file"] is None
+    ev = evaluate.run(evaluate.EvaluateConfig(run=chain / "run", rollouts=chain / "crash"))
+    assert ev.deployment["trials"][0]["cause"] == "crashed"
+    assert ev.deployment["totals"]["success"] == 0
+
+
+def test_offline_evaluation_in_sample_is_flagged(chain):
+    ev = evaluate.run(evaluate.EvaluateConfig(run=chain / "run", episodes=chain / "cal",
+                                              all_episodes=True))
+    off = ev.offline
+    assert off["in_sample"] is True
+    assert len(off["episodes"]) == 3
+    for e in off["episodes"]:
+        assert e["mse"] >= 0 and e["expert_grasp_frame"] is not None
+    saved = json.loads((chain / "run" / "eval" / "offline.json").read_text())
+    assert saved["aggregate"]["mse"]["n"] == 3
+
+
+def test_offline_needs_held_out_episodes(chain, tmp_path):
+    r = runner.invoke(app, ["evaluate", str(chain / "run"), "--episodes", str(chain / "cal")])
+    cfg = json.loads((chain / "run" / "config.json").read_text())
+    if cfg["split"]["val"]:
+        assert r.exit_code == 0, r.output
+    else:
+        assert r.exit_code == 2 and "--all-episodes" in r.output
+
+
+def test_evaluate_bad_inputs(chain, tmp_path):
+    r = runner.invoke(app, ["evaluate", str(tmp_path), "--episodes", str(chain / "cal")])
+    assert r.exit_code == 2 and "config.json" in r.output
+    r = runner.invoke(app, ["evaluate", str(chain / "run")])
+    assert r.exit_code == 2 and "--episodes" in r.output
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "config.json").write_text("{}")
+    r = runner.invoke(app, ["evaluate", str(tmp_path / "run"), "--episodes", str(chain / "cal")])
+    assert r.exit_code == 2 and "no checkpoint" in r.output
+
+
+def test_rollouts_from_another_phantom_refused(chain, tmp_path):
+    out = tmp_path / "r"
+    out.mkdir()
+    (out / "rollouts.json").write_text(json.dumps({"format": "rcmact-rollouts", "format_version": 1,
+                                                   "phantom_id": "deadbeef", "trials": []}))
+    r = runner.invoke(app, ["evaluate", str(chain / "run"), "--rollouts", str(out)])
+    assert r.exit_code == 2 and "phantom deadbeef" in r.output.replace("\n", " "), r.output
+
+
+def test_cli_rollout_json(chain):
+    r = runner.invoke(app, ["simulate", "rollout", str(chain / "run"), "--trials", "1",
+                            "--time-limit", "1", "--image-size", "32x24", "--out",
+                            str(chain / "cli_roll"), "--json"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.stdout)
+    assert res["trials"][0]["trial"] == 0
