@@ -419,6 +419,41 @@ def failure_classify(
     console.print(f"[dim]wrote {res.out}[/]")
 
 
+from rcmact_cli.stages import report as report_stage  # noqa: E402
+
+RPC = report_stage.ReportConfig
+
+
+@app.command()
+@command
+def report(
+    runs: List[Path] = typer.Argument(..., help=fh(RPC, "runs"), show_default=False),
+    fmt: str = typer.Option("table", "--format", "-f", help=fh(RPC, "format")),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help=fh(RPC, "out")),
+    no_figures: bool = typer.Option(False, "--no-figures", help="Skip the PNG figures."),
+    json_out: bool = JSON_OPT,
+) -> None:
+    """Print the paper's tables (Table I, ablations, calibration) for evaluated runs; draw the figures."""
+    cfg = RPC(runs=tuple(runs), format="json" if json_out else fmt, out=out, figures=not no_figures)
+    with progress_bar(not json_out) as bar:
+        res = report_stage.run(cfg, bar)
+    if json_out or fmt == "json":
+        sys.stdout.write(res.text)
+        return
+    if fmt != "table":
+        sys.stdout.write(res.text)
+    else:
+        for t in res.tables:
+            rt = table(t["title"], t["columns"], t["rows"])
+            for col in rt.columns:
+                col.overflow = "fold"  # wrap, never cut a number short
+            console.print(rt)
+    for note in res.notes:
+        warn(note)
+    for p in res.figures + res.written:
+        console.print(f"[dim]wrote {p}[/]")
+
+
 def main() -> None:
     """Console-script entry point."""
     os.environ.setdefault("MUJOCO_GL", "egl")

@@ -1,0 +1,378 @@
+"""Report: the paper's tables and figures from trained, evaluated runs (Sec. IV-B/C).
+
+For each RUN it reads RUN/config.json (method, policy.chunk, episodes), RUN/eval/offline.json
+and RUN/eval/deployment.json (`rcmact evaluate`; either may be missing, not both), the
+calibrated episodes listed in config.json and, where present, the rollouts' failures.json.
+It builds:
+  table1       one row per run: deployment counts (grasp, reach, full-task /N), offline MSE,
+               grasp deviation (3-D, xy, z; mm, mean over episodes), grasping latency (frames,
+               mean), completion time (median, IQR over successes)
+  fiducials    when runs differ in fiducial count: residual of every touched fiducial under
+               the episode's fit (mm), grasp deviation, success (paper Table II)
+  buffer       when runs differ in the action buffer (weighting, m, N) (paper Table III)
+  chunk        when runs differ in chunk size, plus chunk_sensitivity.png (metrics min-max
+               normalised to [0, 1] against chunk, paper Fig. 6)
+  calibration  per run: episode-start offsets, fit and leave-one-out residuals, the spread
+               of expert grasp keyframes; figures calibration_offsets.png (paper Fig. 3a),
+               fiducial_residuals.png (Fig. 3b) and grasp_keyframes.png (Fig. 5)
+  failures     when failures.json exists: the failure modes of `rcmact failure-classify`
+Numbers are rounded once, here, so every output format carries the same digits.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from rcmact_cli import __version__
+from rcmact_cli.core import formats as F
+from rcmact_cli.core import geometry as G
+from rcmact_cli.core.config import ProgressFn, doc, progress_or_default, to_jsonable
+from rcmact_cli.core.errors import ConfigError, InputError
+from rcmact_cli.report import formats as RF
+
+STAGE = "report"
+FORMAT = "rcmact-report"
+RUN_FORMAT = "rcmact-train-run"
+OFFLINE_FORMAT, DEPLOYMENT_FORMAT = "rcmact-eval-offline", "rcmact-eval-deployment"
+GRIP_CLOSED = 0.5  # an expert grasp keyframe: the first row whose gripper action exceeds this
+CALIBRATION_SUMMARY = "calibration.json"
+FAILURES_FILE = "failures.json"
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    """Options of `rcmact report`."""
+
+    runs: tuple[Path, ...] = doc(help="Training run directories (each with config.json and eval/).")
+    format: str = doc("table", help="table (terminal only), markdown, csv, latex or json (also written to --out).")
+    out: Optional[Path] = doc(None, help="Output directory for figures and the report file "
+                                         "(default RUN/report for one run, ./report for several).")
+    figures: bool = doc(True, help="Draw the PNG figures.")
+
+    def __post_init__(self) -> None:
+        if not self.runs:
+            raise ConfigError("runs", self.runs, "give at least one run directory")
+        if self.format not in RF.FORMATS:
+            raise ConfigError("format", self.format, f"use one of {', '.join(RF.FORMATS)}")
+        if len({Path(r).resolve() for r in self.runs}) != len(self.runs):
+            raise ConfigError("runs", [str(r) for r in self.runs], "a run is given twice")
+
+    @property
+    def out_dir(self) -> Path:
+        if self.out is not None:
+            return self.out
+        return self.runs[0] / "report" if len(self.runs) == 1 else Path("report")
+
+
+@dataclass
+class ReportResult:
+    out: Path
+    format: str
+    tables: list[dict[str, Any]]
+    figures: list[Path] = field(default_factory=list)
+    written: list[Path] = field(default_factory=list)
+    text: Optional[str] = None  # the report file's text (markdown/csv/latex/json)
+    notes: list[str] = field(default_factory=list)
+
+
+# --- reading ----------------------------------------------------------------------------
+def _read_eval(path: Path, fmt: str) -> Optional[dict[str, Any]]:
+    if not path.is_file():
+        return None
+    d = F.read_json(path, "evaluation file")
+    if d.get(F.A_FORMAT) != fmt:
+        raise InputError(f"format is {d.get(F.A_FORMAT)!r}, expected {fmt!r}", path, F.A_FORMAT)
+    return d
+
+
+def load_run(run: Path) -> dict[str, Any]:
+    """A run's config, evaluation results and inputs, checked."""
+    if not run.is_dir():
+        raise InputError("run directory not found", run)
+    cfg_path = run / "config.json"
+    if not cfg_path.is_file():
+        raise InputError("not a training run (no config.json)", run)
+    cfg = F.read_json(cfg_path, "run config")
+    if cfg.get(F.A_FORMAT) != RUN_FORMAT:
+        raise InputError(f"format is {cfg.get(F.A_FORMAT)!r}, expected {RUN_FORMAT!r}", cfg_path, F.A_FORMAT)
+    offline = _read_eval(run / "eval" / "offline.json", OFFLINE_FORMAT)
+    deployment = _read_eval(run / "eval" / "deployment.json", DEPLOYMENT_FORMAT)
+    if offline is None and deployment is None:
+        raise InputError("no evaluation results (eval/offline.json or eval/deployment.json); "
+                         "run `rcmact evaluate` first", run)
+    inputs = [F.input_record(p) for p in (cfg_path, run / "eval" / "offline.json",
+                                          run / "eval" / "deployment.json") if p.is_file()]
+    failures = None
+    for p in ([Path(deployment["rollouts"]) / FAILURES_FILE] if deployment and deployment.get("rollouts")
+              else []) + [run / "eval" / FAILURES_FILE]:
+        if p.is_file():
+            failures = F.read_json(p, "failures file")
+            inputs.append(F.input_record(p))
+            break
+    return {"run": run, "name": run.name, "config": cfg, "offline": offline,
+            "deployment": deployment, "failures": failures, "inputs": inputs,
+            "method": cfg.get("method", "?"), "chunk": (cfg.get("policy") or {}).get("chunk")}
+
+
+def read_calibrated_episode(path: Path) -> Optional[dict[str, Any]]:
+    """Calibration and expert grasp keyframe of one calibrated episode (None if not calibrated)."""
+    if not path.is_file():
+        return None
+    with F.open_h5(path) as f:
+        if F.attr_str(f.attrs.get(F.A_FORMAT, "")) != F.CALIBRATED_FORMAT or F.S_CALIB not in f:
+            return None
+        c = f[F.S_CALIB]
+        R, d = c["R"][()], c["d"][()]
+        out = {"episode_id": F.episode_id(f), "path": str(path), "R": R, "d": d,
+               "n_fiducials": int(c.attrs.get("n_fiducials", len(c["residuals"]))),
+               "offset_mm": float(np.linalg.norm(d)), "offset_deg": G.rotation_angle_deg(R),
+               "fre_mm": np.linalg.norm(c["residuals"][()], axis=1).tolist(), "all_residual_mm": []}
+        # Every touched fiducial under the fit, used or not: with fewer than 3 in the fit the
+        # others are held out, which is what the fiducial ablation compares (paper Table II).
+        if F.FID_IDS in f and "reference_ids" in c:
+            meas = dict(zip(f[F.FID_IDS][()].tolist(), f[F.FID_P][()]))
+            ref = dict(zip(c["reference_ids"][()].tolist(), c["reference_p"][()]))
+            out["all_residual_mm"] = [float(np.linalg.norm(G.apply(R, d, ref[i]) - meas[i]))
+                                      for i in sorted(set(meas) & set(ref))]
+        action = f[F.S_ACTION][()]
+        closed = np.flatnonzero(action[:, 4] > GRIP_CLOSED)
+        out["grasp_keyframe"] = action[closed[0], :3].tolist() if len(closed) else None
+    loo = []
+    summary = path.parent / CALIBRATION_SUMMARY
+    if summary.is_file():
+        for e in F.read_json(summary, "calibration summary").get("episodes", []):
+            if e.get("episode_id") == out["episode_id"]:
+                loo = list(e.get("loo_mm") or [])
+    out["loo_mm"] = loo
+    return out
+
+
+def calibration_of_run(r: dict[str, Any], cache: dict[str, Any]) -> list[dict[str, Any]]:
+    eps = []
+    for e in r["config"].get("episodes", []):
+        p = str(e.get("path", ""))
+        if p not in cache:
+            cache[p] = read_calibrated_episode(Path(p)) if p else None
+        if cache[p] is not None:
+            eps.append(cache[p])
+    return eps
+
+
+# --- numbers ----------------------------------------------------------------------------
+def rnd(v: Any, digits: int) -> Optional[float]:
+    """Round once for every format (None stays None)."""
+    if v is None or not np.isfinite(v):
+        return None
+    return round(float(v), digits)
+
+
+def _agg(r: dict[str, Any], metric: str, stat: str = "mean") -> Optional[float]:
+    off = r["offline"]
+    if off is None:
+        return None
+    return ((off.get("aggregate") or {}).get(metric) or {}).get(stat)
+
+
+def _count(r: dict[str, Any], key: str) -> Optional[str]:
+    dep = r["deployment"]
+    if dep is None:
+        return None
+    t = dep.get("totals") or {}
+    return f"{t.get(key, 0)}/{t.get('n', dep.get('n_trials', 0))}"
+
+
+def _fiducials(r: dict[str, Any], eps: list[dict[str, Any]]) -> Optional[int]:
+    for src in (r["offline"], r["deployment"]):
+        if src and src.get("fiducials") is not None:
+            return int(src["fiducials"])
+    return eps[0]["n_fiducials"] if eps else None
+
+
+def _buffer(r: dict[str, Any]) -> Optional[tuple]:
+    for src in (r["offline"], r["deployment"]):
+        if src and src.get("buffer"):
+            b = src["buffer"]
+            return (b.get("weighting", "exp"), b.get("m"), b.get("n_chunks"))
+    return None
+
+
+def _pct(v: list[float], q: float, scale: float = 1.0) -> Optional[float]:
+    return float(np.percentile(np.asarray(v) * scale, q)) if len(v) else None
+
+
+def labels_of(runs: list[dict[str, Any]]) -> list[str]:
+    """Method names, with the run directory added where two runs share a method."""
+    names = [r["method"] for r in runs]
+    return [f"{n} ({r['name']})" if names.count(n) > 1 else n for n, r in zip(names, runs)]
+
+
+def build_tables(runs: list[dict[str, Any]], cals: list[list[dict[str, Any]]]) -> list[dict[str, Any]]:
+    labels = labels_of(runs)
+    tables = []
+    rows = []
+    for lab, r in zip(labels, runs):
+        ct = (r["deployment"] or {}).get("completion_time_s") or {}
+        iqr = (f"{ct['q1']:.1f}-{ct['q3']:.1f}" if ct.get("q1") is not None and ct.get("q3") is not None
+               else None)
+        rows.append([lab, r["name"], _count(r, "grasp"), _count(r, "reach"), _count(r, "success"),
+                     rnd(_agg(r, "mse"), 6), rnd(_agg(r, "grasp_deviation_mm"), 3),
+                     rnd(_agg(r, "grasp_deviation_xy_mm"), 3), rnd(_agg(r, "grasp_deviation_z_mm"), 3),
+                     rnd(_agg(r, "grasping_latency_frames"), 2), rnd(ct.get("median"), 1), iqr])
+    tables.append({"name": "table1", "title": "Table I: deployment and offline evaluation",
+                   "columns": ["Method", "run", "grasp", "reach", "full-task", "MSE",
+                               "grasp dev mm", "dev xy mm", "dev z mm", "latency frames",
+                               "completion s", "IQR s"], "rows": rows})
+    fids = [_fiducials(r, c) for r, c in zip(runs, cals)]
+    if len({f for f in fids if f is not None}) > 1:
+        rows = []
+        for lab, r, f, c in sorted(zip(labels, runs, fids, cals), key=lambda x: (x[2] is None, x[2] or 0)):
+            res = [v for e in c for v in e["all_residual_mm"]]
+            rows.append([f, lab, rnd(_pct(res, 50), 4), rnd(_pct(res, 95), 4),
+                         rnd(_agg(r, "grasp_deviation_mm"), 3), _count(r, "success")])
+        tables.append({"name": "fiducials", "title": "Ablation: fiducials used for the per-episode realignment",
+                       "columns": ["N_fid", "Method", "residual median mm", "residual p95 mm",
+                                   "grasp dev mm", "success"], "rows": rows})
+    bufs = [_buffer(r) for r in runs]
+    if len({b for b in bufs if b is not None}) > 1:
+        rows = [[b[0] if b else None, b[1] if b else None, b[2] if b else None, lab,
+                 rnd(_agg(r, "grasp_deviation_mm"), 3), rnd(_agg(r, "grasping_latency_frames"), 2),
+                 _count(r, "success")] for lab, r, b in zip(labels, runs, bufs)]
+        tables.append({"name": "buffer", "title": "Ablation: action buffer (weighting, decay m, window N)",
+                       "columns": ["weighting", "m", "N", "Method", "grasp dev mm", "latency frames",
+                                   "success"], "rows": rows})
+    chunks = [r["chunk"] for r in runs]
+    if len({c for c in chunks if c is not None}) > 1:
+        rows = sorted(([c, lab, rnd(_agg(r, "mse"), 6), rnd(_agg(r, "grasp_deviation_mm"), 3),
+                        rnd(_agg(r, "grasping_latency_frames"), 2), _success_rate(r)]
+                       for lab, r, c in zip(labels, runs, chunks) if c is not None), key=lambda x: x[0])
+        tables.append({"name": "chunk", "title": "Chunk-size sensitivity",
+                       "columns": ["chunk", "Method", "MSE", "grasp dev mm", "latency frames",
+                                   "success rate"], "rows": rows})
+    rows = []
+    for lab, c in zip(labels, cals):
+        if not c:
+            continue
+        off = [e["offset_mm"] for e in c]
+        ang = [e["offset_deg"] for e in c]
+        fre = [v for e in c for v in e["fre_mm"]]
+        loo = [v for e in c for v in e["loo_mm"]]
+        kf = np.array([e["grasp_keyframe"] for e in c if e["grasp_keyframe"] is not None]).reshape(-1, 3)
+        spread = kf - kf.mean(0) if len(kf) else kf
+        rows.append([lab, len(c), rnd(np.median(off), 3), rnd(max(off), 3), rnd(np.median(ang), 2),
+                     rnd(max(ang), 2), rnd(_pct(fre, 50, 1000), 1), rnd(_pct(fre, 95, 1000), 1),
+                     rnd(_pct(loo, 50, 1000), 1), rnd(_pct(loo, 95, 1000), 1), len(kf),
+                     rnd(np.sqrt((spread[:, :2] ** 2).sum(1).mean()) if len(kf) else None, 3),
+                     rnd(spread[:, 2].std() if len(kf) else None, 3)])
+    if rows:
+        tables.append({"name": "calibration", "title": "Calibration and expert grasp keyframes (calibrated episodes)",
+                       "columns": ["Method", "episodes", "offset median mm", "offset max mm", "angle median deg",
+                                   "angle max deg", "FRE median um", "FRE p95 um", "LOO median um",
+                                   "LOO p95 um", "keyframes", "keyframe xy rms mm", "keyframe z std mm"],
+                       "rows": rows})
+    rows = []
+    for lab, r in zip(labels, runs):
+        fl = r["failures"]
+        if fl:
+            c = fl.get("counts", {})
+            rows.append([lab, f"{fl.get('n_failed')}/{fl.get('n_trials')}", c.get("grasp_slippage"),
+                         c.get("lateral_misreach"), c.get("post_grasp_drop"), c.get("other"),
+                         rnd((fl.get("confusion") or {}).get("agreement"), 3)])
+    if rows:
+        tables.append({"name": "failures", "title": "Failure modes (rcmact failure-classify)",
+                       "columns": ["Method", "failed", "slippage", "mis-reach", "drop", "other",
+                                   "agreement with truth"], "rows": rows})
+    return tables
+
+
+def _success_rate(r: dict[str, Any]) -> Optional[float]:
+    t = (r["deployment"] or {}).get("totals")
+    return rnd(t["success"] / t["n"], 3) if t and t.get("n") else None
+
+
+def check_common(runs: list[dict[str, Any]]) -> None:
+    """Runs are comparable only if they share offline or deployment results."""
+    if len(runs) < 2:
+        return
+    if all(r["offline"] for r in runs) or all(r["deployment"] for r in runs):
+        return
+    have = "; ".join(f"{r['run']}: {'offline' if r['offline'] else 'deployment'} only" for r in runs)
+    raise InputError(f"the runs have no evaluation in common ({have}); evaluate them the same way",
+                     field="RUN")
+
+
+# --- figures -------------------------------------------------------------------------------
+def draw_figures(out: Path, runs, cals, labels) -> list[Path]:
+    from rcmact_cli.report import plots
+
+    figs = []
+    seen, groups, fre, loo, kf = set(), {}, [], [], []
+    for lab, c in zip(labels, cals):
+        fresh = [e for e in c if e["path"] not in seen]
+        seen.update(e["path"] for e in fresh)
+        if not fresh:
+            continue
+        groups[lab] = {"offset_mm": [e["offset_mm"] for e in fresh],
+                       "offset_deg": [e["offset_deg"] for e in fresh], "d": [e["d"] for e in fresh]}
+        fre += [v for e in fresh for v in e["fre_mm"]]
+        loo += [v for e in fresh for v in e["loo_mm"]]
+        kf += [e["grasp_keyframe"] for e in fresh if e["grasp_keyframe"] is not None]
+    if groups:
+        figs.append(plots.frame_offsets(out / "calibration_offsets.png", groups))
+        figs.append(plots.fiducial_residuals(out / "fiducial_residuals.png", fre, loo))
+    if len(kf) >= 2:
+        figs.append(plots.grasp_keyframes(out / "grasp_keyframes.png", np.asarray(kf)))
+    chunks = [r["chunk"] for r in runs]
+    if len({c for c in chunks if c is not None}) > 1:
+        keep = [i for i, c in enumerate(chunks) if c is not None]
+        figs.append(plots.chunk_sensitivity(out / "chunk_sensitivity.png", [chunks[i] for i in keep], {
+            "MSE": [_agg(runs[i], "mse") for i in keep],
+            "grasp deviation": [_agg(runs[i], "grasp_deviation_mm") for i in keep],
+            "grasping latency": [_agg(runs[i], "grasping_latency_frames") for i in keep],
+            "success rate": [_success_rate(runs[i]) for i in keep]}))
+    return figs
+
+
+# --- the stage --------------------------------------------------------------------------
+def run(cfg: ReportConfig, progress: Optional[ProgressFn] = None) -> ReportResult:
+    """Build the report tables (and figures) of cfg.runs; write them into cfg.out_dir."""
+    progress = progress_or_default(progress)
+    runs = []
+    for k, r in enumerate(cfg.runs):
+        progress("reading runs", k, len(cfg.runs))
+        runs.append(load_run(Path(r)))
+    progress("reading runs", len(cfg.runs), len(cfg.runs))
+    check_common(runs)
+    cache: dict[str, Any] = {}
+    cals = [calibration_of_run(r, cache) for r in runs]
+    tables = build_tables(runs, cals)
+    out = cfg.out_dir
+    result = ReportResult(out=out, format=cfg.format, tables=tables)
+    for r, c in zip(runs, cals):
+        if not c and r["config"].get("input_format") == F.CALIBRATED_FORMAT:
+            result.notes.append(f"{r['run']}: calibrated episodes listed in config.json not found")
+    if cfg.figures:
+        progress("drawing figures", 0, 1)
+        result.figures = draw_figures(out, runs, cals, labels_of(runs))
+        progress("drawing figures", 1, 1)
+    inputs = [i for r in runs for i in r["inputs"]]
+    docu = {F.A_FORMAT: FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
+            F.A_RCMACT_VERSION: __version__, F.A_CONFIG: to_jsonable(cfg), F.A_INPUTS: inputs,
+            "runs": [str(r["run"]) for r in runs], "tables": tables,
+            "figures": [p.name for p in result.figures]}
+    docu = json.loads(json.dumps(to_jsonable(docu)))
+    F.write_json(out / "report.json", docu)
+    result.written.append(out / "report.json")
+    if cfg.format != "table":
+        text = RF.render(cfg.format, docu)
+        if cfg.format != "json":
+            path = out / f"report.{RF.EXTENSIONS[cfg.format]}"
+            with F.atomic_path(path) as tmp:
+                tmp.write_text(text)
+            result.written.append(path)
+        result.text = text
+    return result
