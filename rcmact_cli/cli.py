@@ -443,15 +443,48 @@ def report(
     if fmt != "table":
         sys.stdout.write(res.text)
     else:
-        for t in res.tables:
-            rt = table(t["title"], t["columns"], t["rows"])
-            for col in rt.columns:
-                col.overflow = "fold"  # wrap, never cut a number short
-            console.print(rt)
+        print_report_tables(res)
     for note in res.notes:
         warn(note)
     for p in res.figures + res.written:
         console.print(f"[dim]wrote {p}[/]")
+
+
+def print_report_tables(res) -> None:
+    for t in res.tables:
+        rt = table(t["title"], t["columns"], t["rows"])
+        for col in rt.columns:
+            col.overflow = "fold"  # wrap, never cut a number short
+        console.print(rt)
+
+
+from rcmact_cli.stages import demo as demo_stage  # noqa: E402
+
+DC = demo_stage.DemoConfig
+
+
+@app.command()
+@command
+def demo(
+    raw: Optional[Path] = typer.Argument(None, help=fh(DC, "raw")),
+    out: Path = typer.Option(Path("demo_out"), "--out", "-o", help=fh(DC, "out")),
+    preset: str = typer.Option("quick", "--preset", help=fh(DC, "preset")),
+    workers: int = typer.Option(2, "--workers", "-j", help=fh(DC, "workers")),
+    seed: int = typer.Option(0, "--seed", help=fh(DC, "seed")),
+    steps: Optional[int] = typer.Option(None, "--steps", help=fh(DC, "steps")),
+    trials: Optional[int] = typer.Option(None, "--trials", help=fh(DC, "trials")),
+    json_out: bool = JSON_OPT,
+) -> None:
+    """Run the whole chain (ingest ... report), keeping every stage's files under --out."""
+    cfg = DC(raw=raw, out=out, preset=preset, workers=workers, seed=seed, steps=steps, trials=trials)
+    with progress_bar(not json_out) as bar:
+        res = demo_stage.run(cfg, bar)
+    if json_out:
+        return print_json({"out": res.out, "preset": res.preset, "seconds": res.seconds,
+                           "report": res.report.tables})
+    console.print(table(f"demo ({res.preset}) in {sum(res.seconds.values()):.0f} s -> {res.out}",
+                        ["stage", "seconds"], list(res.seconds.items())))
+    print_report_tables(res.report)
 
 
 def main() -> None:

@@ -53,6 +53,7 @@ class DemoConfig:
     seed: int = doc(0, help="Seed of the simulated demonstrations and of training.")
     steps: Optional[int] = doc(None, help="Override the preset's training steps.")
     trials: Optional[int] = doc(None, help="Override the preset's closed-loop trials.")
+    time_limit_s: Optional[float] = doc(None, help="Override the preset's trial time limit (s).")
 
     def __post_init__(self):
         if self.preset not in PRESETS:
@@ -114,7 +115,8 @@ def run(cfg: DemoConfig, progress: Optional[ProgressFn] = None) -> DemoResult:
                                          all_episodes=held_out_all), progress)
     done("evaluate-offline")
     rollout.run(rollout.RolloutConfig(run=run_dir, out=out / "rollouts", trials=cfg.trials or p.trials,
-                                      workers=cfg.workers, time_limit_s=p.time_limit_s), progress)
+                                      workers=cfg.workers,
+                                      time_limit_s=cfg.time_limit_s or p.time_limit_s), progress)
     done("rollout")
     res.evaluation = evaluate.run(evaluate.EvaluateConfig(run=run_dir, rollouts=out / "rollouts"),
                                   progress)
