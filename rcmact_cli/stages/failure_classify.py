@@ -18,6 +18,7 @@ what a trial file records, never from the simulator's own verdict:
 
 Definitions (defaults are the paper's numbers; docs/evaluation.md):
   height above the rim  tip height over the top of the wire, along the ring normal (mm)
+  slippage              also needs the pads clear of the wire along the shaft, |e_s| > pad_length / 2
   near-vertical         the tip's displacement over its last `approach_mm` before closure is
                         within `vertical_deg` of straight down (the shaft itself is ~33 deg off
                         vertical through the scleral port, so "vertical" is the approach path)
@@ -294,18 +295,21 @@ def classify_trial(cfg: FailureConfig, g, trial: dict[str, Any]) -> dict[str, An
     h, rho, app = c["height_above_rim_mm"], c["in_plane_from_centre_mm"], c["approach_from_vertical_deg"]
     near_vertical = app is not None and app <= cfg.vertical_deg
     app_txt = "no approach" if app is None else f"approach {app:.0f} deg from vertical"
-    if cfg.slip_min_mm <= h <= cfg.slip_max_mm and near_vertical:
+    at_rim = abs(c["e_s_mm"]) <= g.pad_length / 2  # the wire is level with the pads
+    if cfg.slip_min_mm <= h <= cfg.slip_max_mm and near_vertical and not at_rim:
         return {"label": SLIPPAGE, "evidence": ev,
                 "summary": f"closed {h:.2f} mm above the rim, {app_txt}"}
-    at_rim = abs(c["e_s_mm"]) <= g.pad_length / 2  # the wire is level with the pads
     if at_rim and cfg.misreach_min_mm <= rho <= cfg.misreach_max_mm and c["jaws_outside_annulus"]:
         note = (f"; RCM drift {c['drift_at_closure_mm']:.2f} mm > {cfg.drift_mm:g} mm"
                 if c["drift_at_closure_mm"] > cfg.drift_mm else
                 f"; RCM drift {c['drift_at_closure_mm']:.2f} mm")
         return {"label": MISREACH, "evidence": ev, "summary": (
             f"tip {rho:.2f} mm from the ring centre, jaws outside the annulus{note}")}
-    if c["jaws_outside_annulus"] or h >= cfg.slip_min_mm:
-        what = (f"closed on air: {h:.2f} mm above the rim, {rho:.2f} mm from the centre, {app_txt}")
+    if not at_rim:
+        what = (f"closed with the pads {'above' if c['e_s_mm'] > 0 else 'below'} the wire: "
+                f"{h:.2f} mm above the rim, {rho:.2f} mm from the centre, {app_txt}")
+    elif c["jaws_outside_annulus"]:
+        what = f"closed beside the wire: tip {rho:.2f} mm from the centre, {h:.2f} mm above the rim"
     else:
         what = f"wire between the jaws ({h:.2f} mm above the rim) but the ring never lifted"
     return {"label": OTHER, "evidence": ev, "summary": what}
