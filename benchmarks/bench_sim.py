@@ -52,10 +52,12 @@ def main() -> None:
         r = run_expert_episode(env, [0, s], render=False)
         causes[r["outcome"].cause] += 1
         durations.append(r["task_duration_s"])
-    out["expert_success"] = causes["success"] / a.success_seeds
-    out["expert_causes"] = dict(causes)
-    out["task_duration_s"] = {"min": min(durations), "max": max(durations),
-                              "mean": sum(durations) / len(durations)}
+    if a.success_seeds:
+        out["expert_success"] = causes["success"] / a.success_seeds
+        out["expert_causes"] = dict(causes)
+        out["task_duration_s"] = {"min": min(durations), "max": max(durations),
+                                  "mean": sum(durations) / len(durations)}
+    out["load_average_1min"] = os.getloadavg()[0]
     print(json.dumps(out, indent=2))
 
 

@@ -189,30 +189,30 @@ def print_calibration(res) -> None:
 # (simulator commands)
 from rcmact_cli.stages import simulate as simulate_stage  # noqa: E402
 
-DC = simulate_stage.DemosConfig
+SIM_DC = simulate_stage.DemosConfig
 
 
 @simulate_app.command("demos")
 @command
 def simulate_demos(
-    episodes: int = typer.Option(30, "--episodes", "-n", help=fh(DC, "episodes")),
-    seed: int = typer.Option(0, "--seed", help=fh(DC, "seed")),
-    out: Path = typer.Option(Path("raw"), "--out", "-o", help=fh(DC, "out")),
-    workers: int = typer.Option(1, "--workers", "-j", help=fh(DC, "workers")),
+    episodes: int = typer.Option(30, "--episodes", "-n", help=fh(SIM_DC, "episodes")),
+    seed: int = typer.Option(0, "--seed", help=fh(SIM_DC, "seed")),
+    out: Path = typer.Option(Path("raw"), "--out", "-o", help=fh(SIM_DC, "out")),
+    workers: int = typer.Option(1, "--workers", "-j", help=fh(SIM_DC, "workers")),
     image_size: Optional[str] = typer.Option("128x96", "--image-size", metavar="WxH",
                                              help="Rendered image size, width x height (px)."),
-    encoding: str = typer.Option("jpeg", "--encoding", help=fh(DC, "encoding")),
-    jpeg_quality: int = typer.Option(90, "--jpeg-quality", help=fh(DC, "jpeg_quality")),
-    camera_hz: float = typer.Option(30.0, "--camera-hz", help=fh(DC, "camera_hz")),
-    rcm_translation: float = typer.Option(1.0, "--rcm-translation", help=fh(DC, "rcm_translation_mm")),
-    rcm_rotation: float = typer.Option(3.0, "--rcm-rotation", help=fh(DC, "rcm_rotation_deg")),
-    drift: bool = typer.Option(False, "--drift/--no-drift", help=fh(DC, "drift")),
-    first_index: int = typer.Option(0, "--first-index", help=fh(DC, "first_index")),
+    encoding: str = typer.Option("jpeg", "--encoding", help=fh(SIM_DC, "encoding")),
+    jpeg_quality: int = typer.Option(90, "--jpeg-quality", help=fh(SIM_DC, "jpeg_quality")),
+    camera_hz: float = typer.Option(30.0, "--camera-hz", help=fh(SIM_DC, "camera_hz")),
+    rcm_translation: float = typer.Option(1.0, "--rcm-translation", help=fh(SIM_DC, "rcm_translation_mm")),
+    rcm_rotation: float = typer.Option(3.0, "--rcm-rotation", help=fh(SIM_DC, "rcm_rotation_deg")),
+    drift: bool = typer.Option(False, "--drift/--no-drift", help=fh(SIM_DC, "drift")),
+    first_index: int = typer.Option(0, "--first-index", help=fh(SIM_DC, "first_index")),
     json_out: bool = JSON_OPT,
 ) -> None:
     """Record scripted-expert demonstrations on the simulated eye phantom (raw format + phantom.json)."""
     w, h = parse_size(image_size)
-    cfg = DC(out=out, episodes=episodes, seed=seed, first_index=first_index, workers=workers,
+    cfg = SIM_DC(out=out, episodes=episodes, seed=seed, first_index=first_index, workers=workers,
              image_width=w, image_height=h, encoding=encoding, jpeg_quality=jpeg_quality,
              camera_hz=camera_hz, rcm_translation_mm=rcm_translation,
              rcm_rotation_deg=rcm_rotation, drift=drift)

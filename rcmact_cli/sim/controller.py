@@ -108,6 +108,7 @@ class RcmController:
             pitch, yaw = min(a, max(-a, pitch)), min(a, max(-a, yaw))
             depth = min(L.max_depth_mm, max(L.min_depth_mm, depth))
             q[:3] = rcm_fk(self.o, self.R, pitch, yaw, depth)[0]
+        self._ik = (tuple(q[:3]), (pitch, yaw, depth))  # joints() reuses this solution
         q[3] = min(L.max_roll_rad, max(-L.max_roll_rad, float(q[3])))
         q[4] = min(1.0, max(0.0, float(q[4])))
         return q
@@ -132,4 +133,7 @@ class RcmController:
     def joints(self, q: np.ndarray | None = None) -> tuple[float, float, float, float]:
         """(pitch, yaw, depth, roll) of a command (the current one by default)."""
         q = self.cmd if q is None else q
-        return (*rcm_ik(self.o, self.R, q[:3]), float(q[3]))
+        key, sol = getattr(self, "_ik", (None, None))
+        if key != tuple(q[:3]):
+            sol = rcm_ik(self.o, self.R, q[:3])
+        return (*sol, float(q[3]))

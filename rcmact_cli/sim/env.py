@@ -113,6 +113,7 @@ class EyeSimEnv:
         self._tool_array = np.array([m.geom(n).id for n in S.INSTRUMENT_GEOMS])
         self._renderer = None
         self._tip_cache = None
+        self._corner_coef = None
         self.port = self.g.port
         self.R_nom = self.g.rcm_rotation()
 
@@ -400,14 +401,14 @@ class EyeSimEnv:
         tip, R = self.tip_pose_c0()
         h = self._joints[4]
         c, w, s = R[:, 0], R[:, 1], R[:, 2]
-        pts = [tip - s * (g.pad_length / 2 + 0.05) - g.shaft_radius * np.array([0, 0, 1.0])]
-        for side in (-1, 1):
-            for dc in (0.0, g.pad_thickness):
-                for dw in (-1, 1):
-                    for ds in (-1, 1):
-                        pts.append(tip + c * side * (h + dc) + w * dw * g.pad_width / 2
-                                   + s * ds * g.pad_length / 2)
-        P = np.array(pts)  # (17, 3)
+        if self._corner_coef is None:  # (16, 4) multipliers of c*h, c, w, s for the pad corners
+            self._corner_coef = np.array([[sd, sd * dc, dw * g.pad_width / 2, ds * g.pad_length / 2]
+                                          for sd in (-1, 1) for dc in (0.0, g.pad_thickness)
+                                          for dw in (-1, 1) for ds in (-1, 1)])
+        k = self._corner_coef
+        corners = tip + np.outer(k[:, 0] * h + k[:, 1], c) + np.outer(k[:, 2], w) + np.outer(k[:, 3], s)
+        shaft_end = tip - s * (g.pad_length / 2 + 0.05) - np.array([0, 0, g.shaft_radius])
+        P = np.vstack([corners, shaft_end])  # (17, 3)
         floor_pen = np.maximum(0.0, -P[:, 2])
         wall_pen = np.maximum(0.0, np.linalg.norm(P - g.eye_centre, axis=1) - g.eye_inner_radius)
         out = {}
