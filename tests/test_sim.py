@@ -127,14 +127,18 @@ def test_grasp_closing_above_rim_grasps_nothing(env):
 
 
 def test_grasp_straddling_wrong_place_misses(env):
-    # Jaws centred 0.5 mm outside the rim: the wire is not between the pads.
-    from rcmact_cli.sim.grasp import nearest_rim_point
-
-    env.reset([5, 5])
+    # Jaws centred 0.8 mm radially outside the rim: the wire is not between the pads.
     _close_at(env, np.zeros(3))
-    pos, _ = env.ring_pose("black")
-    _close_at(env, np.array([0.0, 0.5, 0.0]))  # the grasp point is on the +y side of this ring
-    assert _closure(env)["cause"] in ("missed_wire", "clipped_rim") and env.grasp is None
+    bc = np.array([1.0, 1.5, 0.0])
+    from rcmact_cli.sim.expert import ExpertConfig, grasp_plan
+
+    G = grasp_plan(env, np.random.default_rng(1), ExpertConfig(grasp_spread_deg=0))["grasp_point"]
+    radial = (G - bc) * [1, 1, 0]
+    radial /= np.linalg.norm(radial)
+    _close_at(env, 0.8 * radial)
+    assert _closure(env)["cause"] == "missed_wire" and env.grasp is None
+    _close_at(env, 0.4 * radial)  # a pad lands on the wire
+    assert _closure(env)["cause"] == "clipped_rim" and env.grasp is None
 
 
 def test_grasp_orientation_off_by_more_than_10_deg_drops_after_lift(env):
@@ -273,3 +277,28 @@ def test_env_renders_stereo_images_that_differ():
     assert L.shape == (24, 32, 3) and L.dtype == np.uint8
     assert not np.array_equal(L, R)  # the baseline gives two views
     assert L.min() < 40  # the black ring is visible against the floor
+
+
+def test_drift_moves_the_robot_rcm_off_the_port(env):
+    env.reset([8, 8], drift=True)
+    hold = env.qpos_robot()
+    errs = [env.step(hold, render=False)[1].rcm_error_mm for _ in range(300)]
+    assert errs[-1] > 1e-3 and not np.allclose(env.R, env.R0)
+    env.reset([8, 8], drift=False)
+    assert max(env.step(hold, render=False)[1].rcm_error_mm for _ in range(30)) < 1e-6
+
+
+def test_outcome_is_recomputable_from_recorded_truth(demo_files):
+    from rcmact_cli.sim.grasp import task_outcome
+    from rcmact_cli.sim.recorder import read_truth
+    from rcmact_cli.sim.scene import PhantomGeometry
+
+    _, res = demo_files
+    with h5py.File(res.episodes[0]["path"]) as f:
+        tr = read_truth(f)
+    lift = float((tr["rings/black/pos"][:, 2] - tr["rings/black/pos"][0, 2]).max())
+    out = task_outcome(PhantomGeometry(), tr["events"], tr["rings/black/pos"][-1],
+                       tr["rings/black/quat"][-1], tr["rings/orange/pos"][-1],
+                       bool(tr["grasped"][-1]), lift)
+    assert out.success == tr["outcome"]["success"] and out.cause == tr["outcome"]["cause"]
+    assert tr["grasped"].any() and tr["contacts/floor_count"].dtype == np.int32
