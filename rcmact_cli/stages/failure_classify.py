@@ -305,9 +305,12 @@ def classify_trial(cfg: FailureConfig, g, trial: dict[str, Any]) -> dict[str, An
                 f"; RCM drift {c['drift_at_closure_mm']:.2f} mm")
         return {"label": MISREACH, "evidence": ev, "summary": (
             f"tip {rho:.2f} mm from the ring centre, jaws outside the annulus{note}")}
-    if not at_rim:
-        what = (f"closed with the pads {'above' if c['e_s_mm'] > 0 else 'below'} the wire: "
-                f"{h:.2f} mm above the rim, {rho:.2f} mm from the centre, {app_txt}")
+    if rho > g.black.outer_radius + cfg.misreach_min_mm:
+        what = (f"closed away from the ring: tip {rho:.2f} mm from its centre, {h:.2f} mm above "
+                f"the rim, {app_txt}")
+    elif not at_rim:
+        what = (f"closed with the pads off the wire's height: {h:.2f} mm above the rim, "
+                f"{rho:.2f} mm from the centre, {app_txt}")
     elif c["jaws_outside_annulus"]:
         what = f"closed beside the wire: tip {rho:.2f} mm from the centre, {h:.2f} mm above the rim"
     else:
