@@ -141,7 +141,17 @@ def read_calibrated_episode(path: Path) -> Optional[dict[str, Any]]:
                                       for i in sorted(set(meas) & set(ref))]
         action = f[F.S_ACTION][()]
         closed = np.flatnonzero(action[:, 4] > GRIP_CLOSED)
-        out["grasp_keyframe"] = action[closed[0], :3].tolist() if len(closed) else None
+        out["grasp_keyframe"], out["keyframe_relative_to"] = None, None
+        if len(closed):
+            kf = action[closed[0], :3]
+            # Where the simulator recorded the ring, the keyframe is taken relative to it: the
+            # rings lie somewhere new each episode, and the spread that matters is the grasp's.
+            if "truth/rings/black/pos" in f and "truth/t_ns" in f and F.S_T_NS in f:
+                tt = f["truth/t_ns"][()]
+                j = min(int(np.searchsorted(tt, f[F.S_T_NS][closed[0]])), len(tt) - 1)
+                kf = kf - f["truth/rings/black/pos"][j]
+                out["keyframe_relative_to"] = "black ring centre"
+            out["grasp_keyframe"] = kf.tolist()
     loo = []
     summary = path.parent / CALIBRATION_SUMMARY
     if summary.is_file():
