@@ -109,6 +109,7 @@ class EyeSimEnv:
         self._ring_v = {r: int(m.jnt_dofadr[m.joint(r).id]) for r in S.RINGS}
         self._ring_body = {r: m.body(r).id for r in S.RINGS}
         self._mocap = int(m.body_mocapid[m.body(S.RCM_BODY).id])
+        self._insert_body = m.body("insert_link").id
         self._floor = m.geom(S.FLOOR_GEOM).id
         self._tool_array = np.array([m.geom(n).id for n in S.INSTRUMENT_GEOMS])
         self._renderer = None
@@ -382,7 +383,7 @@ class EyeSimEnv:
     def rcm_error(self) -> float:
         """Distance (mm) from the port to the shaft line, read from the MuJoCo state."""
         d_ = self.data
-        bid = self.model.body("insert_link").id
+        bid = self._insert_body
         o = d_.xpos[bid]
         u = d_.xmat[bid].reshape(3, 3)[:, 2]
         v = self.port - o
@@ -406,11 +407,14 @@ class EyeSimEnv:
                                           for sd in (-1, 1) for dc in (0.0, g.pad_thickness)
                                           for dw in (-1, 1) for ds in (-1, 1)])
         k = self._corner_coef
-        corners = tip + np.outer(k[:, 0] * h + k[:, 1], c) + np.outer(k[:, 2], w) + np.outer(k[:, 3], s)
+        A = k[:, 1:].copy()
+        A[:, 0] += k[:, 0] * h  # (16, 3) corner offsets in the tip frame (c, w, s)
+        corners = tip + A @ R.T
         shaft_end = tip - s * (g.pad_length / 2 + 0.05) - np.array([0, 0, g.shaft_radius])
         P = np.vstack([corners, shaft_end])  # (17, 3)
         floor_pen = np.maximum(0.0, -P[:, 2])
-        wall_pen = np.maximum(0.0, np.linalg.norm(P - g.eye_centre, axis=1) - g.eye_inner_radius)
+        rel = P - g.eye_centre
+        wall_pen = np.maximum(0.0, np.sqrt(np.einsum("ij,ij->i", rel, rel)) - g.eye_inner_radius)
         out = {}
         for name, pen in (("floor", floor_pen), ("wall", wall_pen)):
             touching = pen > 0
