@@ -2,8 +2,10 @@
 
 Two presets share one dataclass (lerobot's `configuration_act.py` pattern):
 
-* `cpu`   small CNN + 128-wide transformer on 64x48 stereo frames: trains at a few hundred
-          samples/s on 2 CPU cores (docs/performance.md) and still localises a mm-size ring.
+* `cpu`   small CNN (stride 16) + 128-wide transformer on 96x72 stereo frames: ~130-160
+          samples/s on 2 shared CPU cores (docs/performance.md), 0.12 mm per pixel on the
+          simulated microscope. The transformer's cost follows the image-token count: stride 8
+          at 64x48 (96 tokens) trained 6x slower than stride 16 at 96x72 (60 tokens).
 * `paper` ResNet-18-style backbone + 512-wide transformer (4 encoder / 7 decoder / 4 CVAE
           encoder layers, all decoder layers used), the ACT size the paper trains on a GPU.
 
@@ -30,12 +32,12 @@ class PolicyConfig:
 
     # --- inputs and outputs
     chunk: int = doc(90, "Actions predicted per query, in rows of the episodes' rate_hz grid (paper: 90).")
-    image_width: int = doc(64, "Width the frames are resized to before the backbone (px, cv2.INTER_AREA).")
-    image_height: int = doc(48, "Height the frames are resized to before the backbone (px).")
+    image_width: int = doc(96, "Width the frames are resized to before the backbone (px, cv2.INTER_AREA).")
+    image_height: int = doc(72, "Height the frames are resized to before the backbone (px).")
     # --- backbone
     backbone: str = doc("small", "Image backbone: 'small' (4-conv CNN, CPU) or 'resnet18' (written here, no weights).")
     backbone_width: int = doc(32, "Channels of the first backbone stage (small: doubles once; resnet18: 64).")
-    backbone_stride: int = doc(8, "Total downsampling of the backbone (small: 4, 8 or 16; resnet18: 32).")
+    backbone_stride: int = doc(16, "Total downsampling of the backbone (small: 4, 8 or 16; resnet18: 32).")
     # --- transformer
     dim_model: int = doc(128, "Transformer width.")
     n_heads: int = doc(4, "Attention heads.")
