@@ -186,7 +186,9 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
         if video is not None:
             video.release()
         outcome = env.outcome().to_dict()
-        outcome["completion_time_s"] = float(env.t - t0) if outcome["success"] else None
+        # Completion: when the ring was first seen resting inside with the jaws open.
+        end = done_since if done_since is not None else env.t
+        outcome["completion_time_s"] = float(end - t0) if outcome["success"] else None
         name = f"trial_{trial:03d}.h5"
         prov = F.Provenance(format=F.RAW_FORMAT, stage=STAGE,
                             config={"rollout": cfg, "trial": trial, "seed": seed},
