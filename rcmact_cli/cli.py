@@ -427,13 +427,18 @@ RPC = report_stage.ReportConfig
 @app.command()
 @command
 def report(
-    runs: List[Path] = typer.Argument(..., help=fh(RPC, "runs"), show_default=False),
+    runs: Optional[List[Path]] = typer.Argument(None, help=fh(RPC, "runs") + " Default: every "
+                                                 "run under ./runs/.", show_default=False),
     fmt: str = typer.Option("table", "--format", "-f", help=fh(RPC, "format")),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help=fh(RPC, "out")),
     no_figures: bool = typer.Option(False, "--no-figures", help="Skip the PNG figures."),
     json_out: bool = JSON_OPT,
 ) -> None:
     """Print the paper's tables (Table I, ablations, calibration) for evaluated runs; draw the figures."""
+    if not runs:
+        runs = sorted(p.parent for p in Path("runs").glob("*/config.json"))
+        if not runs:
+            raise ConfigError("runs", "runs/*", "no run directories given and none under ./runs/")
     cfg = RPC(runs=tuple(runs), format="json" if json_out else fmt, out=out, figures=not no_figures)
     with progress_bar(not json_out) as bar:
         res = report_stage.run(cfg, bar)
