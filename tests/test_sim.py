@@ -189,6 +189,8 @@ def _digest(path: Path) -> str:
         def visit(name, obj):
             h.update(name.encode())
             for k in sorted(obj.attrs):
+                if name == "/" and k == F.A_CONFIG:
+                    continue  # holds the output directory, which differs on purpose
                 v = obj.attrs[k]
                 h.update(k.encode() + (v.encode() if isinstance(v, str) else np.asarray(v).tobytes()))
             if isinstance(obj, h5py.Dataset):
@@ -245,7 +247,8 @@ def test_same_seed_same_data_and_workers_do_not_matter(demo_files):
     tmp, res = demo_files
     res2 = _demos(tmp / "b", workers=2, n=2)
     for a, b in zip(res.episodes, res2.episodes):
-        assert _digest(Path(a["path"])) != "" and a["episode_id"] == b["episode_id"]
+        assert a["episode_id"] == b["episode_id"]
+        assert _digest(Path(a["path"])) == _digest(Path(b["path"]))  # every dataset and attr
         with h5py.File(a["path"]) as fa, h5py.File(b["path"]) as fb:
             for k in (f"{F.PROPRIO}/{F.Q}", F.camera_key("left", F.T_NS), f"{F.TRUTH}/rings/black/pos"):
                 assert np.array_equal(fa[k][()], fb[k][()])

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
 from rcmact_cli.core import formats as F
-from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
+from rcmact_cli.core.config import ProgressFn, doc, progress_or_default, to_jsonable
 from rcmact_cli.core.errors import ConfigError
 
 STAGE = "simulate demos"
@@ -91,7 +91,9 @@ def simulate_episode(cfg: DemosConfig, index: int, env=None) -> dict[str, Any]:
     res = run_expert_episode(env, [cfg.seed, index], recorder=rec, drift=cfg.drift)
     out = res["outcome"]
     path = cfg.out / f"ep_{index:03d}.h5"
-    prov = F.Provenance(format=F.RAW_FORMAT, stage=STAGE, config=cfg, inputs=[])
+    # --workers is left out of the recorded config: it cannot change a file's content.
+    recorded = {k: v for k, v in to_jsonable(cfg).items() if k != "workers"}
+    prov = F.Provenance(format=F.RAW_FORMAT, stage=STAGE, config=recorded, inputs=[])
     rec.write(path, episode_id(cfg, index), prov, out.to_dict(),
               extra={"plan": res["plan"], "seed": [cfg.seed, index]})
     return {"episode_id": episode_id(cfg, index), "path": str(path), "success": out.success,
