@@ -33,8 +33,8 @@ class ExpertConfig:
     roll_noise_deg: float = doc(1.5, "Std of the roll error at the grasp (deg).")
     place_noise_mm: float = doc(0.08, "Std of the placement error over the orange ring (mm).")
     hover_height_mm: float = doc(2.5, "Tip height for approach, lift and carry (mm above the floor).")
-    grasp_clearance_mm: float = doc(0.05, "Tip height above the wire centre at the grasp (mm).")
-    release_height_mm: float = doc(0.05, "Tip height above the grasp height at release; the ring is set down on the floor first (mm).")
+    grasp_clearance_mm: float = doc(0.15, "Tip height above the wire centre at the grasp (mm); mid-window of the pad-length rule, pads clear of the floor.")
+    release_height_mm: float = doc(0.1, "Tip height above the grasp height at release; the ring is set down on the floor first (mm).")
     fiducial_noise_mm: float = doc(0.01, "Std of the fiducial touch measurement per axis (mm).")
 
 

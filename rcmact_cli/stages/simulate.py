@@ -27,7 +27,7 @@ class DemosConfig:
 
     out: Path = doc(Path("raw"), "Output directory for the raw episode files and phantom.json.")
     episodes: int = doc(30, "Number of episodes.")
-    seed: int = doc(0, "Base seed; episode i uses default_rng([seed, i]).")
+    seed: int = doc(0, "Base seed; episode i draws from numpy default_rng((seed, i)).")
     first_index: int = doc(0, "Index of the first episode (to extend a set without redoing it).")
     workers: int = doc(1, "Parallel worker processes (output is identical for any count).")
     image_width: int = doc(128, "Image width (px).")
