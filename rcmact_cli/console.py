@@ -40,7 +40,7 @@ def progress_bar(enabled: bool = True, extra: str = "") -> Iterator[ProgressFn]:
     `progress.fields` (e.g. training loss); stages that do not set fields show none.
     """
     if not enabled:
-        yield lambda task, done, total: None
+        yield lambda task, done, total, **fields: None
         return
     columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn()]
