@@ -42,7 +42,10 @@ def read_frame(ds: h5py.Dataset, i: int, encoding: str | None) -> np.ndarray | N
 
 
 def resize(img: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
-    """Resize to (W, H) with area interpolation (the right filter for downscaling)."""
+    """Resize to (W, H) with area interpolation (the right filter for downscaling).
+
+    Used alike by sync, the training frame cache and the runtime, so a policy sees frames
+    resized exactly as in training."""
     if size is None or (img.shape[1], img.shape[0]) == tuple(size):
-        return img
+        return np.ascontiguousarray(img)
     return cv2.resize(img, tuple(size), interpolation=cv2.INTER_AREA)

@@ -15,11 +15,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
-import cv2
 import numpy as np
 
 from rcmact_cli.core import formats as F
 from rcmact_cli.core.errors import InputError
+from rcmact_cli.core.images import resize
 
 STD_MIN = 1e-2  # std clip of the original ACT (act.md section 1): near-constant axes stay finite
 INPUT_FORMATS = (F.SYNCED_FORMAT, F.CALIBRATED_FORMAT)
@@ -114,13 +114,6 @@ def method_name(infos: Sequence[EpisodeInfo]) -> str:
 
 
 # --- frame cache -----------------------------------------------------------------------------
-def resize_frame(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Resize an (H, W, 3) uint8 frame to size=(W, H) with area averaging (training and runtime alike)."""
-    if (img.shape[1], img.shape[0]) == tuple(size):
-        return np.ascontiguousarray(img)
-    return cv2.resize(img, tuple(size), interpolation=cv2.INTER_AREA)
-
-
 def cache_path(cache_dir: Path, info: EpisodeInfo, cam: str, size: tuple[int, int]) -> Path:
     return Path(cache_dir) / f"{info.sha256[:20]}_{cam}_{size[0]}x{size[1]}.npy"
 
@@ -139,7 +132,7 @@ def build_cache(info: EpisodeInfo, size: tuple[int, int], cache_dir: Path,
             mm = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=(info.rows, size[1], size[0], 3))
             for start in range(0, info.rows, 64):
                 block = ds[start:start + 64]  # (b, H, W, 3)
-                mm[start:start + len(block)] = np.stack([resize_frame(im, size) for im in block])
+                mm[start:start + len(block)] = np.stack([resize(im, size) for im in block])
                 if progress:
                     progress(start + len(block), info.rows)
             mm.flush()

@@ -22,7 +22,7 @@ from rcmact_cli.core.errors import InputError
 from rcmact_cli.policy.buffer import ActionBuffer
 from rcmact_cli.policy.checkpoint import load_checkpoint
 from rcmact_cli.policy.configuration import PolicyConfig, policy_config_from_dict
-from rcmact_cli.policy.data import resize_frame
+from rcmact_cli.core.images import resize
 from rcmact_cli.policy.modeling import ACTModel
 
 POS = slice(0, 3)  # x, y, z (mm) are the entries the RCM transform acts on; theta, gripper pass through
@@ -107,7 +107,7 @@ class Policy:
             if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
                 raise InputError(f"camera {c!r} images must be HxWx3 uint8 RGB, got {im.shape} {im.dtype}",
                                  field="images")
-            per_cam.append(np.stack([resize_frame(f, self.image_size) for f in frames]))  # (B, H, W, 3)
+            per_cam.append(np.stack([resize(f, self.image_size) for f in frames]))  # (B, H, W, 3)
         return np.stack(per_cam, axis=1)  # (B, N, H, W, 3)
 
     @torch.no_grad()

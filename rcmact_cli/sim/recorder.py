@@ -22,18 +22,9 @@ import numpy as np
 
 from rcmact_cli.core import formats as F
 from rcmact_cli.core.config import to_jsonable
+from rcmact_cli.core.images import encode_jpeg
 
 SOURCE = "rcmact-sim"
-
-
-def encode_jpeg(img: np.ndarray, quality: int) -> np.ndarray:
-    """RGB (H, W, 3) uint8 -> JPEG bytes as a uint8 array (libjpeg output is deterministic)."""
-    import cv2
-
-    ok, buf = cv2.imencode(".jpg", img[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    if not ok:
-        raise RuntimeError("JPEG encoding failed")
-    return buf.reshape(-1)
 
 
 class Recorder:
