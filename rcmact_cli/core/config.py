@@ -46,14 +46,15 @@ def to_jsonable(obj: Any) -> Any:
     return obj
 
 
-# A stage reports progress through this callback: (task description, done, total).
-# The command layer supplies a rich progress bar; tests pass nothing.
+# A stage reports progress through this callback: (task description, done, total, **fields);
+# fields (e.g. loss=...) are extra columns. The command layer supplies a rich progress bar;
+# tests pass nothing.
 from typing import Callable, Optional  # noqa: E402
 
-ProgressFn = Callable[[str, int, int], None]
+ProgressFn = Callable[..., None]
 
 
-def no_progress(task: str, done: int, total: int) -> None:
+def no_progress(task: str, done: int, total: int, **fields) -> None:
     """The default progress callback: report nothing."""
 
 

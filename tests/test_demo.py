@@ -1,0 +1,41 @@
+"""`rcmact demo`: the whole chain on (a part of) sample_data, every stage's files kept."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from rcmact_cli.cli import app
+
+SAMPLE = Path(__file__).resolve().parents[1] / "sample_data"
+runner = CliRunner()
+
+
+def test_demo_runs_every_stage(tmp_path):
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    for name in ("ep_000.h5", "ep_001.h5", "phantom.json"):
+        shutil.copy(SAMPLE / name, raw / name)
+    out = tmp_path / "demo"
+    from rcmact_cli.stages import demo
+
+    res = demo.run(demo.DemoConfig(raw=raw, out=out, steps=3, trials=1, time_limit_s=1.0, workers=1))
+    assert list(res.seconds) == list(demo.STAGES)
+    for sub in ("ingested", "synced", "calibrated", "rollouts", "report"):
+        assert (out / sub).is_dir(), sub
+    run = out / "runs" / "rcm-act"
+    off = json.loads((run / "eval" / "offline.json").read_text())
+    dep = json.loads((run / "eval" / "deployment.json").read_text())
+    assert off["in_sample"] is True  # the quick preset has no held-out split: it says so
+    assert dep["n_trials"] == 1
+    assert (out / "rollouts" / "failures.json").is_file()
+    assert (out / "report" / "report.json").is_file()
+    assert res.report.tables and res.report.tables[0]["rows"][0][0] == "RCM-ACT"
+
+
+def test_demo_bad_preset():
+    r = runner.invoke(app, ["demo", "--preset", "huge"])
+    assert r.exit_code == 2 and "--preset" in r.output
