@@ -11,6 +11,7 @@ torch.set_num_threads(int(sys.argv[1]) if len(sys.argv) > 1 else 2)
 base = PRESETS["cpu"]
 variants = {
  "cpu": {},
+ "cpu_grid": dict(keypoints=0),
  "s8_64x48": dict(backbone_stride=8, image_width=64, image_height=48),
  "s16_64x48": dict(backbone_stride=16, image_width=64, image_height=48),
  "s16_128x96": dict(backbone_stride=16, image_width=128, image_height=96),

@@ -38,6 +38,8 @@ class PolicyConfig:
     backbone: str = doc("small", "Image backbone: 'small' (4-conv CNN, CPU) or 'resnet18' (written here, no weights).")
     backbone_width: int = doc(32, "Channels of the first backbone stage (small: doubles once; resnet18: 64).")
     backbone_stride: int = doc(16, "Total downsampling of the backbone (small: 4, 8 or 16; resnet18: 32).")
+    keypoints: int = doc(0, "Image tokens: 0 = one token per backbone cell (ACT); K > 0 = K spatial-softmax "
+                            "keypoints per camera, read at stride 4, plus one pooled token (small backbone).")
     # --- transformer
     dim_model: int = doc(128, "Transformer width.")
     n_heads: int = doc(4, "Attention heads.")
@@ -72,6 +74,8 @@ class PolicyConfig:
             raise ConfigError("backbone", self.backbone, f"must be one of {', '.join(BACKBONES)}")
         if self.loss not in LOSSES:
             raise ConfigError("loss", self.loss, f"must be one of {', '.join(LOSSES)}")
+        if self.keypoints < 0 or (self.keypoints and self.backbone != "small"):
+            raise ConfigError("keypoints", self.keypoints, "must be >= 0, and 0 for the resnet18 backbone")
         allowed = (4, 8, 16) if self.backbone == "small" else (32,)
         if self.backbone_stride not in allowed:
             raise ConfigError("backbone_stride", self.backbone_stride,
@@ -107,7 +111,10 @@ class PolicyConfig:
 
 
 PRESETS: dict[str, PolicyConfig] = {
-    "cpu": PolicyConfig(),
+    # Keypoint tokens: with ~24 training scenes, grid tokens let the cpu model memorise each
+    # scene (first-frame chunk endpoint error 0.01-0.36 mm on training episodes, 1-3.3 mm on
+    # held-out ones; docs/results.md); spatial-softmax coordinates generalise over positions.
+    "cpu": PolicyConfig(keypoints=16),
     "paper": PolicyConfig(image_width=320, image_height=240, backbone="resnet18", backbone_width=64,
                           backbone_stride=32, dim_model=512, n_heads=8, dim_feedforward=3200,
                           n_encoder_layers=4, n_decoder_layers=7, n_vae_layers=4, attn_dropout=0.1),

@@ -41,9 +41,34 @@ class SmallCNN(nn.Module):
         layers.append(conv_relu(chans[-1], chans[-1], 1))
         self.body = nn.Sequential(*layers)
         self.out_channels = chans[-1]
+        self.mid_channels = chans[min(2, n_down)]  # channels of the stride-4 map
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.body(x)  # (B', C, h, w)
+
+    def forward_with_mid(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The final map and the stride-4 map (after the second stride-2 stage)."""
+        mid = None
+        for i, layer in enumerate(self.body):
+            x = layer(x)
+            if i == 1:
+                mid = x  # (B', C_mid, H/4, W/4)
+        return x, mid  # (B', C, h, w), (B', C_mid, H/4, W/4)
+
+
+def spatial_softmax(logits: torch.Tensor, temperature: torch.Tensor) -> torch.Tensor:
+    """Expected (x, y) in [-1, 1] of each channel's softmax over the map (Levine et al. 2016).
+
+    logits (B', K, h, w) -> (B', K, 2). Soft-argmax makes each keypoint a coordinate the
+    transformer can read linearly: location enters the token's content, not only its key.
+    """
+    b, k, h, w = logits.shape
+    p = torch.softmax(logits.flatten(2) / temperature, dim=-1)  # (B', K, h*w)
+    ys = torch.linspace(-1.0, 1.0, h, device=logits.device)
+    xs = torch.linspace(-1.0, 1.0, w, device=logits.device)
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    grid = torch.stack([gx.reshape(-1), gy.reshape(-1)], dim=-1)  # (h*w, 2)
+    return p @ grid  # (B', K, 2)
 
 
 class BasicBlock(nn.Module):
@@ -186,6 +211,11 @@ class ACTModel(nn.Module):
         self.backbone = (SmallCNN(cfg.backbone_width, cfg.backbone_stride) if cfg.backbone == "small"
                          else ResNet18(cfg.backbone_width))
         self.image_proj = nn.Conv2d(self.backbone.out_channels, d, 1)
+        if cfg.keypoints:
+            self.keypoint_logits = nn.Conv2d(self.backbone.mid_channels, cfg.keypoints, 1)
+            self.keypoint_temperature = nn.Parameter(torch.ones(()))
+            self.keypoint_proj = nn.Linear(2, d)
+            self.keypoint_embed = nn.Embedding(cfg.keypoints + 1, d)  # which keypoint; last = pooled token
         self.camera_embed = nn.Embedding(n_cameras, d)
         self.latent_proj = nn.Linear(cfg.latent_dim, d)
         self.state_proj = nn.Linear(state_dim, d)
@@ -205,6 +235,8 @@ class ACTModel(nn.Module):
         b, n, h_img, w_img, _ = images.shape  # (B, N, H, W, 3) uint8 or float in 0..255
         x = images.reshape(b * n, h_img, w_img, 3).permute(0, 3, 1, 2).float() / 255.0  # (B*N, 3, H, W)
         x = (x - self.image_mean) / self.image_std
+        if self.cfg.keypoints:
+            return self.keypoint_tokens(x, b, n)
         f = self.image_proj(self.backbone(x))  # (B*N, D, h, w)
         _, d, h, w = f.shape
         tokens = f.flatten(2).transpose(1, 2).reshape(b, n * h * w, d)  # (B, N*h*w, D)
@@ -212,6 +244,17 @@ class ACTModel(nn.Module):
             self._pos_cache[(h, w)] = sine_2d(h, w, d).to(f.device)
         pos = self._pos_cache[(h, w)][None] + self.camera_embed.weight[:, None, :]  # (N, h*w, D)
         return tokens, pos.reshape(1, n * h * w, d)  # (B, N*h*w, D), (1, N*h*w, D)
+
+    def keypoint_tokens(self, x: torch.Tensor, b: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """K keypoint tokens (content = projected (x, y)) and one pooled token per camera."""
+        final, mid = self.backbone.forward_with_mid(x)  # (B*N, C, h, w), (B*N, C_mid, H/4, W/4)
+        kp = spatial_softmax(self.keypoint_logits(mid), self.keypoint_temperature)  # (B*N, K, 2)
+        kp_tok = self.keypoint_proj(kp)  # (B*N, K, D)
+        pooled = self.image_proj(final).mean(dim=(2, 3))[:, None]  # (B*N, 1, D)
+        tokens = torch.cat([kp_tok, pooled], dim=1)  # (B*N, K+1, D)
+        t, d = tokens.shape[1], tokens.shape[2]
+        pos = self.keypoint_embed.weight[None] + self.camera_embed.weight[:, None, :]  # (N, K+1, D)
+        return tokens.reshape(b, n * t, d), pos.reshape(1, n * t, d)  # (B, N*(K+1), D), (1, N*(K+1), D)
 
     def encode_latent(self, qpos: torch.Tensor, actions: torch.Tensor,
                       is_pad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
