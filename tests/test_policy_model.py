@@ -181,3 +181,19 @@ def test_checkpoint_round_trip_and_bad_files(tmp_path):
         save_checkpoint(p, {**payload, "x": Boom()})
     assert load_checkpoint(p)["rate_hz"] == 15.0
     assert [x.name for x in tmp_path.iterdir() if x.name.startswith(".")] == []
+
+
+def test_spatial_softmax_finds_the_peak():
+    """A sharp logit peak at cell (row 1, col 3) of a 3x5 map sits at (x, y) = (0.5, 0) in [-1, 1]."""
+    import torch
+
+    from rcmact_cli.policy.modeling import spatial_softmax
+
+    logits = torch.full((1, 2, 3, 5), -50.0)
+    logits[0, 0, 1, 3] = 50.0
+    logits[0, 1, 0, 0] = 50.0
+    kp = spatial_softmax(logits, torch.tensor(1.0))
+    assert torch.allclose(kp[0, 0], torch.tensor([0.5, 0.0]), atol=1e-4)
+    assert torch.allclose(kp[0, 1], torch.tensor([-1.0, -1.0]), atol=1e-4)
+    flat = spatial_softmax(torch.zeros(1, 1, 3, 5), torch.tensor(1.0))
+    assert torch.allclose(flat[0, 0], torch.zeros(2), atol=1e-6)  # uniform: the centre
