@@ -14,7 +14,7 @@ stamp simulate;  $RCMACT simulate demos --episodes 30 --seed 0 --out raw --worke
 stamp ingest;    $RCMACT ingest raw --out ingested --strict
 stamp sync;      $RCMACT sync ingested --out synced
 stamp calibrate; $RCMACT calibrate synced --out calibrated
-stamp train;     $RCMACT train calibrated --out runs/rcm-act --chunk 90 --split 1/5 ${TRAIN_ARGS:-}
+stamp train;     $RCMACT train calibrated --out runs/rcm-act --chunk 90 --split 1/5 --steps 3500 ${TRAIN_ARGS:-}
 stamp evaluate;  $RCMACT evaluate runs/rcm-act --episodes calibrated
 stamp rollout;   $RCMACT simulate rollout runs/rcm-act --trials 20 --out rollouts --workers 2
 stamp score;     $RCMACT evaluate runs/rcm-act --rollouts rollouts

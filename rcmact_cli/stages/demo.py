@@ -39,7 +39,7 @@ class Preset:
 PRESETS = {
     "quick": Preset(simulate_episodes=0, train_steps=150, chunk=90, split=None, trials=2,
                     time_limit_s=12.0),
-    "full": Preset(simulate_episodes=30, train_steps=None, chunk=90, split="1/5", trials=20,
+    "full": Preset(simulate_episodes=30, train_steps=3500, chunk=90, split="1/5", trials=20,
                    time_limit_s=25.0),
 }
 
