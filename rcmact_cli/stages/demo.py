@@ -4,9 +4,9 @@
         evaluate offline -> closed-loop rollouts -> failure-classify -> report, on the raw
         episodes given (sample_data/); minutes on a 2-core CPU. The policy is undertrained:
         the quick preset shows the chain, not the paper's numbers.
-  full: first simulates 30 expert demonstrations, then trains RCM-ACT with chunk 90 for the
-        cpu preset's full budget on a 5-fold split and runs 20 closed-loop trials: the
-        reproduction recorded in docs/results.md.
+  full: first simulates 30 expert demonstrations, then trains RCM-ACT (cpu preset, chunk
+        90, 3500 steps) on split 1/5 and runs 20 closed-loop trials: the reproduction
+        recorded in docs/results.md (the same sequence as docs/reproduce.sh).
 
 Every stage is called through its own `run(config)`, exactly as its command would.
 """
