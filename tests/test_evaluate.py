@@ -148,3 +148,13 @@ def test_cli_rollout_json(chain):
     assert r.exit_code == 0, r.output
     res = json.loads(r.stdout)
     assert res["trials"][0]["trial"] == 0
+
+
+def test_binary_gripper_state_has_hysteresis():
+    from rcmact_cli.stages.rollout import gripper_state
+
+    seq, closed, out = [0.1, 0.45, 0.55, 0.4, 0.35, 0.25, 0.6], False, []
+    for c in seq:
+        closed = gripper_state(c, closed)
+        out.append(closed)
+    assert out == [False, False, True, True, True, False, True]

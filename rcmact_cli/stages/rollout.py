@@ -32,6 +32,18 @@ STAGE = "rollout"
 INDEX = "rollouts.json"
 ROLLOUTS_FORMAT = "rcmact-rollouts"
 WEIGHTINGS = ("exp", "act", "none")
+GRIPPER_MODES = ("binary", "continuous")
+CLOSE_ABOVE, OPEN_BELOW = 0.5, 0.3  # hysteresis of the binary gripper state
+
+
+def gripper_state(command: float, closed: bool) -> bool:
+    """The open/close state (paper: the action's g is the gripper's opening/closing state).
+
+    A blended chunk ramps the gripper entry through intermediate values; sent as a jaw
+    position, that slow partial closure narrows the jaws before the wire is between them.
+    The controller instead receives the state, switching with hysteresis.
+    """
+    return command > CLOSE_ABOVE if not closed else command >= OPEN_BELOW
 
 
 @dataclass(frozen=True)
@@ -57,6 +69,9 @@ class RolloutConfig:
     video: bool = doc(False, help="Also write an MP4 of the stereo views per trial.")
     jpeg_quality: int = doc(90, help="The rig's camera JPEG quality; live frames pass through it so "
                                      "the policy sees what it was trained on.")
+    gripper: str = doc("continuous", help="How the gripper entry of a target is sent: continuous (a jaw "
+                                          "position) or binary (an open/close state: close above 0.5, "
+                                          "open below 0.3).")
 
     def __post_init__(self):
         if self.trials < 1:
@@ -70,6 +85,8 @@ class RolloutConfig:
                 raise ConfigError(name, getattr(self, name), "must be positive")
         if self.inference_delay_ms < 0:
             raise ConfigError("inference_delay_ms", self.inference_delay_ms, "must be >= 0")
+        if self.gripper not in GRIPPER_MODES:
+            raise ConfigError("gripper", self.gripper, f"use one of {', '.join(GRIPPER_MODES)}")
         if self.fiducials not in (None, 1, 2, 3):
             raise ConfigError("fiducials", self.fiducials, "use 1, 2 or 3 fiducials")
 
@@ -166,11 +183,15 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
             cfg.out.mkdir(parents=True, exist_ok=True)
             video = _video_writer(cfg.out / f"trial_{trial:03d}.mp4", w, h, env_cfg.camera_hz)
         k = 0
+        closed = False
         while env.t - t0 < cfg.time_limit_s:
             if k % every == 0:
                 # Live frames pass through the rig's JPEG encoder: the policy was trained on them.
                 images = {c: decode(encode_jpeg(im, cfg.jpeg_quality)) for c, im in obs.images.items()}
                 target = policy.act({"qpos": obs.qpos, "images": images}, env.t - t0)
+                if cfg.gripper == "binary":
+                    closed = gripper_state(float(target[4]), closed)
+                    target[4] = 1.0 if closed else 0.0
             obs, info = env.step(target)
             rec.add(obs, info, target)
             if video is not None and obs.new_frames.get("left") is not None and "right" in obs.images:
@@ -198,6 +219,7 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
                                                   "query_hz": cfg.query_hz, "control_hz": cfg.control_hz,
                                                   "inference_delay_ms": cfg.inference_delay_ms,
                                                   "weighting": cfg.weighting, "m": cfg.m,
+                                                  "gripper": cfg.gripper,
                                                   "n_chunks": cfg.n_chunks},
                          "calibration": row.get("calibration")})
         row.update(file=name, outcome=outcome)
