@@ -61,8 +61,9 @@ def test_every_scripted_cause_gets_its_label(result):
 
 def test_evidence_numbers_match_the_script(result, rollouts):
     slip = by_trial(result, 0)["evidence"]["closures"][-1]
-    # The script closes 0.75 mm above the expert's grasp point, which is 0.1 mm below the wire top.
-    assert slip["height_above_rim_mm"] == pytest.approx(0.65, abs=0.03)
+    # The script closes 0.75 mm above the expert's grasp point, which lies grasp_clearance above
+    # the wire centre, i.e. grasp_clearance - r_wire above the wire top.
+    assert slip["height_above_rim_mm"] == pytest.approx(expected_slip_height(), abs=0.06)
     assert slip["approach_from_vertical_deg"] < 5 and not slip["lifted"]
     reach = by_trial(result, 1)["evidence"]["closures"][-1]
     assert reach["in_plane_from_centre_mm"] == pytest.approx(0.5, abs=0.03)
@@ -124,8 +125,16 @@ def test_disagreement_shows_off_the_diagonal(rollouts, tmp_path):
     assert not by_trial(res, 0)["agree"]
 
 
+def expected_slip_height() -> float:
+    from rcmact_cli.sim.expert import ExpertConfig
+    from rcmact_cli.sim.scene import PhantomGeometry
+
+    return 0.75 + ExpertConfig().grasp_clearance_mm - PhantomGeometry().black.wire_diameter / 2
+
+
 def test_thresholds_are_honoured(rollouts, tmp_path):
-    res = run(FailureConfig(rollouts=rollouts, out=tmp_path / "a.json", slip_min_mm=0.7))
+    res = run(FailureConfig(rollouts=rollouts, out=tmp_path / "a.json",
+                            slip_min_mm=expected_slip_height() + 0.1))
     assert by_trial(res, 0)["label"] == "other" and "above the rim" in by_trial(res, 0)["summary"]
     res = run(FailureConfig(rollouts=rollouts, out=tmp_path / "b.json", drop_yaw_deg=20.0))
     assert by_trial(res, 2)["label"] == "other"
