@@ -236,6 +236,7 @@ def open_h5(path: str | Path, formats: Iterable[str] | None = None) -> Iterator[
                 raise InputError(f"format is {fmt!r}, expected {' or '.join(map(repr, formats))}",
                                  path, A_FORMAT)
             ver = f.attrs.get(A_VERSION)
+            ver = ver.item() if hasattr(ver, "item") else ver  # numpy scalar -> plain number
             if ver is None or int(ver) != FORMAT_VERSION:
                 raise InputError(f"format_version {ver!r} is not supported (this rcmact reads "
                                  f"{FORMAT_VERSION})", path, A_VERSION)

@@ -139,6 +139,7 @@ def validate_raw(f: h5py.File, path: str | Path) -> RawInfo:
     if fmt not in (F.RAW_FORMAT, F.EPISODE_FORMAT):
         raise InputError(f"format is {fmt!r}, expected {F.RAW_FORMAT!r}", path, F.A_FORMAT)
     ver = f.attrs.get(F.A_VERSION)
+    ver = ver.item() if hasattr(ver, "item") else ver  # numpy scalar -> plain number
     if ver is None or int(ver) != F.FORMAT_VERSION:
         raise InputError(f"format_version {ver!r} is not supported", path, F.A_VERSION)
     if F.A_EPISODE_ID not in f.attrs or not F.attr_str(f.attrs[F.A_EPISODE_ID]).strip():
