@@ -2,10 +2,11 @@
 
 Two presets share one dataclass (lerobot's `configuration_act.py` pattern):
 
-* `cpu`   small CNN (stride 16) + 128-wide transformer on 96x72 stereo frames: ~130-160
-          samples/s on 2 shared CPU cores (docs/performance.md), 0.12 mm per pixel on the
-          simulated microscope. The transformer's cost follows the image-token count: stride 8
-          at 64x48 (96 tokens) trained 6x slower than stride 16 at 96x72 (60 tokens).
+* `cpu`   small CNN (stride 16) + 128-wide transformer on 96x72 stereo frames with
+          spatial-softmax keypoint tokens: ~120 samples/s on 2 CPU cores
+          (docs/performance.md), 0.12 mm per pixel of the simulated microscope, and as fast as
+          the earlier 64x48 stride-8 grid-token preset (a first measurement that suggested 6x
+          was taken on a loaded machine and did not hold).
 * `paper` ResNet-18-style backbone + 512-wide transformer (4 encoder / 7 decoder / 4 CVAE
           encoder layers, all decoder layers used), the ACT size the paper trains on a GPU.
 
