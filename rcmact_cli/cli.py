@@ -72,6 +72,17 @@ def main_callback(
                         format="%(levelname)s %(name)s: %(message)s")
 
 
+def run_stage(stage_run: Callable, cfg: Any, json_out: bool, render: Callable[[Any], None]) -> Any:
+    """Run a stage under a progress bar; print its result as JSON or render it."""
+    with progress_bar(not json_out) as bar:
+        res = stage_run(cfg, bar)
+    if json_out:
+        print_json(res)
+    else:
+        render(res)
+    return res
+
+
 def parse_size(text: Optional[str]) -> Optional[tuple[int, int]]:
     """'WxH' -> (W, H)."""
     if text is None:
@@ -167,11 +178,7 @@ def calibrate(
     """Realign every episode into the common frame C0 from its fiducials."""
     cfg = CC(episodes=episodes, out=out, reference=reference,
              reference_episode=reference_episode, fiducials=fiducials)
-    with progress_bar(not json_out) as bar:
-        res = calibrate_stage.run(cfg, bar)
-    if json_out:
-        return print_json(res)
-    print_calibration(res)
+    run_stage(calibrate_stage.run, cfg, json_out, print_calibration)
 
 
 def print_calibration(res) -> None:
@@ -349,11 +356,7 @@ def evaluate(
     """Score a run offline against held-out expert episodes and/or its closed-loop rollouts."""
     cfg = EC(run=run, episodes=episodes, rollouts=rollouts, query_hz=query_hz,
              weighting=weighting, m=m, n_chunks=n_chunks, all_episodes=all_episodes)
-    with progress_bar(not json_out) as bar:
-        res = evaluate_stage.run(cfg, bar)
-    if json_out:
-        return print_json(res)
-    print_evaluation(res)
+    run_stage(evaluate_stage.run, cfg, json_out, print_evaluation)
 
 
 def print_evaluation(res) -> None:
