@@ -61,6 +61,8 @@ class PolicyConfig:
     grad_clip: float = doc(10.0, "Gradient-norm clip (LeRobot ACT: 10); 0 disables.")
     batch_size: int = doc(32, "Samples per optimiser step, summed over DDP processes (paper: 32).")
     kl_weight: float = doc(0.5, "beta, the weight of the KL term (paper: 0.5).")
+    state_noise: float = doc(0.0, "Std of Gaussian noise added to the normalised state input in training "
+                                  "(0 = off): makes the policy look rather than replay proprioception.")
     loss: str = doc("mse", "Reconstruction loss over valid chunk entries: 'mse' (paper) or 'l1' (ACT code).")
 
     def __post_init__(self) -> None:
@@ -95,7 +97,7 @@ class PolicyConfig:
             v = getattr(self, name)
             if not (v > 0 and (name == "lr" or v < 1)):
                 raise ConfigError(name, v, "must be > 0" + ("" if name == "lr" else " and < 1"))
-        for name in ("lr_min_ratio", "weight_decay", "grad_clip", "kl_weight"):
+        for name in ("lr_min_ratio", "weight_decay", "grad_clip", "kl_weight", "state_noise"):
             if getattr(self, name) < 0:
                 raise ConfigError(name, getattr(self, name), "must be >= 0")
         if self.warmup_steps < 0:

@@ -257,7 +257,10 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
         idx = idx[rank::world][:local]
         b = to_tensors(train_ds.batch(idx), device)
         t1 = time.perf_counter()
-        pred, mu, logvar = net(b["qpos"], b["images"], b["action"], b["is_pad"])  # (B, K, A)
+        q_in = b["qpos"]
+        if cfg.state_noise > 0:  # drawn after the step's seed: resume stays exact
+            q_in = q_in + cfg.state_noise * torch.randn_like(q_in)  # (B, S)
+        pred, mu, logvar = net(q_in, b["images"], b["action"], b["is_pad"])  # (B, K, A)
         losses = act_loss(pred, b["action"], b["is_pad"], mu, logvar, cfg.loss, cfg.kl_weight)
         opt.zero_grad(set_to_none=True)
         losses["loss"].backward()
