@@ -372,6 +372,12 @@ def print_evaluation(res) -> None:
                      a["grasping_latency_frames"]["mean"]])
         title = f"{res.method}: offline evaluation" + (" (IN-SAMPLE)" if res.offline["in_sample"] else "")
         console.print(table(title, ["episode", "MSE", "grasp dev mm", "xy mm", "z mm", "latency frames"], rows))
+        tr = res.offline["first_frame_endpoint_mm_training_episodes"]
+        ev = a["first_frame_endpoint_mm"]
+        if ev["n"]:
+            console.print(f"first-frame chunk endpoint error (generalisation probe): median "
+                          f"{ev['median']:.2f} mm on these episodes"
+                          + (f", {tr['median']:.2f} mm on {tr['n']} training episodes" if tr["n"] else ""))
     if res.deployment:
         t, ct = res.deployment["totals"], res.deployment["completion_time_s"]
         console.print(table(f"{res.method}: deployment over {t['n']} trials",

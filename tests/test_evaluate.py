@@ -110,6 +110,10 @@ def test_offline_evaluation_in_sample_is_flagged(chain):
         assert e["mse"] >= 0 and e["expert_grasp_frame"] is not None
     saved = json.loads((chain / "run" / "eval" / "offline.json").read_text())
     assert saved["aggregate"]["mse"]["n"] == 3
+    # the generalisation probe: per episode, and over the training episodes found
+    assert all(e["first_frame_endpoint_mm"] >= 0 for e in off["episodes"])
+    n_train = len(json.loads((chain / "run" / "config.json").read_text())["split"]["train"])
+    assert saved["first_frame_endpoint_mm_training_episodes"]["n"] == n_train
 
 
 def test_offline_needs_held_out_episodes(chain, tmp_path):

@@ -102,6 +102,23 @@ def episode_metrics(pred: np.ndarray, expert: np.ndarray, a_std: np.ndarray) -> 
     return out
 
 
+def first_frame_error(policy, path: Path) -> float:
+    """Generalisation probe: the chunk predicted from the episode's first task frame alone.
+
+    At that frame the tool rests at home in every episode, so only the images say where the
+    rings are. Returns the in-plane distance (mm) between the chunk's last entry and the
+    expert's action at the same time. Small on training episodes and large on held-out ones
+    means the policy memorised its scenes (docs/results.md).
+    """
+    with F.open_h5(path, [F.SYNCED_FORMAT, F.CALIBRATED_FORMAT]) as f:
+        s = int(f.attrs.get(F.A_TASK_START, 0))
+        expert = f[F.S_ACTION][s:]
+        images = {c: f[F.image_key(c)][s][None] for c in policy.cameras}
+        chunk = policy.predict_chunk(f[F.S_QPOS][s:s + 1], images)[0]  # (K, 5)
+    k = min(len(chunk), len(expert)) - 1
+    return float(np.linalg.norm(chunk[k, :2] - expert[k, :2]))
+
+
 def replay_episode(policy, path: Path, progress: ProgressFn, task: str) -> dict[str, Any]:
     """Run the policy along one recorded episode; returns its metrics."""
     with F.open_h5(path, [F.SYNCED_FORMAT, F.CALIBRATED_FORMAT]) as f:
@@ -153,7 +170,11 @@ def evaluate_offline(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -> d
                          m=cfg.m, n_chunks=cfg.n_chunks)
     rows = [replay_episode(policy, files[e], progress, f"offline {k + 1}/{len(chosen)} {e}")
             for k, e in enumerate(chosen)]
-    agg = {k: stats([r[k] for r in rows]) for k in METRICS}
+    for r, e in zip(rows, chosen):
+        r["first_frame_endpoint_mm"] = first_frame_error(policy, files[e])
+    trained = [e for e in split.get("train", []) if e in files]
+    agg = {k: stats([r[k] for r in rows]) for k in METRICS + ("first_frame_endpoint_mm",)}
+    probe_train = stats([first_frame_error(policy, files[e]) for e in trained])
     return {F.A_FORMAT: "rcmact-eval-offline", F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
             "run": str(cfg.run), "method": run_cfg.get("method"),
             "checkpoint": F.input_record(info["checkpoint"]),
@@ -162,7 +183,8 @@ def evaluate_offline(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -> d
             "chunk": run_cfg.get("policy", {}).get("chunk"), "in_sample": in_sample,
             "n_no_grasp": sum(r["policy_grasp_frame"] is None for r in rows),
             "inputs": [F.input_record(files[e]) for e in chosen],
-            "episodes": rows, "aggregate": agg}
+            "episodes": rows, "aggregate": agg,
+            "first_frame_endpoint_mm_training_episodes": probe_train}
 
 
 def reached_orange(truth: dict[str, np.ndarray], orange_inner_radius: float) -> bool:
