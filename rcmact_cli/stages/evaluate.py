@@ -102,7 +102,7 @@ def episode_metrics(pred: np.ndarray, expert: np.ndarray, a_std: np.ndarray) -> 
     return out
 
 
-def first_frame_error(policy, path: Path) -> float:
+def first_frame_endpoint(policy, qpos0: np.ndarray, images0: dict, expert: np.ndarray) -> float:
     """Generalisation probe: the chunk predicted from the episode's first task frame alone.
 
     At that frame the tool rests at home in every episode, so only the images say where the
@@ -110,13 +110,17 @@ def first_frame_error(policy, path: Path) -> float:
     expert's action at the same time. Small on training episodes and large on held-out ones
     means the policy memorised its scenes (docs/results.md).
     """
-    with F.open_h5(path, [F.SYNCED_FORMAT, F.CALIBRATED_FORMAT]) as f:
-        s = int(f.attrs.get(F.A_TASK_START, 0))
-        expert = f[F.S_ACTION][s:]
-        images = {c: f[F.image_key(c)][s][None] for c in policy.cameras}
-        chunk = policy.predict_chunk(f[F.S_QPOS][s:s + 1], images)[0]  # (K, 5)
+    chunk = policy.predict_chunk(qpos0[None], {c: im[None] for c, im in images0.items()})[0]  # (K, 5)
     k = min(len(chunk), len(expert)) - 1
     return float(np.linalg.norm(chunk[k, :2] - expert[k, :2]))
+
+
+def first_frame_error(policy, path: Path) -> float:
+    """first_frame_endpoint of an episode file (for episodes that are not replayed)."""
+    with F.open_h5(path, [F.SYNCED_FORMAT, F.CALIBRATED_FORMAT]) as f:
+        s = int(f.attrs.get(F.A_TASK_START, 0))
+        return first_frame_endpoint(policy, f[F.S_QPOS][s], {c: f[F.image_key(c)][s] for c in policy.cameras},
+                                    f[F.S_ACTION][s:])
 
 
 def replay_episode(policy, path: Path, progress: ProgressFn, task: str) -> dict[str, Any]:
@@ -141,7 +145,8 @@ def replay_episode(policy, path: Path, progress: ProgressFn, task: str) -> dict[
             if i % 50 == 0:
                 progress(task, i, len(qpos))
         row = episode_metrics(pred, expert, policy.a_std)
-        row.update(episode_id=F.episode_id(f), file=str(path))
+        row.update(episode_id=F.episode_id(f), file=str(path), first_frame_endpoint_mm=first_frame_endpoint(
+            policy, qpos[0], {c: images[c][s] for c in policy.cameras}, expert))
         return row
 
 
@@ -170,8 +175,6 @@ def evaluate_offline(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -> d
                          m=cfg.m, n_chunks=cfg.n_chunks)
     rows = [replay_episode(policy, files[e], progress, f"offline {k + 1}/{len(chosen)} {e}")
             for k, e in enumerate(chosen)]
-    for r, e in zip(rows, chosen):
-        r["first_frame_endpoint_mm"] = first_frame_error(policy, files[e])
     trained = [e for e in split.get("train", []) if e in files]
     agg = {k: stats([r[k] for r in rows]) for k in METRICS + ("first_frame_endpoint_mm",)}
     probe_train = stats([first_frame_error(policy, files[e]) for e in trained])

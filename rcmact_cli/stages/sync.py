@@ -28,6 +28,7 @@ from rcmact_cli.core import formats as F
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
 from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.core.images import frames_encoding, read_frame, resize
+from rcmact_cli.core.raw import stream_stats
 from rcmact_cli.stages.ingest import PHANTOM_FILE
 
 STAGE = "sync"
@@ -240,8 +241,7 @@ def sync_episode(src_path: Path, dst_path: Path, cfg: SyncConfig, config_json: d
             report = {
                 "episode_id": F.attr_str(f.attrs[F.A_EPISODE_ID]), "file": dst_path.name,
                 "rows": n, "grid_rows": plan.grid_rows, "rejected_rows": plan.rejected,
-                "source_frame_gaps": {c: int((np.diff(f[F.camera_key(c, F.T_NS)][()]) >
-                                              1.5 * np.median(np.diff(f[F.camera_key(c, F.T_NS)][()]))).sum())
+                "source_frame_gaps": {c: stream_stats(f[F.camera_key(c, F.T_NS)][()]).gaps
                                       for c in F.CAMERAS},
                 "time_error_ms": {k: percentiles_ms(v) for k, v in plan.errors.items()},
                 "task_start_index": int(g.attrs[F.A_TASK_START]),
