@@ -25,6 +25,7 @@ from rcmact_cli.core.errors import ConfigError
 
 BACKBONES = ("small", "resnet18")
 LOSSES = ("mse", "l1")
+ACTION_MODES = ("absolute", "relative")
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,11 @@ class PolicyConfig:
     state_noise: float = doc(0.0, "Std of Gaussian noise added to the normalised state input in training "
                                   "(0 = off): makes the policy look rather than replay proprioception.")
     loss: str = doc("mse", "Reconstruction loss over valid chunk entries: 'mse' (paper) or 'l1' (ACT code).")
+    action_mode: str = doc("absolute", "Chunk targets: 'absolute' states a_{t+i} (paper, ACT) or 'relative' offsets "
+                                       "a_{t+i} - q_t of x, y, z, theta (gripper stays absolute), so the approach "
+                                       "is steered by where the ring is relative to the tip.")
+    image_shift: int = doc(0, "Training augmentation: shift each camera's frame by up to this many pixels "
+                              "(edge-replicated, independently per camera and sample); 0 = off.")
 
     def __post_init__(self) -> None:
         positive = ("chunk", "image_width", "image_height", "backbone_width", "dim_model", "n_heads",
@@ -100,6 +106,11 @@ class PolicyConfig:
         for name in ("lr_min_ratio", "weight_decay", "grad_clip", "kl_weight", "state_noise"):
             if getattr(self, name) < 0:
                 raise ConfigError(name, getattr(self, name), "must be >= 0")
+        if self.action_mode not in ACTION_MODES:
+            raise ConfigError("action_mode", self.action_mode, f"must be one of {', '.join(ACTION_MODES)}")
+        if not isinstance(self.image_shift, int) or self.image_shift < 0 or \
+                2 * self.image_shift >= min(self.image_width, self.image_height):
+            raise ConfigError("image_shift", self.image_shift, "must be an integer >= 0 and under half the image side")
         if self.warmup_steps < 0:
             raise ConfigError("warmup_steps", self.warmup_steps, "must be >= 0")
 

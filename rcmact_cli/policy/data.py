@@ -164,9 +164,36 @@ def load_episode(info: EpisodeInfo, size: tuple[int, int], cache_dir: Path) -> E
 
 
 # --- normalisation ---------------------------------------------------------------------------
-def compute_stats(episodes: Sequence[Episode], max_frames: int = 2000) -> dict[str, list[float]]:
-    """Per-dimension mean/std of qpos and action over all training frames (std >= 1e-2), and
-    per-channel image mean/std over an even subsample of the training frames (pixels in [0, 1])."""
+RELATIVE = slice(0, 4)  # x, y, z, theta: the action entries `relative` mode predicts as offsets from q_t
+
+
+def to_targets(actions: np.ndarray, qpos_t: np.ndarray, mode: str) -> np.ndarray:
+    """Chunk rows (..., K, A) of absolute actions as the model's targets for state q_t (..., S)."""
+    if mode == "absolute":
+        return actions
+    out = np.array(actions, dtype=np.float64)
+    out[..., RELATIVE] -= np.asarray(qpos_t, dtype=np.float64)[..., None, RELATIVE]
+    return out
+
+
+def from_targets(targets: np.ndarray, qpos_t: np.ndarray, mode: str) -> np.ndarray:
+    """Inverse of `to_targets`: model targets (..., K, A) back to absolute actions."""
+    if mode == "absolute":
+        return targets
+    out = np.array(targets, dtype=np.float64)
+    out[..., RELATIVE] += np.asarray(qpos_t, dtype=np.float64)[..., None, RELATIVE]
+    return out
+
+
+def compute_stats(episodes: Sequence[Episode], max_frames: int = 2000, chunk: int = 1,
+                  action_mode: str = "absolute") -> dict[str, list[float]]:
+    """Per-dimension mean/std of qpos and of the model's action targets over the training frames
+    (std >= 1e-2), and per-channel image mean/std over an even subsample (pixels in [0, 1]).
+
+    Absolute mode: the targets are the actions. Relative mode: they are the offsets
+    a_{t+i} - q_t over every valid chunk entry of an even subsample of rows t. The
+    absolute action statistics are kept as `abs_action_mean/std` either way (evaluation
+    reports MSE in those units, whatever the model predicts)."""
     q = np.concatenate([e.qpos for e in episodes])  # (sum T, S)
     a = np.concatenate([e.action for e in episodes])  # (sum T, A)
     total = sum(len(e) for e in episodes)
@@ -183,16 +210,40 @@ def compute_stats(episodes: Sequence[Episode], max_frames: int = 2000) -> dict[s
     img_mean = s1 / n
     img_std = np.sqrt(np.maximum(s2 / n - img_mean ** 2, 0.0))
     ddof = 1 if len(q) > 1 else 0  # unbiased, as the original ACT's torch.std
+    if action_mode == "absolute":
+        targets = a
+    else:
+        targets = np.concatenate([to_targets(e.action[t:t + chunk][None], e.qpos[t][None], action_mode)[0]
+                                  for e in episodes for t in range(0, len(e), every)])  # (M, A)
+    abs_std = np.maximum(a.std(0, ddof=ddof), STD_MIN)
     return {"qpos_mean": q.mean(0).tolist(), "qpos_std": np.maximum(q.std(0, ddof=ddof), STD_MIN).tolist(),
-            "action_mean": a.mean(0).tolist(), "action_std": np.maximum(a.std(0, ddof=ddof), STD_MIN).tolist(),
+            "action_mean": targets.mean(0).tolist(),
+            "action_std": np.maximum(targets.std(0, ddof=ddof), STD_MIN).tolist(),
+            "abs_action_mean": a.mean(0).tolist(), "abs_action_std": abs_std.tolist(),
             "image_mean": img_mean.tolist(), "image_std": np.maximum(img_std, STD_MIN).tolist()}
+
+
+def shift_images(images: np.ndarray, max_px: int, rng: np.random.Generator) -> np.ndarray:
+    """Translate each (sample, camera) frame of (B, N, H, W, 3) by integers in [-max_px, max_px],
+    replicating the edge: the ring-to-tip layout in the image is kept, its absolute place is not."""
+    if max_px <= 0:
+        return images
+    b, n, h, w, _ = images.shape
+    padded = np.pad(images, ((0, 0), (0, 0), (max_px, max_px), (max_px, max_px), (0, 0)), mode="edge")
+    dy, dx = rng.integers(0, 2 * max_px + 1, size=(2, b, n))
+    out = np.empty_like(images)
+    for i in range(b):
+        for c in range(n):
+            out[i, c] = padded[i, c, dy[i, c]:dy[i, c] + h, dx[i, c]:dx[i, c] + w]
+    return out
 
 
 class ChunkDataset:
     """Every (episode, task row) pair as a sample; `batch(indices)` gathers normalised arrays."""
 
-    def __init__(self, episodes: Sequence[Episode], chunk: int, stats: dict[str, list[float]]):
-        self.episodes, self.chunk = list(episodes), chunk
+    def __init__(self, episodes: Sequence[Episode], chunk: int, stats: dict[str, list[float]],
+                 action_mode: str = "absolute"):
+        self.episodes, self.chunk, self.action_mode = list(episodes), chunk, action_mode
         self.q_mean, self.q_std = np.asarray(stats["qpos_mean"]), np.asarray(stats["qpos_std"])
         self.a_mean, self.a_std = np.asarray(stats["action_mean"]), np.asarray(stats["action_std"])
         self.index = np.concatenate([np.stack([np.full(len(e), i), np.arange(len(e))], 1)
@@ -217,7 +268,7 @@ class ChunkDataset:
             qpos[j] = (e.qpos[t] - self.q_mean) / self.q_std
             for c in range(n_cam):
                 images[j, c] = e.frames[c][e.offset + t]
-            a = e.action[t:t + k]  # (k', A), k' <= k at the episode end
+            a = to_targets(e.action[t:t + k][None], e.qpos[t][None], self.action_mode)[0]  # (k', A), k' <= k
             action[j, :len(a)] = (a - self.a_mean) / self.a_std
             is_pad[j, :len(a)] = False
         return {"qpos": qpos, "images": images, "action": action, "is_pad": is_pad}

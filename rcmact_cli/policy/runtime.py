@@ -22,6 +22,7 @@ from rcmact_cli.core.errors import InputError
 from rcmact_cli.policy.buffer import ActionBuffer
 from rcmact_cli.policy.checkpoint import load_checkpoint
 from rcmact_cli.policy.configuration import PolicyConfig, policy_config_from_dict
+from rcmact_cli.policy.data import from_targets
 from rcmact_cli.core.images import resize
 from rcmact_cli.policy.modeling import ACTModel
 
@@ -53,6 +54,8 @@ class Policy:
         s = data["stats"]
         self.q_mean, self.q_std = np.asarray(s["qpos_mean"]), np.asarray(s["qpos_std"])
         self.a_mean, self.a_std = np.asarray(s["action_mean"]), np.asarray(s["action_std"])
+        # Absolute-action spread, the unit of evaluation's MSE (equal to a_std in absolute mode).
+        self.abs_a_std = np.asarray(s.get("abs_action_std", s["action_std"]))
         if query_hz <= 0:
             raise InputError(f"query_hz must be > 0, got {query_hz}", field="query_hz")
         self.query_hz = query_hz
@@ -119,7 +122,7 @@ class Policy:
         q = torch.as_tensor((qpos_c0 - self.q_mean) / self.q_std, dtype=torch.float32, device=self.device)  # (B, S)
         img = torch.as_tensor(self._images(images, batched=True), device=self.device)  # (B, N, H, W, 3)
         pred = self.model(q, img)[0].double().cpu().numpy()  # (B, K, A) normalised
-        return pred * self.a_std + self.a_mean  # (B, K, A)
+        return from_targets(pred * self.a_std + self.a_mean, qpos_c0, self.config.action_mode)  # (B, K, A)
 
     def act(self, observation: Mapping[str, Any], t_s: float | None = None) -> np.ndarray:
         """The target state (5,) in the robot frame for time t_s (s; default: call count / 15 Hz)."""

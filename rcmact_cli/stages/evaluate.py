@@ -144,7 +144,7 @@ def replay_episode(policy, path: Path, progress: ProgressFn, task: str) -> dict[
             pred[i] = policy.act(obs, i / rate)
             if i % 50 == 0:
                 progress(task, i, len(qpos))
-        row = episode_metrics(pred, expert, policy.a_std)
+        row = episode_metrics(pred, expert, policy.abs_a_std)
         row.update(episode_id=F.episode_id(f), file=str(path), first_frame_endpoint_mm=first_frame_endpoint(
             policy, qpos[0], {c: images[c][s] for c in policy.cameras}, expert))
         return row

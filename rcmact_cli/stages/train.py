@@ -212,9 +212,10 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
     if world > 1:
         dist.barrier()
     episodes = {i: D.load_episode(by_id[i], cfg.image_size, cache_dir) for i in train_ids + val_ids}
-    stats = resume_data["stats"] if resume_data else D.compute_stats([episodes[i] for i in train_ids])
-    train_ds = D.ChunkDataset([episodes[i] for i in train_ids], cfg.chunk, stats)
-    val_ds = D.ChunkDataset([episodes[i] for i in val_ids], cfg.chunk, stats) if val_ids else None
+    stats = resume_data["stats"] if resume_data else D.compute_stats(
+        [episodes[i] for i in train_ids], chunk=cfg.chunk, action_mode=cfg.action_mode)
+    train_ds = D.ChunkDataset([episodes[i] for i in train_ids], cfg.chunk, stats, cfg.action_mode)
+    val_ds = D.ChunkDataset([episodes[i] for i in val_ids], cfg.chunk, stats, cfg.action_mode) if val_ids else None
     val_idx = (np.unique(np.linspace(0, len(val_ds) - 1, min(config.val_samples, len(val_ds))).round().astype(int))
                if val_ds else None)
     per_epoch = max(1, len(train_ds) // cfg.batch_size)
@@ -255,7 +256,11 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
         t0 = time.perf_counter()
         idx = batch_indices(step, len(train_ds), cfg.batch_size, config.seed)
         idx = idx[rank::world][:local]
-        b = to_tensors(train_ds.batch(idx), device)
+        batch = train_ds.batch(idx)
+        if cfg.image_shift:  # seeded by (seed, step, rank): resume stays exact
+            batch["images"] = D.shift_images(batch["images"], cfg.image_shift,
+                                             np.random.default_rng([config.seed, step, rank, 7]))
+        b = to_tensors(batch, device)
         t1 = time.perf_counter()
         q_in = b["qpos"]
         if cfg.state_noise > 0:  # drawn after the step's seed: resume stays exact

@@ -1,0 +1,106 @@
+"""Relative action targets and image-shift augmentation: the data side, the runtime side, training."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from policy_helpers import TINY, make_episodes
+from rcmact_cli.cli import app
+from rcmact_cli.core.errors import ConfigError
+from rcmact_cli.policy import data as D
+from rcmact_cli.policy.checkpoint import load_checkpoint
+from rcmact_cli.policy.runtime import Policy
+from rcmact_cli.stages import train as T
+
+
+def test_targets_round_trip_and_leave_the_gripper_absolute():
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(4, 5))  # (B, S)
+    a = rng.normal(size=(4, 6, 5))  # (B, K, A)
+    rel = D.to_targets(a, q, "relative")
+    assert np.allclose(rel[..., :4], a[..., :4] - q[:, None, :4])
+    assert np.array_equal(rel[..., 4], a[..., 4])  # gripper
+    assert np.allclose(D.from_targets(rel, q, "relative"), a)
+    assert D.to_targets(a, q, "absolute") is a and D.from_targets(a, q, "absolute") is a
+
+
+def test_relative_stats_and_batches_are_offsets_from_the_current_state(tmp_path):
+    paths = sorted(make_episodes(tmp_path / "eps", n=2, rows=30).glob("*.h5"))
+    eps = [D.load_episode(D.read_episode_info(p), TINY.image_size, tmp_path / "cache") for p in paths]
+    k = 5
+    stats = D.compute_stats(eps, chunk=k, action_mode="relative")
+    # by hand: every valid chunk entry of every row (the 60 rows are under max_frames)
+    offs = np.concatenate([e.action[t:t + k] - np.r_[e.qpos[t, :4], 0.0] for e in eps for t in range(len(e))])
+    assert np.allclose(stats["action_mean"], offs.mean(0))
+    assert np.allclose(stats["action_std"], np.maximum(offs.std(0, ddof=1), D.STD_MIN))
+    absolute = D.compute_stats(eps)
+    assert np.allclose(stats["abs_action_std"], absolute["action_std"])  # evaluation's unit is kept
+    ds = D.ChunkDataset(eps, k, stats, "relative")
+    b = ds.batch([3])
+    e, t = eps[0], 3
+    want = (e.action[t:t + k] - np.r_[e.qpos[t, :4], 0.0] - stats["action_mean"]) / stats["action_std"]
+    assert np.allclose(b["action"][0], want, atol=1e-6)
+
+
+def test_shift_images_moves_content_with_edge_padding_and_is_seeded():
+    img = np.zeros((1, 2, 10, 12, 3), np.uint8)
+    img[0, :, 4, 5] = 255  # one bright pixel per camera
+    out = D.shift_images(img, 2, np.random.default_rng(5))
+    again = D.shift_images(img, 2, np.random.default_rng(5))
+    assert out.shape == img.shape and np.array_equal(out, again)
+    dy, dx = np.random.default_rng(5).integers(0, 5, size=(2, 1, 2))
+    for c in range(2):
+        ys, xs = np.nonzero(out[0, c, :, :, 0])
+        assert (ys[0], xs[0]) == (4 + 2 - dy[0, c], 5 + 2 - dx[0, c])  # moved by up to 2 px
+    assert D.shift_images(img, 0, np.random.default_rng(0)) is img
+    edge = np.tile(np.arange(12, dtype=np.uint8)[None, None, None, :, None], (1, 1, 10, 1, 3))
+    moved = D.shift_images(edge, 3, np.random.default_rng(1))
+    assert moved.min() == 0 and moved.max() == 11  # replicated edge, never wrapped-around content
+
+
+def test_relative_policy_predicts_offsets_and_the_runtime_adds_the_state(tmp_path):
+    eps = make_episodes(tmp_path / "eps", n=3)
+    cfg = dataclasses.replace(TINY, action_mode="relative", image_shift=2)
+    T.run(T.TrainConfig(episodes=eps, out=tmp_path / "run", policy=cfg, steps=4, val_fraction=0))
+    data = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
+    assert data["policy_config"]["action_mode"] == "relative"
+    pol = Policy.load(tmp_path / "run" / "checkpoints" / "best.pt")
+    rng = np.random.default_rng(0)
+    images = {c: rng.integers(0, 256, (2, 24, 32, 3), dtype=np.uint8) for c in ("left", "right")}
+    q = np.array([[1.0, 2.0, 3.0, 0.1, 0.0], [6.0, 5.0, 4.0, -0.2, 1.0]])
+    chunk = pol.predict_chunk(q, images)  # (B, K, 5) absolute
+    with torch.no_grad():
+        qn = torch.as_tensor((q - pol.q_mean) / pol.q_std, dtype=torch.float32)
+        img = torch.as_tensor(pol._images(images, batched=True))
+        raw = pol.model(qn, img)[0].double().numpy() * pol.a_std + pol.a_mean  # offsets
+    assert np.allclose(chunk[..., :4], raw[..., :4] + q[:, None, :4])
+    assert np.allclose(chunk[..., 4], raw[..., 4])
+
+
+def test_image_shift_changes_training_and_bad_values_are_refused(tmp_path):
+    for bad in ({"action_mode": "delta"}, {"image_shift": -1}, {"image_shift": 12}):
+        with pytest.raises(ConfigError):
+            dataclasses.replace(TINY, **bad)
+    eps = make_episodes(tmp_path / "eps", n=3)
+    weights = []
+    for shift in (0, 2):
+        out = tmp_path / f"run{shift}"
+        T.run(T.TrainConfig(episodes=eps, out=out, policy=dataclasses.replace(TINY, image_shift=shift),
+                            steps=3, val_fraction=0))
+        weights.append(load_checkpoint(out / "checkpoints" / "last.pt")["model"])
+    assert any(not torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+
+
+def test_cli_train_takes_action_mode_and_image_shift(tmp_path):
+    eps = make_episodes(tmp_path / "eps", n=3)
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "bad"), "--action-mode", "delta"])
+    assert r.exit_code == 2 and "--action-mode" in r.output and "relative" in r.output
+    assert not (tmp_path / "bad" / "checkpoints").exists()
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "ok"), "--chunk", "8", "--steps", "2",
+                                 "--action-mode", "relative", "--image-shift", "3", "--val-fraction", "0", "--json"])
+    assert r.exit_code == 0, r.output
+    cfg = load_checkpoint(tmp_path / "ok" / "checkpoints" / "last.pt")["policy_config"]
+    assert (cfg["action_mode"], cfg["image_shift"]) == ("relative", 3)
