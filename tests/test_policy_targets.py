@@ -94,13 +94,31 @@ def test_image_shift_changes_training_and_bad_values_are_refused(tmp_path):
     assert any(not torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
 
 
-def test_cli_train_takes_action_mode_and_image_shift(tmp_path):
+def test_cli_train_takes_action_mode_image_shift_and_gripper_input(tmp_path):
     eps = make_episodes(tmp_path / "eps", n=3)
     r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "bad"), "--action-mode", "delta"])
     assert r.exit_code == 2 and "--action-mode" in r.output and "relative" in r.output
     assert not (tmp_path / "bad" / "checkpoints").exists()
     r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "ok"), "--chunk", "8", "--steps", "2",
-                                 "--action-mode", "relative", "--image-shift", "3", "--val-fraction", "0", "--json"])
+                                 "--action-mode", "relative", "--image-shift", "3", "--no-gripper-input",
+                                 "--val-fraction", "0", "--json"])
     assert r.exit_code == 0, r.output
     cfg = load_checkpoint(tmp_path / "ok" / "checkpoints" / "last.pt")["policy_config"]
-    assert (cfg["action_mode"], cfg["image_shift"]) == ("relative", 3)
+    assert (cfg["action_mode"], cfg["image_shift"], cfg["gripper_input"]) == ("relative", 3, False)
+
+
+def test_without_gripper_input_the_prediction_ignores_the_gripper_state():
+    from rcmact_cli.policy.modeling import ACTModel
+
+    rng = np.random.default_rng(0)
+    img = torch.as_tensor(rng.integers(0, 256, (2, 2, 24, 32, 3), dtype=np.uint8))
+    q = torch.randn(2, 5)
+    q2 = q.clone()
+    q2[:, 4] += 3.0  # only the gripper opening differs
+    for flag, same in ((False, True), (True, False)):
+        torch.manual_seed(0)
+        m = ACTModel(dataclasses.replace(TINY, gripper_input=flag), 5, 5, 2).eval()
+        with torch.no_grad():
+            assert torch.allclose(m(q, img)[0], m(q2, img)[0]) is same
+        if not flag:
+            assert "state_keep" not in m.state_dict()  # old checkpoints load unchanged

@@ -68,6 +68,9 @@ class PolicyConfig:
     action_mode: str = doc("absolute", "Chunk targets: 'absolute' states a_{t+i} (paper, ACT) or 'relative' offsets "
                                        "a_{t+i} - q_t of x, y, z, theta (gripper stays absolute), so the approach "
                                        "is steered by where the ring is relative to the tip.")
+    gripper_input: bool = doc(True, "Feed the measured gripper opening (the state's last entry) to the policy; "
+                                     "False zeroes it, so closing is decided from the images and the pose, "
+                                     "not extrapolated from a closure already under way.")
     image_shift: int = doc(0, "Training augmentation: shift each camera's frame by up to this many pixels "
                               "(edge-replicated, independently per camera and sample); 0 = off.")
 

@@ -229,6 +229,10 @@ class ACTModel(nn.Module):
         self.decoder_norm = nn.LayerNorm(d)
         self.action_head = nn.Linear(d, action_dim)
         self._pos_cache: dict[tuple[int, int], torch.Tensor] = {}
+        keep = torch.ones(state_dim)
+        if not cfg.gripper_input:
+            keep[-1] = 0.0  # the gripper opening is the state's last entry
+        self.register_buffer("state_keep", keep, persistent=False)
 
     def image_tokens(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Backbone features of every camera as tokens, with their positions."""
@@ -273,6 +277,8 @@ class ACTModel(nn.Module):
                 is_pad: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """Predict the chunk (B, K, A); with `actions` (training) also return mu, logvar of z."""
         b = qpos.shape[0]  # qpos (B, A_state), images (B, N, H, W, 3), actions (B, K, A)
+        if not self.cfg.gripper_input:
+            qpos = qpos * self.state_keep  # (B, A_state), gripper entry zeroed
         if actions is not None:
             if is_pad is None:
                 is_pad = torch.zeros(actions.shape[:2], dtype=torch.bool, device=qpos.device)
