@@ -25,6 +25,9 @@ def test_targets_round_trip_and_leave_the_gripper_absolute():
     assert np.array_equal(rel[..., 4], a[..., 4])  # gripper
     assert np.allclose(D.from_targets(rel, q, "relative"), a)
     assert D.to_targets(a, q, "absolute") is a and D.from_targets(a, q, "absolute") is a
+    xy = D.to_targets(a, q, "relative-xy")
+    assert np.allclose(xy[..., :2], a[..., :2] - q[:, None, :2]) and np.array_equal(xy[..., 2:], a[..., 2:])
+    assert np.allclose(D.from_targets(xy, q, "relative-xy"), a)
 
 
 def test_relative_stats_and_batches_are_offsets_from_the_current_state(tmp_path):

@@ -25,7 +25,7 @@ from rcmact_cli.core.errors import ConfigError
 
 BACKBONES = ("small", "resnet18")
 LOSSES = ("mse", "l1")
-ACTION_MODES = ("absolute", "relative")
+ACTION_MODES = ("absolute", "relative", "relative-xy")
 
 
 @dataclass(frozen=True)
@@ -67,7 +67,8 @@ class PolicyConfig:
     loss: str = doc("mse", "Reconstruction loss over valid chunk entries: 'mse' (paper) or 'l1' (ACT code).")
     action_mode: str = doc("absolute", "Chunk targets: 'absolute' states a_{t+i} (paper, ACT) or 'relative' offsets "
                                        "a_{t+i} - q_t of x, y, z, theta (gripper stays absolute), so the approach "
-                                       "is steered by where the ring is relative to the tip.")
+                                       "is steered by where the ring is relative to the tip; 'relative-xy' "
+                                       "offsets for x, y only.")
     gripper_input: bool = doc(True, "Feed the measured gripper opening (the state's last entry) to the policy; "
                                      "False zeroes it, so closing is decided from the images and the pose, "
                                      "not extrapolated from a closure already under way.")

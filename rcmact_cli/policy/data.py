@@ -164,7 +164,10 @@ def load_episode(info: EpisodeInfo, size: tuple[int, int], cache_dir: Path) -> E
 
 
 # --- normalisation ---------------------------------------------------------------------------
-RELATIVE = slice(0, 4)  # x, y, z, theta: the action entries `relative` mode predicts as offsets from q_t
+# The action entries each mode predicts as offsets from q_t (the rest stay absolute):
+# `relative` x, y, z, theta; `relative-xy` only the in-plane position, where the ring's place
+# varies between scenes (grasp height and gripper are the same in every scene).
+RELATIVE = {"relative": slice(0, 4), "relative-xy": slice(0, 2)}
 
 
 def to_targets(actions: np.ndarray, qpos_t: np.ndarray, mode: str) -> np.ndarray:
@@ -172,7 +175,8 @@ def to_targets(actions: np.ndarray, qpos_t: np.ndarray, mode: str) -> np.ndarray
     if mode == "absolute":
         return actions
     out = np.array(actions, dtype=np.float64)
-    out[..., RELATIVE] -= np.asarray(qpos_t, dtype=np.float64)[..., None, RELATIVE]
+    rel = RELATIVE[mode]
+    out[..., rel] -= np.asarray(qpos_t, dtype=np.float64)[..., None, rel]
     return out
 
 
@@ -181,7 +185,8 @@ def from_targets(targets: np.ndarray, qpos_t: np.ndarray, mode: str) -> np.ndarr
     if mode == "absolute":
         return targets
     out = np.array(targets, dtype=np.float64)
-    out[..., RELATIVE] += np.asarray(qpos_t, dtype=np.float64)[..., None, RELATIVE]
+    rel = RELATIVE[mode]
+    out[..., rel] += np.asarray(qpos_t, dtype=np.float64)[..., None, rel]
     return out
 
 
