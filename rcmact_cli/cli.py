@@ -330,13 +330,16 @@ def simulate_rollout(
     image_size: Optional[str] = typer.Option(None, "--image-size", metavar="WxH", help=fh(RC, "image_size")),
     video: bool = typer.Option(False, "--video", help=fh(RC, "video")),
     gripper: str = typer.Option("continuous", "--gripper", help=fh(RC, "gripper")),
+    close_above: float = typer.Option(0.5, "--close-above", help=fh(RC, "gripper_close_above")),
+    open_below: float = typer.Option(0.3, "--open-below", help=fh(RC, "gripper_open_below")),
     json_out: bool = JSON_OPT,
 ) -> None:
     """Deploy a trained policy in closed loop on the simulated rig, recording every trial."""
     cfg = RC(run=run, out=out, trials=trials, seed=seed, workers=workers, drift=drift,
              time_limit_s=time_limit, query_hz=query_hz, control_hz=control_hz,
              inference_delay_ms=delay_ms, weighting=weighting, m=m, n_chunks=n_chunks,
-             fiducials=fiducials, image_size=parse_size(image_size), video=video, gripper=gripper)
+             fiducials=fiducials, image_size=parse_size(image_size), video=video, gripper=gripper,
+             gripper_close_above=close_above, gripper_open_below=open_below)
     with progress_bar(not json_out) as bar:
         res = rollout_stage.run(cfg, bar)
     if json_out:

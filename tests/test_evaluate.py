@@ -162,3 +162,13 @@ def test_binary_gripper_state_has_hysteresis():
         closed = gripper_state(c, closed)
         out.append(closed)
     assert out == [False, False, True, True, True, False, True]
+    out, closed = [], False
+    for c in seq:  # a lower closing threshold: the close decision comes earlier
+        closed = gripper_state(c, closed, close_above=0.3, open_below=0.2)
+        out.append(closed)
+    assert out == [False, True, True, True, True, True, True]
+    from rcmact_cli.core.errors import ConfigError
+    from rcmact_cli.stages.rollout import RolloutConfig
+
+    with pytest.raises(ConfigError):
+        RolloutConfig(run=Path("r"), gripper_close_above=0.2, gripper_open_below=0.4)

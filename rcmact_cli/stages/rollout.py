@@ -33,17 +33,18 @@ INDEX = "rollouts.json"
 ROLLOUTS_FORMAT = "rcmact-rollouts"
 WEIGHTINGS = ("exp", "act", "none")
 GRIPPER_MODES = ("binary", "continuous")
-CLOSE_ABOVE, OPEN_BELOW = 0.5, 0.3  # hysteresis of the binary gripper state
+CLOSE_ABOVE, OPEN_BELOW = 0.5, 0.3  # default hysteresis of the binary gripper state
 
 
-def gripper_state(command: float, closed: bool) -> bool:
+def gripper_state(command: float, closed: bool, close_above: float = CLOSE_ABOVE,
+                  open_below: float = OPEN_BELOW) -> bool:
     """The open/close state (paper: the action's g is the gripper's opening/closing state).
 
     A blended chunk ramps the gripper entry through intermediate values; sent as a jaw
     position, that slow partial closure narrows the jaws before the wire is between them.
     The controller instead receives the state, switching with hysteresis.
     """
-    return command > CLOSE_ABOVE if not closed else command >= OPEN_BELOW
+    return command > close_above if not closed else command >= open_below
 
 
 @dataclass(frozen=True)
@@ -70,8 +71,12 @@ class RolloutConfig:
     jpeg_quality: int = doc(90, help="The rig's camera JPEG quality; live frames pass through it so "
                                      "the policy sees what it was trained on.")
     gripper: str = doc("continuous", help="How the gripper entry of a target is sent: continuous (a jaw "
-                                          "position) or binary (an open/close state: close above 0.5, "
-                                          "open below 0.3).")
+                                          "position) or binary (an open/close state with hysteresis: "
+                                          "close above gripper_close_above, open below gripper_open_below).")
+    gripper_close_above: float = doc(CLOSE_ABOVE, help="Binary gripper: the commanded opening above which "
+                                                       "the jaws are sent shut (0 open .. 1 closed).")
+    gripper_open_below: float = doc(OPEN_BELOW, help="Binary gripper: the commanded opening below which "
+                                                     "closed jaws are sent open again.")
 
     def __post_init__(self):
         if self.trials < 1:
@@ -87,6 +92,9 @@ class RolloutConfig:
             raise ConfigError("inference_delay_ms", self.inference_delay_ms, "must be >= 0")
         if self.gripper not in GRIPPER_MODES:
             raise ConfigError("gripper", self.gripper, f"use one of {', '.join(GRIPPER_MODES)}")
+        if not 0 <= self.gripper_open_below <= self.gripper_close_above <= 1:
+            raise ConfigError("gripper_close_above", (self.gripper_open_below, self.gripper_close_above),
+                              "need 0 <= gripper_open_below <= gripper_close_above <= 1")
         if self.fiducials not in (None, 1, 2, 3):
             raise ConfigError("fiducials", self.fiducials, "use 1, 2 or 3 fiducials")
 
@@ -190,7 +198,8 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
                 images = {c: decode(encode_jpeg(im, cfg.jpeg_quality)) for c, im in obs.images.items()}
                 target = policy.act({"qpos": obs.qpos, "images": images}, env.t - t0)
                 if cfg.gripper == "binary":
-                    closed = gripper_state(float(target[4]), closed)
+                    closed = gripper_state(float(target[4]), closed, cfg.gripper_close_above,
+                                           cfg.gripper_open_below)
                     target[4] = 1.0 if closed else 0.0
             obs, info = env.step(target)
             rec.add(obs, info, target)
@@ -220,6 +229,8 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
                                                   "inference_delay_ms": cfg.inference_delay_ms,
                                                   "weighting": cfg.weighting, "m": cfg.m,
                                                   "gripper": cfg.gripper,
+                                                  "gripper_close_above": cfg.gripper_close_above,
+                                                  "gripper_open_below": cfg.gripper_open_below,
                                                   "n_chunks": cfg.n_chunks},
                          "calibration": row.get("calibration")})
         row.update(file=name, outcome=outcome)
