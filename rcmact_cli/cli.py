@@ -266,7 +266,10 @@ def train(
     state_noise: Optional[float] = typer.Option(None, "--state-noise", help=fh(PC, "state_noise")),
     keypoints: Optional[int] = typer.Option(None, "--keypoints", help=fh(PC, "keypoints")),
     action_mode: Optional[str] = typer.Option(None, "--action-mode", help=fh(PC, "action_mode")),
+    precision: Optional[str] = typer.Option(None, "--precision", help=fh(PC, "precision")),
     image_shift: Optional[int] = typer.Option(None, "--image-shift", help=fh(PC, "image_shift")),
+    shift_independent: Optional[bool] = typer.Option(None, "--shift-independent/--shift-shared",
+                                                     help=fh(PC, "image_shift_independent")),
     gripper_input: Optional[bool] = typer.Option(None, "--gripper-input/--no-gripper-input",
                                                  help=fh(PC, "gripper_input")),
     val_fraction: float = typer.Option(0.1, "--val-fraction", help=fh(TC, "val_fraction")),
@@ -282,7 +285,8 @@ def train(
                            image_width=size[0] if size else None, image_height=size[1] if size else None,
                            dim_model=dim_model, n_decoder_layers=n_decoder_layers, dropout=dropout,
                            state_noise=state_noise, keypoints=keypoints, action_mode=action_mode,
-                           image_shift=image_shift, gripper_input=gripper_input)
+                           image_shift=image_shift, gripper_input=gripper_input,
+                           precision=precision, image_shift_independent=shift_independent)
     cfg = TC(episodes=episodes, out=out, policy=policy, preset=preset, steps=steps, epochs=epochs, split=split,
              val_fraction=val_fraction, seed=seed, resume=resume, device=device, eval_every=eval_every,
              checkpoint_every=checkpoint_every, threads=threads, cache_dir=cache_dir)

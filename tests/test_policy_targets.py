@@ -1,6 +1,7 @@
 """Relative action targets and image-shift augmentation: the data side, the runtime side, training."""
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -51,13 +52,18 @@ def test_relative_stats_and_batches_are_offsets_from_the_current_state(tmp_path)
 def test_shift_images_moves_content_with_edge_padding_and_is_seeded():
     img = np.zeros((1, 2, 10, 12, 3), np.uint8)
     img[0, :, 4, 5] = 255  # one bright pixel per camera
-    out = D.shift_images(img, 2, np.random.default_rng(5))
-    again = D.shift_images(img, 2, np.random.default_rng(5))
-    assert out.shape == img.shape and np.array_equal(out, again)
-    dy, dx = np.random.default_rng(5).integers(0, 5, size=(2, 1, 2))
-    for c in range(2):
-        ys, xs = np.nonzero(out[0, c, :, :, 0])
-        assert (ys[0], xs[0]) == (4 + 2 - dy[0, c], 5 + 2 - dx[0, c])  # moved by up to 2 px
+    for independent in (True, False):
+        out = D.shift_images(img, 2, np.random.default_rng(5), independent)
+        again = D.shift_images(img, 2, np.random.default_rng(5), independent)
+        assert out.shape == img.shape and np.array_equal(out, again)
+        dy, dx = np.random.default_rng(5).integers(0, 5, size=(2, 1, 2 if independent else 1))
+        for c in range(2):
+            ys, xs = np.nonzero(out[0, c, :, :, 0])
+            k = c if independent else 0
+            assert (ys[0], xs[0]) == (4 + 2 - dy[0, k], 5 + 2 - dx[0, k])  # moved by up to 2 px
+    shared = D.shift_images(np.repeat(img, 20, axis=0), 2, np.random.default_rng(1))
+    assert np.array_equal(shared[:, 0], shared[:, 1])  # both views alike: disparity kept
+    assert len({tuple(np.argwhere(f[:, :, 0])[0]) for f in shared[:, 0]}) > 1
     assert D.shift_images(img, 0, np.random.default_rng(0)) is img
     edge = np.tile(np.arange(12, dtype=np.uint8)[None, None, None, :, None], (1, 1, 10, 1, 3))
     moved = D.shift_images(edge, 3, np.random.default_rng(1))
@@ -125,3 +131,17 @@ def test_without_gripper_input_the_prediction_ignores_the_gripper_state():
             assert torch.allclose(m(q, img)[0], m(q2, img)[0]) is same
         if not flag:
             assert "state_keep" not in m.state_dict()  # old checkpoints load unchanged
+
+
+def test_bf16_training_runs_learns_and_is_validated(tmp_path):
+    with pytest.raises(ConfigError):
+        dataclasses.replace(TINY, precision="fp16")
+    eps = make_episodes(tmp_path / "eps", n=3)
+    out = tmp_path / "bf16"
+    res = T.run(T.TrainConfig(episodes=eps, out=out, policy=dataclasses.replace(TINY, precision="bf16"),
+                              steps=30, val_fraction=0, log_every=5))
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    losses = [r["loss"] for r in rows if "loss" in r]
+    assert np.isfinite(res.final_loss) and losses[-1] < losses[0]
+    data = load_checkpoint(out / "checkpoints" / "last.pt")
+    assert all(v.dtype == torch.float32 for v in data["model"].values() if v.is_floating_point())

@@ -26,6 +26,7 @@ from rcmact_cli.core.errors import ConfigError
 BACKBONES = ("small", "resnet18")
 LOSSES = ("mse", "l1")
 ACTION_MODES = ("absolute", "relative", "relative-xy")
+PRECISIONS = ("fp32", "bf16")
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,8 @@ class PolicyConfig:
     kl_weight: float = doc(0.5, "beta, the weight of the KL term (paper: 0.5).")
     state_noise: float = doc(0.0, "Std of Gaussian noise added to the normalised state input in training "
                                   "(0 = off): makes the policy look rather than replay proprioception.")
+    precision: str = doc("fp32", "Training arithmetic: 'fp32', or 'bf16' autocast of the forward pass (weights, "
+                                 "optimiser and loss stay float32; CPU with AVX-512 BF16 or a GPU). Inference is fp32.")
     loss: str = doc("mse", "Reconstruction loss over valid chunk entries: 'mse' (paper) or 'l1' (ACT code).")
     action_mode: str = doc("absolute", "Chunk targets: 'absolute' states a_{t+i} (paper, ACT) or 'relative' offsets "
                                        "a_{t+i} - q_t of x, y, z, theta (gripper stays absolute), so the approach "
@@ -72,8 +75,9 @@ class PolicyConfig:
     gripper_input: bool = doc(True, "Feed the measured gripper opening (the state's last entry) to the policy; "
                                      "False zeroes it, so closing is decided from the images and the pose, "
                                      "not extrapolated from a closure already under way.")
-    image_shift: int = doc(0, "Training augmentation: shift each camera's frame by up to this many pixels "
-                              "(edge-replicated, independently per camera and sample); 0 = off.")
+    image_shift: int = doc(0, "Training augmentation: shift each sample's frames by up to this many pixels "
+                              "(edge-replicated; all cameras alike, keeping stereo disparity); 0 = off.")
+    image_shift_independent: bool = doc(False, "Shift each camera on its own instead (spoils disparity).")
 
     def __post_init__(self) -> None:
         positive = ("chunk", "image_width", "image_height", "backbone_width", "dim_model", "n_heads",
@@ -110,6 +114,8 @@ class PolicyConfig:
         for name in ("lr_min_ratio", "weight_decay", "grad_clip", "kl_weight", "state_noise"):
             if getattr(self, name) < 0:
                 raise ConfigError(name, getattr(self, name), "must be >= 0")
+        if self.precision not in PRECISIONS:
+            raise ConfigError("precision", self.precision, f"must be one of {', '.join(PRECISIONS)}")
         if self.action_mode not in ACTION_MODES:
             raise ConfigError("action_mode", self.action_mode, f"must be one of {', '.join(ACTION_MODES)}")
         if not isinstance(self.image_shift, int) or self.image_shift < 0 or \

@@ -228,14 +228,19 @@ def compute_stats(episodes: Sequence[Episode], max_frames: int = 2000, chunk: in
             "image_mean": img_mean.tolist(), "image_std": np.maximum(img_std, STD_MIN).tolist()}
 
 
-def shift_images(images: np.ndarray, max_px: int, rng: np.random.Generator) -> np.ndarray:
-    """Translate each (sample, camera) frame of (B, N, H, W, 3) by integers in [-max_px, max_px],
-    replicating the edge: the ring-to-tip layout in the image is kept, its absolute place is not."""
+def shift_images(images: np.ndarray, max_px: int, rng: np.random.Generator,
+                 independent: bool = False) -> np.ndarray:
+    """Translate each sample's frames (B, N, H, W, 3) by integers in [-max_px, max_px], replicating
+    the edge. Shared (default): every camera of a sample moves alike, as the views of near-parallel
+    microscope cameras do when the scene moves sideways, so stereo disparity (depth) is kept and
+    only the absolute in-plane place is spoiled. Independent: each camera moves on its own."""
     if max_px <= 0:
         return images
     b, n, h, w, _ = images.shape
     padded = np.pad(images, ((0, 0), (0, 0), (max_px, max_px), (max_px, max_px), (0, 0)), mode="edge")
-    dy, dx = rng.integers(0, 2 * max_px + 1, size=(2, b, n))
+    dy, dx = rng.integers(0, 2 * max_px + 1, size=(2, b, n if independent else 1))
+    if not independent:
+        dy, dx = np.repeat(dy, n, axis=1), np.repeat(dx, n, axis=1)  # (B, N)
     out = np.empty_like(images)
     for i in range(b):
         for c in range(n):

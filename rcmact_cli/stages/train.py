@@ -259,14 +259,17 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
         batch = train_ds.batch(idx)
         if cfg.image_shift:  # seeded by (seed, step, rank): resume stays exact
             batch["images"] = D.shift_images(batch["images"], cfg.image_shift,
-                                             np.random.default_rng([config.seed, step, rank, 7]))
+                                             np.random.default_rng([config.seed, step, rank, 7]),
+                                             cfg.image_shift_independent)
         b = to_tensors(batch, device)
         t1 = time.perf_counter()
         q_in = b["qpos"]
         if cfg.state_noise > 0:  # drawn after the step's seed: resume stays exact
             q_in = q_in + cfg.state_noise * torch.randn_like(q_in)  # (B, S)
-        pred, mu, logvar = net(q_in, b["images"], b["action"], b["is_pad"])  # (B, K, A)
-        losses = act_loss(pred, b["action"], b["is_pad"], mu, logvar, cfg.loss, cfg.kl_weight)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
+            pred, mu, logvar = net(q_in, b["images"], b["action"], b["is_pad"])  # (B, K, A)
+        losses = act_loss(pred.float(), b["action"], b["is_pad"], mu.float(), logvar.float(), cfg.loss,
+                          cfg.kl_weight)
         opt.zero_grad(set_to_none=True)
         losses["loss"].backward()
         if cfg.grad_clip > 0:
