@@ -305,3 +305,38 @@ def test_outcome_is_recomputable_from_recorded_truth(demo_files):
                        bool(tr["grasped"][-1]), lift)
     assert out.success == tr["outcome"]["success"] and out.cause == tr["outcome"]["cause"]
     assert tr["grasped"].any() and tr["contacts/floor_count"].dtype == np.int32
+
+
+def test_dart_offsets_are_smooth_noise_gated_off_around_the_grasp():
+    from rcmact_cli.sim.expert import ExpertConfig, dart_offsets
+
+    dt, n = 1 / 60, 6000
+    traj = np.zeros((n, 5))
+    traj[3000:4000, 4] = np.linspace(0, 1, 1000)  # closing starts at row 3000 ...
+    traj[4000:5000, 4] = 1.0  # ... held closed, then open again
+    cfg = ExpertConfig(dart_noise_mm=0.3, dart_tau_s=0.5)
+    off = dart_offsets(traj, dt, cfg, np.random.default_rng(0))
+    t = np.arange(n) * dt
+    t_close = t[np.argmax(traj[:, 4] > 0)]  # the first row with the gripper closing
+    assert np.all(off[(t >= t_close - 0.3) & (t < t[5000])] == 0)  # last 0.3 s before, and while closed
+    assert np.all(off[(t > t_close - 1.0) & (t < t_close - 0.3)].std(0) < 0.3)  # fading
+    free = off[:2500]
+    assert 0.15 < free.std() < 0.45 and np.abs(np.diff(free, axis=0)).max() < 0.4  # ~0.3 mm, continuous
+    assert np.abs(off[5000:]).max() > 0  # back on once the gripper is open again
+    assert np.array_equal(off, dart_offsets(traj, dt, cfg, np.random.default_rng(0)))  # seeded
+
+
+def test_dart_demo_succeeds_and_records_the_intended_target(env):
+    from rcmact_cli.sim.expert import ExpertConfig
+    from rcmact_cli.sim.recorder import Recorder
+
+    recs = []
+    for noise in (0.0, 0.3):
+        rec = Recorder()
+        res = run_expert_episode(env, [7, 0], ExpertConfig(dart_noise_mm=noise), recorder=rec, render=False)
+        assert res["outcome"].success, res["outcome"]
+        recs.append(rec)
+    clean, dart = recs
+    assert np.allclose(np.asarray(clean.command_q), np.asarray(dart.command_q))  # same intended plan
+    gap = np.linalg.norm(np.asarray(dart.proprio_q)[:, :3] - np.asarray(clean.proprio_q)[:, :3], axis=1)
+    assert gap.max() > 0.2  # ... executed off-plan

@@ -36,6 +36,11 @@ class ExpertConfig:
     grasp_clearance_mm: float = doc(0.15, "Tip height above the wire centre at the grasp (mm); mid-window of the pad-length rule, pads clear of the floor.")
     release_height_mm: float = doc(0.1, "Tip height above the grasp height at release; the ring is set down on the floor first (mm).")
     fiducial_noise_mm: float = doc(0.01, "Std of the fiducial touch measurement per axis (mm).")
+    dart_noise_mm: float = doc(0.0, "DART (Laskey et al. 2017): std of a smooth random offset added to the "
+                                    "executed tip position, not to the recorded action, so the demos show "
+                                    "the expert correcting from off-plan states; faded out before the "
+                                    "closure and off while the gripper is closed. 0 = off.")
+    dart_tau_s: float = doc(0.5, "Correlation time of the DART offset (s; an Ornstein-Uhlenbeck process).")
 
 
 def min_jerk_path(points: Sequence[np.ndarray], durations: Sequence[float], dt: float) -> np.ndarray:
@@ -108,6 +113,29 @@ def plan_task(env, rng: np.random.Generator, cfg: ExpertConfig) -> tuple[np.ndar
     return traj, plan
 
 
+def dart_offsets(traj: np.ndarray, dt: float, cfg: ExpertConfig, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) executed-minus-intended tip offsets (mm) for a target trajectory (n, 5).
+
+    An Ornstein-Uhlenbeck process of std dart_noise_mm per axis, scaled by a gate that is 1
+    while the gripper target is open, falls linearly to 0 over the 1 s before the gripper
+    starts to close (0 from 0.3 s before), and stays 0 while the target is closed, so the
+    expert's own grasp and release are executed as planned.
+    """
+    n = len(traj)
+    a = np.exp(-dt / cfg.dart_tau_s)
+    eps = np.zeros((n, 3))
+    e = rng.normal(size=3) * cfg.dart_noise_mm
+    for i in range(n):
+        e = a * e + np.sqrt(1 - a * a) * cfg.dart_noise_mm * rng.normal(size=3)
+        eps[i] = e
+    t = np.arange(n) * dt
+    gate = (traj[:, 4] <= 0).astype(float)
+    closing = np.flatnonzero(np.diff((traj[:, 4] > 0).astype(int)) == 1) + 1  # rows where closing starts
+    for c in closing:
+        gate = np.minimum(gate, np.where(t < t[c], np.clip((t[c] - 0.3 - t) / 0.7, 0.0, 1.0), 1.0))
+    return eps * gate[:, None]
+
+
 def run_expert_episode(env, seed, cfg: ExpertConfig | None = None, recorder=None,
                        rcm_offset=None, drift: bool = False, settle_s: float = 0.5,
                        render: bool = True) -> dict[str, Any]:
@@ -129,10 +157,15 @@ def run_expert_episode(env, seed, cfg: ExpertConfig | None = None, recorder=None
     hold = np.repeat(traj[-1:], int(settle_s / env.dt_ctrl), axis=0)
     traj = np.concatenate([traj, hold])
     hand0 = traj[0, :3].copy()
+    # DART offsets come from their own stream, so dart_noise_mm = 0 leaves every episode as before.
+    offsets = (dart_offsets(traj, env.dt_ctrl, cfg, np.random.default_rng([*np.atleast_1d(seed), 7]))
+               if cfg.dart_noise_mm > 0 else np.zeros((len(traj), 3)))
     if recorder is not None:
         recorder.start(env, fids)
-    for target in traj:
-        obs, info = env.step(target, render=render)
+    for target, off in zip(traj, offsets):
+        executed = target.copy()
+        executed[:3] += off
+        obs, info = env.step(executed, render=render)
         if recorder is not None:
             hand = np.concatenate([(target[:3] - hand0) / env.motion_scale, target[3:]])
             recorder.add(obs, info, target, hand)

@@ -38,6 +38,8 @@ class DemosConfig:
     rcm_translation_mm: float = doc(1.0, "Scale of the random per-episode robot/eye translation (mm).")
     rcm_rotation_deg: float = doc(3.0, "Largest random per-episode robot/eye rotation (deg).")
     drift: bool = doc(False, "Add slow mid-episode RCM drift (a random walk).")
+    dart_noise_mm: float = doc(0.0, "DART noise: std of a smooth offset added to the executed tip position "
+                                    "but not to the recorded action (mm; faded out at the grasp); 0 = off.")
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -55,6 +57,8 @@ class DemosConfig:
             raise ConfigError("jpeg_quality", self.jpeg_quality, "must be in 1..100")
         if self.camera_hz <= 0:
             raise ConfigError("camera_hz", self.camera_hz, "must be positive")
+        if not 0 <= self.dart_noise_mm <= 1.0:
+            raise ConfigError("dart_noise_mm", self.dart_noise_mm, "must be in 0..1 mm")
         if self.rcm_translation_mm < 0 or self.rcm_rotation_deg < 0:
             raise ConfigError("rcm_translation_mm", (self.rcm_translation_mm, self.rcm_rotation_deg),
                               "offsets must be >= 0")
@@ -83,12 +87,13 @@ def episode_id(cfg: DemosConfig, index: int) -> str:
 def simulate_episode(cfg: DemosConfig, index: int, env=None) -> dict[str, Any]:
     """Simulate and write episode `index`; returns its summary row."""
     from rcmact_cli.sim.env import EyeSimEnv
-    from rcmact_cli.sim.expert import run_expert_episode
+    from rcmact_cli.sim.expert import ExpertConfig, run_expert_episode
     from rcmact_cli.sim.recorder import Recorder
 
     env = env or EyeSimEnv(env_config(cfg))
     rec = Recorder(cfg.encoding, cfg.jpeg_quality)
-    res = run_expert_episode(env, [cfg.seed, index], recorder=rec, drift=cfg.drift)
+    res = run_expert_episode(env, [cfg.seed, index], ExpertConfig(dart_noise_mm=cfg.dart_noise_mm),
+                             recorder=rec, drift=cfg.drift)
     out = res["outcome"]
     path = cfg.out / f"ep_{index:03d}.h5"
     # --workers is left out of the recorded config: it cannot change a file's content.
