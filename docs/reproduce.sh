@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # The full reproduction (docs/results.md): 30 simulated demonstrations, RCM-ACT with chunk 90
 # on split 1/5, offline evaluation on the held-out episodes, 20 closed-loop trials.
+# The recipe (DART noise in the demos, relative-xy targets, shared image shift) is the one
+# docs/results.md arrived at; the paper's plain ACT targets are `--action-mode absolute`.
 # Usage: bash docs/reproduce.sh [WORKDIR] (default: repro/). Same as `rcmact demo --preset full`.
 set -euo pipefail
 W=${1:-repro}
@@ -10,11 +12,12 @@ mkdir -p "$W"
 cd "$W"
 t0=$(date +%s)
 stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
-stamp simulate;  $RCMACT simulate demos --episodes 30 --seed 0 --out raw --workers 2
+stamp simulate;  $RCMACT simulate demos --episodes 30 --seed 0 --out raw --workers 2 --dart-noise 0.3
 stamp ingest;    $RCMACT ingest raw --out ingested --strict
 stamp sync;      $RCMACT sync ingested --out synced
 stamp calibrate; $RCMACT calibrate synced --out calibrated
-stamp train;     $RCMACT train calibrated --out runs/rcm-act --chunk 90 --split 1/5 --steps 3500 ${TRAIN_ARGS:-}
+stamp train;     $RCMACT train calibrated --out runs/rcm-act --chunk 90 --split 1/5 --steps 3500 \
+                   --action-mode relative-xy --image-shift 3 ${TRAIN_ARGS:-}
 stamp evaluate;  $RCMACT evaluate runs/rcm-act --episodes calibrated
 stamp rollout;   $RCMACT simulate rollout runs/rcm-act --trials 20 --out rollouts --workers 2
 stamp score;     $RCMACT evaluate runs/rcm-act --rollouts rollouts

@@ -154,21 +154,23 @@ def test_cli_rollout_json(chain):
     assert res["trials"][0]["trial"] == 0
 
 
-def test_binary_gripper_state_has_hysteresis():
-    from rcmact_cli.stages.rollout import gripper_state
-
-    seq, closed, out = [0.1, 0.45, 0.55, 0.4, 0.35, 0.25, 0.6], False, []
-    for c in seq:
-        closed = gripper_state(c, closed)
-        out.append(closed)
-    assert out == [False, False, True, True, True, False, True]
-    out, closed = [], False
-    for c in seq:  # a lower closing threshold: the close decision comes earlier
-        closed = gripper_state(c, closed, close_above=0.3, open_below=0.2)
-        out.append(closed)
-    assert out == [False, True, True, True, True, True, True]
+def test_binary_gripper_state_has_hysteresis_and_an_armed_release():
     from rcmact_cli.core.errors import ConfigError
-    from rcmact_cli.stages.rollout import RolloutConfig
+    from rcmact_cli.stages.rollout import RolloutConfig, gripper_state
 
+    def run(seq, **kw):
+        state, out = "open", []
+        for c in seq:
+            state = gripper_state(c, state, **kw)
+            out.append(state in ("closed", "armed"))
+        return out
+
+    seq = [0.1, 0.45, 0.55, 0.4, 0.35, 0.25, 0.6]
+    assert run(seq) == [False, False, True, True, True, False, True]  # close > 0.5, open < 0.3
+    assert run(seq, close_above=0.3, open_below=0.2) == [False, True, True, True, True, True, True]
+    # an early closing decision (0.15) with the release waiting for a clear opening (< 0.5):
+    seq = [0.1, 0.2, 0.3, 0.45, 0.9, 1.0, 0.6, 0.4, 0.2, 0.1, 0.3]
+    assert run(seq, close_above=0.15, open_below=0.5) == [False, True, True, True, True, True, True, False,
+                                                          False, False, True]  # the ramp down cannot re-close
     with pytest.raises(ConfigError):
-        RolloutConfig(run=Path("r"), gripper_close_above=0.2, gripper_open_below=0.4)
+        RolloutConfig(run=Path("r"), gripper_close_above=1.2)

@@ -4,9 +4,13 @@
         evaluate offline -> closed-loop rollouts -> failure-classify -> report, on the raw
         episodes given (sample_data/); minutes on a 2-core CPU. The policy is undertrained:
         the quick preset shows the chain, not the paper's numbers.
-  full: first simulates 30 expert demonstrations, then trains RCM-ACT (cpu preset, chunk
-        90, 3500 steps) on split 1/5 and runs 20 closed-loop trials: the reproduction
-        recorded in docs/results.md (the same sequence as docs/reproduce.sh).
+  full: first simulates 30 expert demonstrations (DART noise 0.3 mm), then trains RCM-ACT
+        (cpu preset, chunk 90, relative-xy targets, 3-px shared image shift, 3500 steps) on
+        split 1/5 and runs 20 closed-loop trials: the reproduction recorded in
+        docs/results.md (the same sequence as docs/reproduce.sh).
+
+Both presets train with the recipe docs/results.md arrived at (in-plane offsets as targets,
+shifted frames); the quick preset's sample_data episodes were recorded without DART noise.
 
 Every stage is called through its own `run(config)`, exactly as its command would.
 """
@@ -34,13 +38,16 @@ class Preset:
     split: Optional[str]
     trials: int
     time_limit_s: float
+    dart_noise_mm: float = 0.0  # of the simulated demonstrations
+    action_mode: str = "relative-xy"
+    image_shift: int = 3
 
 
 PRESETS = {
     "quick": Preset(simulate_episodes=0, train_steps=150, chunk=90, split=None, trials=2,
                     time_limit_s=12.0),
     "full": Preset(simulate_episodes=30, train_steps=3500, chunk=90, split="1/5", trials=20,
-                   time_limit_s=25.0),
+                   time_limit_s=25.0, dart_noise_mm=0.3),
 }
 
 
@@ -95,7 +102,7 @@ def run(cfg: DemoConfig, progress: Optional[ProgressFn] = None) -> DemoResult:
     if p.simulate_episodes:
         raw = out / "raw"
         simulate.run(simulate.DemosConfig(out=raw, episodes=p.simulate_episodes, seed=cfg.seed,
-                                          workers=cfg.workers), progress)
+                                          workers=cfg.workers, dart_noise_mm=p.dart_noise_mm), progress)
     done("simulate")
     ingest.run(ingest.IngestConfig(inputs=(raw,), out=out / "ingested", strict=True), progress)
     done("ingest")
@@ -104,10 +111,11 @@ def run(cfg: DemoConfig, progress: Optional[ProgressFn] = None) -> DemoResult:
     calibrate.run(calibrate.CalibrateConfig(episodes=out / "synced", out=out / "calibrated"), progress)
     done("calibrate")
     run_dir = out / "runs" / "rcm-act"
-    policy = dataclasses.replace(POLICY_PRESETS["cpu"], chunk=p.chunk)
+    policy = dataclasses.replace(POLICY_PRESETS["cpu"], chunk=p.chunk, action_mode=p.action_mode,
+                                 image_shift=p.image_shift)
     train.run(train.TrainConfig(episodes=out / "calibrated", out=run_dir, policy=policy,
                                 steps=cfg.steps or p.train_steps, split=p.split, seed=cfg.seed,
-                                eval_every=max(50, (cfg.steps or p.train_steps or 6000) // 10)),
+                                eval_every=min(500, max(50, (cfg.steps or p.train_steps or 6000) // 10))),
               progress)
     done("train")
     held_out_all = p.split is None  # no split: nothing is held out, say so (in-sample)

@@ -36,15 +36,31 @@ GRIPPER_MODES = ("binary", "continuous")
 CLOSE_ABOVE, OPEN_BELOW = 0.5, 0.3  # default hysteresis of the binary gripper state
 
 
-def gripper_state(command: float, closed: bool, close_above: float = CLOSE_ABOVE,
-                  open_below: float = OPEN_BELOW) -> bool:
-    """The open/close state (paper: the action's g is the gripper's opening/closing state).
+GRIPPER_SHUT = ("closed", "armed")  # states in which the jaws are sent shut
+
+
+def gripper_state(command: float, state: str, close_above: float = CLOSE_ABOVE,
+                  open_below: float = OPEN_BELOW) -> str:
+    """The next state of the binary gripper: "open", "closed", "armed" or "released".
 
     A blended chunk ramps the gripper entry through intermediate values; sent as a jaw
     position, that slow partial closure narrows the jaws before the wire is between them.
-    The controller instead receives the state, switching with hysteresis.
+    The controller instead receives a state: it shuts once the command exceeds close_above;
+    once the command has been at or above open_below while shut ("armed"), it opens when the
+    command falls below open_below ("released"), and may close again only after the command
+    has come down to close_above. With open_below <= close_above this is a plain hysteresis;
+    with open_below > close_above an early closing decision (a low close_above) still lets
+    the release wait for a clear opening command, and the opening ramp cannot re-close it.
     """
-    return command > close_above if not closed else command >= open_below
+    if state == "open":
+        return "closed" if command > close_above else "open"
+    if state == "closed":
+        return "armed" if command >= open_below else "closed"
+    if state == "armed":
+        if command >= open_below:
+            return "armed"
+        return "open" if command <= close_above else "released"
+    return "open" if command <= close_above else "released"
 
 
 @dataclass(frozen=True)
@@ -75,8 +91,8 @@ class RolloutConfig:
                                           "close above gripper_close_above, open below gripper_open_below).")
     gripper_close_above: float = doc(CLOSE_ABOVE, help="Binary gripper: the commanded opening above which "
                                                        "the jaws are sent shut (0 open .. 1 closed).")
-    gripper_open_below: float = doc(OPEN_BELOW, help="Binary gripper: the commanded opening below which "
-                                                     "closed jaws are sent open again.")
+    gripper_open_below: float = doc(OPEN_BELOW, help="Binary gripper: shut jaws open again once the command, "
+                                                     "having been at or above this while shut, falls below it.")
 
     def __post_init__(self):
         if self.trials < 1:
@@ -92,9 +108,9 @@ class RolloutConfig:
             raise ConfigError("inference_delay_ms", self.inference_delay_ms, "must be >= 0")
         if self.gripper not in GRIPPER_MODES:
             raise ConfigError("gripper", self.gripper, f"use one of {', '.join(GRIPPER_MODES)}")
-        if not 0 <= self.gripper_open_below <= self.gripper_close_above <= 1:
-            raise ConfigError("gripper_close_above", (self.gripper_open_below, self.gripper_close_above),
-                              "need 0 <= gripper_open_below <= gripper_close_above <= 1")
+        for name in ("gripper_close_above", "gripper_open_below"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ConfigError(name, getattr(self, name), "must be in 0..1")
         if self.fiducials not in (None, 1, 2, 3):
             raise ConfigError("fiducials", self.fiducials, "use 1, 2 or 3 fiducials")
 
@@ -191,16 +207,16 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
             cfg.out.mkdir(parents=True, exist_ok=True)
             video = _video_writer(cfg.out / f"trial_{trial:03d}.mp4", w, h, env_cfg.camera_hz)
         k = 0
-        closed = False
+        grip = "open"
         while env.t - t0 < cfg.time_limit_s:
             if k % every == 0:
                 # Live frames pass through the rig's JPEG encoder: the policy was trained on them.
                 images = {c: decode(encode_jpeg(im, cfg.jpeg_quality)) for c, im in obs.images.items()}
                 target = policy.act({"qpos": obs.qpos, "images": images}, env.t - t0)
                 if cfg.gripper == "binary":
-                    closed = gripper_state(float(target[4]), closed, cfg.gripper_close_above,
-                                           cfg.gripper_open_below)
-                    target[4] = 1.0 if closed else 0.0
+                    grip = gripper_state(float(target[4]), grip, cfg.gripper_close_above,
+                                         cfg.gripper_open_below)
+                    target[4] = 1.0 if grip in GRIPPER_SHUT else 0.0
             obs, info = env.step(target)
             rec.add(obs, info, target)
             if video is not None and obs.new_frames.get("left") is not None and "right" in obs.images:
