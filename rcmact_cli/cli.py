@@ -216,6 +216,7 @@ def simulate_demos(
     drift: bool = typer.Option(False, "--drift/--no-drift", help=fh(SIM_DC, "drift")),
     first_index: int = typer.Option(0, "--first-index", help=fh(SIM_DC, "first_index")),
     dart_noise: float = typer.Option(0.0, "--dart-noise", help=fh(SIM_DC, "dart_noise_mm")),
+    dart_roll: float = typer.Option(0.0, "--dart-roll", help=fh(SIM_DC, "dart_roll_deg")),
     json_out: bool = JSON_OPT,
 ) -> None:
     """Record scripted-expert demonstrations on the simulated eye phantom (raw format + phantom.json)."""
@@ -223,7 +224,8 @@ def simulate_demos(
     cfg = SIM_DC(out=out, episodes=episodes, seed=seed, first_index=first_index, workers=workers,
              image_width=w, image_height=h, encoding=encoding, jpeg_quality=jpeg_quality,
              camera_hz=camera_hz, rcm_translation_mm=rcm_translation,
-             rcm_rotation_deg=rcm_rotation, drift=drift, dart_noise_mm=dart_noise)
+             rcm_rotation_deg=rcm_rotation, drift=drift, dart_noise_mm=dart_noise,
+             dart_roll_deg=dart_roll)
     with progress_bar(not json_out) as bar:
         res = simulate_stage.run(cfg, bar)
     if json_out:

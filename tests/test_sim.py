@@ -340,3 +340,11 @@ def test_dart_demo_succeeds_and_records_the_intended_target(env):
     assert np.allclose(np.asarray(clean.command_q), np.asarray(dart.command_q))  # same intended plan
     gap = np.linalg.norm(np.asarray(dart.proprio_q)[:, :3] - np.asarray(clean.proprio_q)[:, :3], axis=1)
     assert gap.max() > 0.2  # ... executed off-plan
+    rec = Recorder()
+    res = run_expert_episode(env, [7, 0], ExpertConfig(dart_noise_mm=0.3, dart_roll_deg=5.0), recorder=rec,
+                             render=False)
+    assert res["outcome"].success, res["outcome"]
+    assert np.allclose(np.asarray(rec.command_q), np.asarray(clean.command_q))  # roll noise: intent kept
+    q_roll, q_pos = np.asarray(rec.proprio_q)[:, 3], np.asarray(rec.proprio_q)[:, :3]
+    assert np.degrees(np.abs(q_roll - np.asarray(dart.proprio_q)[:, 3]).max()) > 2.0  # roll executed off-plan
+    assert np.allclose(q_pos, np.asarray(dart.proprio_q)[:, :3], atol=0.05)  # own stream: position noise as before

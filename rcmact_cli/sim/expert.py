@@ -40,6 +40,8 @@ class ExpertConfig:
                                     "executed tip position, not to the recorded action, so the demos show "
                                     "the expert correcting from off-plan states; faded out before the "
                                     "closure and off while the gripper is closed. 0 = off.")
+    dart_roll_deg: float = doc(0.0, "DART noise on the roll: std of an OU offset added to the executed roll, "
+                                    "gated like the position offset (deg); 0 = off.")
     dart_tau_s: float = doc(0.5, "Correlation time of the DART offset (s; an Ornstein-Uhlenbeck process).")
 
 
@@ -113,20 +115,23 @@ def plan_task(env, rng: np.random.Generator, cfg: ExpertConfig) -> tuple[np.ndar
     return traj, plan
 
 
-def dart_offsets(traj: np.ndarray, dt: float, cfg: ExpertConfig, rng: np.random.Generator) -> np.ndarray:
-    """(n, 3) executed-minus-intended tip offsets (mm) for a target trajectory (n, 5).
+def dart_offsets(traj: np.ndarray, dt: float, cfg: ExpertConfig, rng: np.random.Generator,
+                 std: float | None = None, dims: int = 3) -> np.ndarray:
+    """(n, dims) executed-minus-intended offsets for a target trajectory (n, 5): tip position
+    (mm, std = dart_noise_mm by default) or, with std and dims=1, the roll (rad).
 
-    An Ornstein-Uhlenbeck process of std dart_noise_mm per axis, scaled by a gate that is 1
+    An Ornstein-Uhlenbeck process of that std per axis, scaled by a gate that is 1
     while the gripper target is open, falls linearly to 0 over the 1 s before the gripper
     starts to close (0 from 0.3 s before), and stays 0 while the target is closed, so the
     expert's own grasp and release are executed as planned.
     """
     n = len(traj)
+    sd = cfg.dart_noise_mm if std is None else std
     a = np.exp(-dt / cfg.dart_tau_s)
-    eps = np.zeros((n, 3))
-    e = rng.normal(size=3) * cfg.dart_noise_mm
+    eps = np.zeros((n, dims))
+    e = rng.normal(size=dims) * sd
     for i in range(n):
-        e = a * e + np.sqrt(1 - a * a) * cfg.dart_noise_mm * rng.normal(size=3)
+        e = a * e + np.sqrt(1 - a * a) * sd * rng.normal(size=dims)
         eps[i] = e
     t = np.arange(n) * dt
     gate = (traj[:, 4] <= 0).astype(float)
@@ -160,11 +165,16 @@ def run_expert_episode(env, seed, cfg: ExpertConfig | None = None, recorder=None
     # DART offsets come from their own stream, so dart_noise_mm = 0 leaves every episode as before.
     offsets = (dart_offsets(traj, env.dt_ctrl, cfg, np.random.default_rng([*np.atleast_1d(seed), 7]))
                if cfg.dart_noise_mm > 0 else np.zeros((len(traj), 3)))
+    # The roll offset has a stream of its own too: position-only DART episodes stay as they were.
+    roll = (dart_offsets(traj, env.dt_ctrl, cfg, np.random.default_rng([*np.atleast_1d(seed), 8]),
+                         std=np.radians(cfg.dart_roll_deg), dims=1)[:, 0]
+            if cfg.dart_roll_deg > 0 else np.zeros(len(traj)))
     if recorder is not None:
         recorder.start(env, fids)
-    for target, off in zip(traj, offsets):
+    for target, off, droll in zip(traj, offsets, roll):
         executed = target.copy()
         executed[:3] += off
+        executed[3] += droll
         obs, info = env.step(executed, render=render)
         if recorder is not None:
             hand = np.concatenate([(target[:3] - hand0) / env.motion_scale, target[3:]])

@@ -40,6 +40,7 @@ class DemosConfig:
     drift: bool = doc(False, "Add slow mid-episode RCM drift (a random walk).")
     dart_noise_mm: float = doc(0.0, "DART noise: std of a smooth offset added to the executed tip position "
                                     "but not to the recorded action (mm; faded out at the grasp); 0 = off.")
+    dart_roll_deg: float = doc(0.0, "DART noise on the roll: std of the executed-roll offset (deg); 0 = off.")
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -59,6 +60,8 @@ class DemosConfig:
             raise ConfigError("camera_hz", self.camera_hz, "must be positive")
         if not 0 <= self.dart_noise_mm <= 1.0:
             raise ConfigError("dart_noise_mm", self.dart_noise_mm, "must be in 0..1 mm")
+        if not 0 <= self.dart_roll_deg <= 45:
+            raise ConfigError("dart_roll_deg", self.dart_roll_deg, "must be in 0..45 deg")
         if self.rcm_translation_mm < 0 or self.rcm_rotation_deg < 0:
             raise ConfigError("rcm_translation_mm", (self.rcm_translation_mm, self.rcm_rotation_deg),
                               "offsets must be >= 0")
@@ -92,7 +95,8 @@ def simulate_episode(cfg: DemosConfig, index: int, env=None) -> dict[str, Any]:
 
     env = env or EyeSimEnv(env_config(cfg))
     rec = Recorder(cfg.encoding, cfg.jpeg_quality)
-    res = run_expert_episode(env, [cfg.seed, index], ExpertConfig(dart_noise_mm=cfg.dart_noise_mm),
+    res = run_expert_episode(env, [cfg.seed, index], ExpertConfig(dart_noise_mm=cfg.dart_noise_mm,
+                                                                  dart_roll_deg=cfg.dart_roll_deg),
                              recorder=rec, drift=cfg.drift)
     out = res["outcome"]
     path = cfg.out / f"ep_{index:03d}.h5"
