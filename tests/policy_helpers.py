@@ -71,3 +71,15 @@ def make_episodes(directory: Path, n: int = 4, seed: int = 0, **kw) -> Path:
     for i in range(n):
         make_episode(directory / f"ep_{i:03d}.h5", rng, f"ep_{i:03d}", **kw)
     return directory
+
+
+def tiny_weights(episodes: Path, out: Path, steps: int = 3, **policy_changes) -> dict:
+    """Train TINY (with `policy_changes`) for a few steps on `episodes`; the last state dict."""
+    import dataclasses
+
+    from rcmact_cli.policy.checkpoint import load_checkpoint
+    from rcmact_cli.stages import train as T
+
+    T.run(T.TrainConfig(episodes=episodes, out=out, policy=dataclasses.replace(TINY, **policy_changes),
+                        steps=steps, val_fraction=0))
+    return load_checkpoint(out / "checkpoints" / "last.pt")["model"]

@@ -8,7 +8,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from policy_helpers import TINY, make_episodes
+from policy_helpers import TINY, make_episodes, tiny_weights
 from rcmact_cli.cli import app
 from rcmact_cli.core.errors import ConfigError
 from rcmact_cli.policy import data as D
@@ -94,12 +94,7 @@ def test_image_shift_changes_training_and_bad_values_are_refused(tmp_path):
         with pytest.raises(ConfigError):
             dataclasses.replace(TINY, **bad)
     eps = make_episodes(tmp_path / "eps", n=3)
-    weights = []
-    for shift in (0, 2):
-        out = tmp_path / f"run{shift}"
-        T.run(T.TrainConfig(episodes=eps, out=out, policy=dataclasses.replace(TINY, image_shift=shift),
-                            steps=3, val_fraction=0))
-        weights.append(load_checkpoint(out / "checkpoints" / "last.pt")["model"])
+    weights = [tiny_weights(eps, tmp_path / f"run{shift}", image_shift=shift) for shift in (0, 2)]
     assert any(not torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
 
 

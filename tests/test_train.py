@@ -199,17 +199,10 @@ def test_state_noise_is_validated_and_changes_training(tmp_path):
     import torch
 
     from rcmact_cli.core.errors import ConfigError
-    from rcmact_cli.stages import train as T
-    from tests.policy_helpers import TINY, make_episodes
+    from tests.policy_helpers import TINY, make_episodes, tiny_weights
 
     with pytest.raises(ConfigError, match="state-noise|state_noise"):
         dataclasses.replace(TINY, state_noise=-1.0)
     eps = make_episodes(tmp_path / "eps", n=3)
-    weights = []
-    for noise in (0.0, 0.5):
-        out = tmp_path / f"run{noise}"
-        T.run(T.TrainConfig(episodes=eps, out=out, policy=dataclasses.replace(TINY, state_noise=noise),
-                            steps=3, val_fraction=0))
-        weights.append(torch.load(out / "checkpoints" / "last.pt", weights_only=False))
-    a, b = (w["model"] for w in weights)
+    a, b = (tiny_weights(eps, tmp_path / f"run{noise}", state_noise=noise) for noise in (0.0, 0.5))
     assert any(not torch.equal(a[k], b[k]) for k in a)  # the noise really reached the input
