@@ -217,6 +217,7 @@ def simulate_demos(
     first_index: int = typer.Option(0, "--first-index", help=fh(SIM_DC, "first_index")),
     dart_noise: float = typer.Option(0.0, "--dart-noise", help=fh(SIM_DC, "dart_noise_mm")),
     dart_roll: float = typer.Option(0.0, "--dart-roll", help=fh(SIM_DC, "dart_roll_deg")),
+    roll_follow: bool = typer.Option(False, "--roll-follow/--roll-fixed", help=fh(SIM_DC, "roll_follow")),
     json_out: bool = JSON_OPT,
 ) -> None:
     """Record scripted-expert demonstrations on the simulated eye phantom (raw format + phantom.json)."""
@@ -225,7 +226,7 @@ def simulate_demos(
              image_width=w, image_height=h, encoding=encoding, jpeg_quality=jpeg_quality,
              camera_hz=camera_hz, rcm_translation_mm=rcm_translation,
              rcm_rotation_deg=rcm_rotation, drift=drift, dart_noise_mm=dart_noise,
-             dart_roll_deg=dart_roll)
+             dart_roll_deg=dart_roll, roll_follow=roll_follow)
     with progress_bar(not json_out) as bar:
         res = simulate_stage.run(cfg, bar)
     if json_out:

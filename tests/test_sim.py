@@ -348,3 +348,58 @@ def test_dart_demo_succeeds_and_records_the_intended_target(env):
     q_roll, q_pos = np.asarray(rec.proprio_q)[:, 3], np.asarray(rec.proprio_q)[:, :3]
     assert np.degrees(np.abs(q_roll - np.asarray(dart.proprio_q)[:, 3]).max()) > 2.0  # roll executed off-plan
     assert np.allclose(q_pos, np.asarray(dart.proprio_q)[:, :3], atol=0.05)  # own stream: position noise as before
+
+
+def test_roll_follow_turns_the_jaws_radial_at_the_executed_tip(env):
+    """With the tip pushed along the rim, the followed roll makes a radial (secure) grasp there."""
+    from rcmact_cli.sim.controller import rcm_fk, rcm_ik
+    from rcmact_cli.sim.expert import ExpertConfig, follow_roll, grasp_plan
+    from rcmact_cli.sim.grasp import PhantomGeometry
+
+    env.reset(np.random.default_rng(11))
+    plan = grasp_plan(env, np.random.default_rng(0), ExpertConfig(roll_noise_deg=0.0))
+    G, bc, r = plan["grasp_point"], env.ring_pose("black")[0], env.g.black.centre_radius
+    n = 40
+    traj = np.tile(np.r_[G, plan["theta"], 0.0], (n, 1))
+    traj[30:, 4] = 1.0  # the gripper closes from row 30 on
+    off = np.zeros((n, 3))
+    shifted = []
+    for i, dphi in zip(range(10, 20), np.radians(np.linspace(-25, 25, 10))):
+        P = bc + r * np.array([np.cos(plan["phi"] + dphi), np.sin(plan["phi"] + dphi), 0.0])
+        off[i, :2] = P[:2] - G[:2]  # the executed tip: on the rim, `dphi` along it
+        shifted.append(i)
+    off[20, :2] = bc[:2] - G[:2]  # over the ring's centre: azimuth meaningless
+    off[32, :2] = off[15, :2]  # gripper closed: no following
+    corr = follow_roll(env, traj, off, plan, bc)
+    assert np.all(corr[:10] == 0) and corr[20] == 0 and corr[32] == 0
+    ring_R = np.eye(3)
+    for i in shifted:
+        tip = G + off[i]
+        pitch, yaw, depth = rcm_ik(env.port, env.R_nom, tip)
+        yaws = []
+        for th in (plan["theta"], plan["theta"] + corr[i]):
+            p, R = rcm_fk(env.port, env.R_nom, pitch, yaw, depth, th)
+            yaws.append(check_closure(PhantomGeometry(), env.g.black, bc, ring_R, p, R, 1.0, GraspRules()).yaw_deg)
+        assert yaws[1] < 1.0, (i, yaws)  # radial at the executed tip
+        if abs(i - 14.5) > 3:
+            assert yaws[0] > 10.0  # ... where the planned roll would slip
+    assert np.degrees(np.abs(corr).max()) <= 30.0 + 1e-9
+
+
+def test_roll_follow_demo_succeeds_and_is_unchanged_without_dart(env):
+    from rcmact_cli.sim.expert import ExpertConfig
+    from rcmact_cli.sim.recorder import Recorder
+
+    recs = {}
+    for noise, follow in ((0.0, False), (0.0, True), (0.3, False), (0.3, True)):
+        rec = Recorder()
+        res = run_expert_episode(env, [7, 0], ExpertConfig(dart_noise_mm=noise, roll_follow=follow),
+                                 recorder=rec, render=False)
+        assert res["outcome"].success, (noise, follow, res["outcome"])
+        recs[noise, follow] = np.asarray(rec.command_q)
+    assert np.array_equal(recs[0.0, False], recs[0.0, True])  # on plan: nothing to follow
+    d = np.degrees(recs[0.3, True][:, 3] - recs[0.3, False][:, 3])
+    assert np.abs(d).max() > 3.0  # the intended roll follows the DART-pushed tip ...
+    closing = int(np.argmax(recs[0.3, True][:, 4] > 0))
+    assert np.all(d[closing - 5:] == 0)  # ... and is the plan's again at and after the closure
+    assert np.allclose(recs[0.3, True][:, [0, 1, 2, 4]], recs[0.3, False][:, [0, 1, 2, 4]])

@@ -42,6 +42,11 @@ class ExpertConfig:
                                     "closure and off while the gripper is closed. 0 = off.")
     dart_roll_deg: float = doc(0.0, "DART noise on the roll: std of an OU offset added to the executed roll, "
                                     "gated like the position offset (deg); 0 = off.")
+    roll_follow: bool = doc(False, "Align the jaws with the rim under the executed tip while approaching the "
+                                   "grasp (as a surgeon does by eye): the recorded and executed roll is the "
+                                   "one that closes radially at the tip's own azimuth around the ring, so "
+                                   "with DART the demos show roll as a function of where the tip is. It "
+                                   "equals the planned roll wherever the tip is on plan.")
     dart_tau_s: float = doc(0.5, "Correlation time of the DART offset (s; an Ornstein-Uhlenbeck process).")
 
 
@@ -66,18 +71,51 @@ def grasp_plan(env, rng: np.random.Generator, cfg: ExpertConfig) -> dict[str, An
     # jaws can close radially with the shaft in its natural tilt.
     psi = np.arctan2(bc[1] - env.port[1], bc[0] - env.port[0])
     phi = psi + np.pi / 2 + np.radians(rng.uniform(-cfg.grasp_spread_deg, cfg.grasp_spread_deg))
-    radial = np.array([np.cos(phi), np.sin(phi), 0.0])
     z_g = g.black.wire_diameter / 2 + cfg.grasp_clearance_mm
-    G = np.array([bc[0], bc[1], z_g]) + g.black.centre_radius * radial
-    s = G - env.port
-    s /= np.linalg.norm(s)
-    tangent = np.cross([0.0, 0.0, 1.0], radial)
-    c = np.cross(s, tangent)
-    c /= np.linalg.norm(c)
-    theta = roll_for_closing_axis(env.port, env.R_nom, G, c, near=0.0)
+    G, theta = rim_grasp(env, bc, phi, z_g)
     theta += np.radians(rng.normal() * cfg.roll_noise_deg)
     target_xy = oc[:2] + (G[:2] - bc[:2]) + rng.normal(size=2) * cfg.place_noise_mm
     return {"grasp_point": G, "theta": float(theta), "drop_xy": target_xy, "phi": float(phi)}
+
+
+def rim_grasp(env, centre: np.ndarray, phi: float, z: float) -> tuple[np.ndarray, float]:
+    """The black ring's rim point at azimuth phi (rad, C0) at tip height z, and the roll that
+    closes the jaws radially there (across the wire, perpendicular to the shaft)."""
+    radial = np.array([np.cos(phi), np.sin(phi), 0.0])
+    G = np.array([centre[0], centre[1], z]) + env.g.black.centre_radius * radial
+    s = G - env.port
+    s /= np.linalg.norm(s)
+    c = np.cross(s, np.cross([0.0, 0.0, 1.0], radial))
+    c /= np.linalg.norm(c)
+    return G, roll_for_closing_axis(env.port, env.R_nom, G, c, near=0.0)
+
+
+def follow_roll(env, traj_c0: np.ndarray, offsets_c0: np.ndarray, plan: dict[str, Any],
+                centre: np.ndarray, ramp_mm: float = 0.5, max_deg: float = 30.0) -> np.ndarray:
+    """(n,) roll corrections (rad) that turn the planned roll to the rim point under the
+    grasp point pushed by the executed offset, during the approach to the grasp; `centre` is the black
+    ring's centre (C0) the plan was made for.
+
+    The weight is 1 where the planned tip is over the grasp point, falls linearly to 0 at
+    `ramp_mm` away from it (xy), and is 0 from the first gripper closure on; it also fades
+    out as the executed tip nears the ring's centre (under half the rim radius), where its
+    azimuth means nothing, and the correction is clipped to +-`max_deg`. With no offset
+    the correction is 0, so an on-plan expert is unchanged.
+    """
+    G, bc = plan["grasp_point"], centre
+    _, th_plan = rim_grasp(env, bc, plan["phi"], G[2])
+    closed = np.flatnonzero(traj_c0[:, 4] > 0)
+    pre = np.arange(len(traj_c0)) < (closed[0] if len(closed) else len(traj_c0))
+    w = np.clip(1.0 - np.linalg.norm(traj_c0[:, :2] - G[:2], axis=1) / ramp_mm, 0.0, 1.0) * pre
+    rim = env.g.black.centre_radius
+    out = np.zeros(len(traj_c0))
+    for i in np.flatnonzero(w > 0):
+        p = G[:2] + offsets_c0[i, :2] - bc[:2]  # the offset only: tremor is not followed
+        _, th = rim_grasp(env, bc, float(np.arctan2(p[1], p[0])), G[2])
+        dth = (th - th_plan + np.pi / 2) % np.pi - np.pi / 2  # jaws: period pi
+        near = np.clip((np.linalg.norm(p) / rim - 0.5) / 0.25, 0.0, 1.0)
+        out[i] = w[i] * near * np.clip(dth, -np.radians(max_deg), np.radians(max_deg))
+    return out
 
 
 def plan_task(env, rng: np.random.Generator, cfg: ExpertConfig) -> tuple[np.ndarray, dict[str, Any]]:
@@ -169,6 +207,9 @@ def run_expert_episode(env, seed, cfg: ExpertConfig | None = None, recorder=None
     roll = (dart_offsets(traj, env.dt_ctrl, cfg, np.random.default_rng([*np.atleast_1d(seed), 8]),
                          std=np.radians(cfg.dart_roll_deg), dims=1)[:, 0]
             if cfg.dart_roll_deg > 0 else np.zeros(len(traj)))
+    if cfg.roll_follow:  # the intended roll itself follows the executed tip
+        c0 = np.concatenate([traj_c0, np.repeat(traj_c0[-1:], len(hold), axis=0)])
+        traj[:, 3] += follow_roll(env, c0, offsets @ env.R0, plan, env.ring_pose("black")[0])
     if recorder is not None:
         recorder.start(env, fids)
     for target, off, droll in zip(traj, offsets, roll):

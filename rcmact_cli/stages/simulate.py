@@ -41,6 +41,9 @@ class DemosConfig:
     dart_noise_mm: float = doc(0.0, "DART noise: std of a smooth offset added to the executed tip position "
                                     "but not to the recorded action (mm; faded out at the grasp); 0 = off.")
     dart_roll_deg: float = doc(0.0, "DART noise on the roll: std of the executed-roll offset (deg); 0 = off.")
+    roll_follow: bool = doc(False, "The expert turns the jaws to the rim point under the executed tip while "
+                                   "approaching the grasp (roll as a function of where the tip is; "
+                                   "matters with DART noise).")
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -96,7 +99,8 @@ def simulate_episode(cfg: DemosConfig, index: int, env=None) -> dict[str, Any]:
     env = env or EyeSimEnv(env_config(cfg))
     rec = Recorder(cfg.encoding, cfg.jpeg_quality)
     res = run_expert_episode(env, [cfg.seed, index], ExpertConfig(dart_noise_mm=cfg.dart_noise_mm,
-                                                                  dart_roll_deg=cfg.dart_roll_deg),
+                                                                  dart_roll_deg=cfg.dart_roll_deg,
+                                                                  roll_follow=cfg.roll_follow),
                              recorder=rec, drift=cfg.drift)
     out = res["outcome"]
     path = cfg.out / f"ep_{index:03d}.h5"
