@@ -50,7 +50,31 @@ def test_every_decoder_layer_gets_gradient():
                 continue
             assert p.grad is not None and p.grad.abs().sum() > 0, f"decoder layer {i} {name} got no gradient"
     for name, p in m.named_parameters():
+        if name == "decoder_layers.0.self_attn.in_proj_weight":
+            continue  # ... which is why it is computed in closed form from the biases (no weights used)
         assert p.grad is not None, f"{name} got no gradient"
+
+
+def test_shortcuts_equal_the_full_computation():
+    """The CVAE's CLS-only last layer and the first decoder layer's closed-form self-attention
+    give what the full layers give (eval mode: no dropout)."""
+    torch.manual_seed(0)
+    m = ACTModel(dataclasses.replace(TINY, n_vae_layers=2), 5, 5, 2).eval()
+    for p in m.parameters():  # biases are zero-initialised in MultiheadAttention: make them matter
+        p.data += 0.1 * torch.randn_like(p)
+    g = torch.Generator().manual_seed(1)
+    b, s, d = 3, TINY.chunk + 2, TINY.dim_model
+    x, pos = torch.randn(b, s, d, generator=g), torch.randn(1, s, d, generator=g)
+    pad = torch.zeros(b, s, dtype=torch.bool)
+    pad[0, 7:] = True
+    layer = m.vae_layers[-1]
+    assert torch.allclose(layer(x, pos, pad, rows=1), layer(x, pos, pad)[:, :1], atol=1e-5)
+    dec = m.decoder_layers[0]
+    y0 = torch.zeros(b, TINY.chunk, d)
+    qpos, mem, mpos = m.query_embed.weight[None], torch.randn(b, 9, d, generator=g), torch.randn(1, 9, d, generator=g)
+    full = dec(y0, qpos, mem, mpos)
+    assert torch.allclose(dec(y0, qpos, mem, mpos, zero_input=True), full, atol=1e-5)
+    assert not torch.allclose(full[:, 0], full[:, 1])  # the test is not vacuous: queries differ
 
 
 def test_loss_ignores_padded_entries_and_averages_over_valid_ones():

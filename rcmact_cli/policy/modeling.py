@@ -157,11 +157,16 @@ class EncoderLayer(nn.Module):
         self.norm1, self.norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
         self.drop1, self.drop2 = Dropout(p), Dropout(p)
 
-    def forward(self, x: torch.Tensor, pos: torch.Tensor, pad: torch.Tensor | None = None) -> torch.Tensor:
-        q = x + pos  # (B, S, D)
-        a = self.attn(q, q, x, key_padding_mask=pad, need_weights=False)[0]  # (B, S, D)
+    def forward(self, x: torch.Tensor, pos: torch.Tensor, pad: torch.Tensor | None = None,
+                rows: int | None = None) -> torch.Tensor:
+        """Attend over all S tokens; with `rows`, return only the first `rows` outputs (B, rows, D)
+        and compute nothing else for the other tokens (the CVAE's last layer needs only CLS)."""
+        k = x + pos  # (B, S, D)
+        q = k if rows is None else k[:, :rows]  # queries (B, S or rows, D)
+        a = self.attn(q, k, x, key_padding_mask=pad, need_weights=False)[0]  # (B, S or rows, D)
+        x = x if rows is None else x[:, :rows]
         x = self.norm1(x + self.drop1(a))
-        return self.norm2(x + self.drop2(self.ff(x)))  # (B, S, D)
+        return self.norm2(x + self.drop2(self.ff(x)))  # (B, S or rows, D)
 
 
 class DecoderLayer(nn.Module):
@@ -174,9 +179,16 @@ class DecoderLayer(nn.Module):
         self.drop1, self.drop2, self.drop3 = Dropout(p), Dropout(p), Dropout(p)
 
     def forward(self, x: torch.Tensor, query_pos: torch.Tensor, memory: torch.Tensor,
-                memory_pos: torch.Tensor) -> torch.Tensor:
-        q = x + query_pos  # (B, K, D)
-        x = self.norm1(x + self.drop1(self.self_attn(q, q, x, need_weights=False)[0]))
+                memory_pos: torch.Tensor, zero_input: bool = False) -> torch.Tensor:
+        if zero_input:
+            # x == 0 (the first layer, DETR/ACT): every value is the bias b_v and attention weights
+            # sum to 1, so self-attention returns out_proj(b_v) at every query, whatever it attends.
+            d = x.shape[-1]
+            sa = self.self_attn.out_proj(self.self_attn.in_proj_bias[2 * d:]).expand_as(x)  # (B, K, D)
+        else:
+            q = x + query_pos  # (B, K, D)
+            sa = self.self_attn(q, q, x, need_weights=False)[0]  # (B, K, D)
+        x = self.norm1(x + self.drop1(sa))
         a = self.cross_attn(x + query_pos, memory + memory_pos, memory, need_weights=False)[0]  # (B, K, D)
         x = self.norm2(x + self.drop2(a))
         return self.norm3(x + self.drop3(self.ff(x)))  # (B, K, D)
@@ -268,8 +280,9 @@ class ACTModel(nn.Module):
                        self.vae_state(qpos)[:, None],  # (B, 1, D)
                        self.vae_action(actions)], dim=1)  # (B, K+2, D)
         pad = torch.cat([torch.zeros(b, 2, dtype=torch.bool, device=qpos.device), is_pad], dim=1)  # (B, K+2)
-        for layer in self.vae_layers:
-            x = layer(x, self.vae_pos, pad)
+        last = len(self.vae_layers) - 1
+        for i, layer in enumerate(self.vae_layers):
+            x = layer(x, self.vae_pos, pad, rows=1 if i == last else None)  # last: CLS only, (B, 1, D)
         stats = self.vae_out(x[:, 0])  # (B, 2L)
         return stats.chunk(2, dim=1)  # (B, L), (B, L)
 
@@ -294,8 +307,8 @@ class ACTModel(nn.Module):
             x = layer(x, pos)
         query_pos = self.query_embed.weight[None]  # (1, K, D)
         y = torch.zeros(b, self.cfg.chunk, self.cfg.dim_model, device=qpos.device)  # (B, K, D)
-        for layer in self.decoder_layers:  # every layer, output of the last one is used
-            y = layer(y, query_pos, x, pos)
+        for i, layer in enumerate(self.decoder_layers):  # every layer, output of the last one is used
+            y = layer(y, query_pos, x, pos, zero_input=i == 0)
         return self.action_head(self.decoder_norm(y)), mu, logvar  # (B, K, A)
 
 
