@@ -10,7 +10,7 @@ from policy_helpers import TINY
 from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.policy.checkpoint import load_checkpoint, save_checkpoint
 from rcmact_cli.policy.configuration import PRESETS, PolicyConfig, policy_config_from_dict, preset
-from rcmact_cli.policy.modeling import ACTModel, act_loss, count_parameters, sine_2d
+from rcmact_cli.policy.modeling import ACTModel, Dropout, act_loss, count_parameters, sine_2d
 
 
 def batch(cfg, b=3, seed=0):
@@ -221,3 +221,21 @@ def test_spatial_softmax_finds_the_peak():
     assert torch.allclose(kp[0, 1], torch.tensor([-1.0, -1.0]), atol=1e-4)
     flat = spatial_softmax(torch.zeros(1, 1, 3, 5), torch.tensor(1.0))
     assert torch.allclose(flat[0, 0], torch.zeros(2), atol=1e-6)  # uniform: the centre
+
+
+def test_dropout_drops_its_fraction_uniformly_and_keeps_the_mean():
+    d = Dropout(0.1).train()
+    torch.manual_seed(0)
+    x = torch.ones(3, 1001, 7)  # numel not a multiple of 8
+    y = d(x)
+    kept = y != 0
+    p_drop = 26 / 256  # threshold round(0.1 * 256) on uniform bytes
+    assert abs(1 - kept.float().mean().item() - p_drop) < 0.004
+    assert torch.allclose(y[kept], torch.full_like(y[kept], 256 / 230))  # inverted scaling
+    assert abs(y.mean().item() - 1.0) < 0.01  # mean preserved
+    for pos in range(8):  # every byte of the 64-bit draws is uniform, not only the low ones
+        sub = kept.flatten()[pos::8].float().mean().item()
+        assert abs(1 - sub - p_drop) < 0.01, pos
+    torch.manual_seed(0)
+    assert torch.equal(d(x), y)  # seeded
+    assert torch.equal(d.eval()(x), x)

@@ -133,7 +133,7 @@ def sine_1d(length: int, dim: int) -> torch.Tensor:
 
 
 class Dropout(nn.Module):
-    """Inverted dropout from a uint8 random mask: same semantics as nn.Dropout, ~2.5x cheaper on CPU,
+    """Inverted dropout from a uint8 random mask: same semantics as nn.Dropout, ~10x cheaper on CPU,
     where drawing the Bernoulli mask (not the model's matmuls) dominated a training step (profiled)."""
 
     def __init__(self, p: float):
@@ -144,7 +144,11 @@ class Dropout(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.training or self.threshold == 0:
             return x
-        keep = torch.randint(0, 256, x.shape, dtype=torch.uint8, device=x.device) >= self.threshold
+        # Uniform random bytes, eight per 64-bit draw over the full int64 range (4x cheaper than
+        # randint's one draw per uint8; a plain random_() would leave every eighth byte's top bit 0).
+        n = x.numel()
+        bits = torch.empty((n + 7) // 8, dtype=torch.int64, device=x.device).random_(-2 ** 63, None)
+        keep = bits.view(torch.uint8)[:n].view(x.shape) >= self.threshold
         return x * keep * (256.0 / (256 - self.threshold))
 
 
