@@ -5,6 +5,8 @@
 # docs/results.md arrived at; the paper's plain ACT targets are `--action-mode absolute`.
 # Usage: bash docs/reproduce.sh [WORKDIR] (default: repro/). `rcmact demo --preset full` runs the
 # same chain up to the first report (without the binary-gripper deployment).
+# EPISODES=100 bash docs/reproduce.sh DIR simulates 100 demonstrations instead of the paper's 30
+# (docs/results.md, "more scenes"); TRAIN_ARGS adds options to `rcmact train`.
 set -euo pipefail
 W=${1:-repro}
 RCMACT=${RCMACT:-rcmact}
@@ -13,7 +15,7 @@ mkdir -p "$W"
 cd "$W"
 t0=$(date +%s)
 stamp() { echo "[$(( $(date +%s) - t0 )) s] $*"; }
-stamp simulate;  $RCMACT simulate demos --episodes 30 --seed 0 --out raw --workers 2 --dart-noise 0.3
+stamp simulate;  $RCMACT simulate demos --episodes "${EPISODES:-30}" --seed 0 --out raw --workers 2 --dart-noise 0.3
 stamp ingest;    $RCMACT ingest raw --out ingested --strict
 stamp sync;      $RCMACT sync ingested --out synced
 stamp calibrate; $RCMACT calibrate synced --out calibrated
@@ -26,12 +28,16 @@ stamp failures;  $RCMACT failure-classify rollouts --out rollouts/failures.json
 # The same policy deployed with a binary gripper (early close, armed release) and ACT-style
 # ensembling over every covering chunk: scored as a second run directory holding the same
 # checkpoints, so the report shows both rows (docs/results.md).
-stamp rollout-binary
-$RCMACT simulate rollout runs/rcm-act --trials 20 --out rollouts-binary --workers 2 \
-  --gripper binary --close-above 0.15 --open-below 0.5 --weighting act --buffer-n 15
-mkdir -p runs/rcm-act-binary
-cp -r runs/rcm-act/config.json runs/rcm-act/checkpoints runs/rcm-act-binary/
-$RCMACT evaluate runs/rcm-act-binary --episodes calibrated
-$RCMACT evaluate runs/rcm-act-binary --rollouts rollouts-binary
-stamp report;    $RCMACT report runs/rcm-act runs/rcm-act-binary --out report
+BINARY="--gripper binary --close-above 0.15 --open-below 0.5 --weighting act --buffer-n 15"
+for SEED in 1000 2000; do  # 2000: 20 fresh scenes, a check on the settings chosen on seed 1000
+  R=runs/rcm-act-binary; [ "$SEED" = 1000 ] || R=runs/rcm-act-binary-s$SEED
+  stamp "rollout-binary seed $SEED"
+  $RCMACT simulate rollout runs/rcm-act --trials 20 --seed $SEED --out rollouts-binary-s$SEED --workers 2 $BINARY
+  mkdir -p $R
+  cp -r runs/rcm-act/config.json runs/rcm-act/checkpoints $R/
+  $RCMACT evaluate $R --episodes calibrated
+  $RCMACT evaluate $R --rollouts rollouts-binary-s$SEED
+  $RCMACT failure-classify rollouts-binary-s$SEED --out rollouts-binary-s$SEED/failures.json
+done
+stamp report;    $RCMACT report runs/rcm-act runs/rcm-act-binary runs/rcm-act-binary-s2000 --out report
 stamp done

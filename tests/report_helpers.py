@@ -31,11 +31,12 @@ def stat(v: Optional[float], n: int = 4) -> dict[str, Any]:
 def make_run(root: Path, name: str, method: str = "RCM-ACT", chunk: int = 90,
              episodes_dir: Optional[Path] = None, offline: Optional[dict] = None,
              deployment: Optional[dict] = None, fiducials: Optional[int] = 3,
-             buffer: tuple = ("exp", 0.8, 3)) -> Path:
+             buffer: tuple = ("exp", 0.8, 3), deploy_buffer: Optional[tuple] = None) -> Path:
     """A run directory with config.json and the eval JSONs given (None: that file is absent).
 
     offline: {"mse", "dev", "dev_xy", "dev_z", "latency"}; deployment: {"grasp", "reach",
-    "success", "n", "median", "q1", "q3"}.
+    "success", "n", "median", "q1", "q3"}. deploy_buffer: the deployment's buffer when it
+    differs from the offline evaluation's.
     """
     run = root / name
     eps = []
@@ -62,7 +63,8 @@ def make_run(root: Path, name: str, method: str = "RCM-ACT", chunk: int = 90,
         d = deployment
         F.write_json(run / "eval" / "deployment.json", {
             "format": "rcmact-eval-deployment", "format_version": 1, "stage": "evaluate", "run": str(run),
-            "rollouts": str(root / f"{name}_rollouts"), "buffer": buf, "fiducials": fiducials,
+            "rollouts": str(root / f"{name}_rollouts"), "fiducials": fiducials,
+            "buffer": buf if deploy_buffer is None else dict(zip(("weighting", "m", "n_chunks"), deploy_buffer)),
             "drift": False, "n_trials": d["n"], "trials": [],
             "totals": {"grasp": d["grasp"], "reach": d["reach"], "success": d["success"], "n": d["n"]},
             "completion_time_s": {"median": d.get("median"), "q1": d.get("q1"), "q3": d.get("q3"),

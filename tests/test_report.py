@@ -98,6 +98,20 @@ def test_ablations_appear_when_runs_differ(runs, tmp_path):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 5000
 
 
+def test_buffer_ablation_keeps_offline_and_deployment_buffers_apart(runs, tmp_path):
+    """A run evaluated offline with one buffer and deployed with another gets a row for each,
+    so no success count stands beside a buffer it was not measured with."""
+    both = make_run(runs["root"], "act15", episodes_dir=runs["root"] / "calibrated3",
+                    deploy_buffer=("act", 0.8, 15), offline=RCM_OFF,
+                    deployment=dict(grasp=19, reach=10, success=9, n=20))
+    res = run(ReportConfig(runs=(runs["rcm"], both), out=tmp_path, figures=False))
+    rows = table(res, "buffer")["rows"]
+    assert [r for r in rows if r[3] == "RCM-ACT (act15)"] == [
+        ["exp", 0.8, 3, "RCM-ACT (act15)", 0.686, 17.5, None],
+        ["act", 0.8, 15, "RCM-ACT (act15)", None, None, "9/20"]]
+    assert ["exp", 0.8, 3, "RCM-ACT (rcm)", 0.686, 17.5, "11/20"] in rows
+
+
 def test_calibration_numbers_come_from_the_calibrated_episodes(runs, tmp_path):
     res = run(ReportConfig(runs=(runs["rcm"],), out=tmp_path, figures=False))
     r = table(res, "calibration")["rows"][0]

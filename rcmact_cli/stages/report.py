@@ -203,12 +203,22 @@ def _fiducials(r: dict[str, Any], eps: list[dict[str, Any]]) -> Optional[int]:
     return eps[0]["n_fiducials"] if eps else None
 
 
-def _buffer(r: dict[str, Any]) -> Optional[tuple]:
-    for src in (r["offline"], r["deployment"]):
-        if src and src.get("buffer"):
-            b = src["buffer"]
-            return (b.get("weighting", "exp"), b.get("m"), b.get("n_chunks"))
+def _buffer_of(src: Optional[dict[str, Any]]) -> Optional[tuple]:
+    if src and src.get("buffer"):
+        b = src["buffer"]
+        return (b.get("weighting", "exp"), b.get("m"), b.get("n_chunks"))
     return None
+
+
+def _buffer_rows(lab: str, r: dict[str, Any]) -> list[list[Any]]:
+    """One buffer-ablation row per buffer the run was measured with: offline columns beside the
+    offline evaluation's buffer, the success count beside the deployment's (one row if they agree)."""
+    off, dep = _buffer_of(r["offline"]), _buffer_of(r["deployment"])
+    dev, lat = rnd(_agg(r, "grasp_deviation_mm"), 3), rnd(_agg(r, "grasping_latency_frames"), 2)
+    if off is None or dep is None or off == dep:
+        b = off or dep
+        return [[*b, lab, dev, lat, _count(r, "success")]] if b else []
+    return [[*off, lab, dev, lat, None], [*dep, lab, None, None, _count(r, "success")]]
 
 
 def _pct(v: list[float], q: float, scale: float = 1.0) -> Optional[float]:
@@ -247,11 +257,8 @@ def build_tables(runs: list[dict[str, Any]], cals: list[list[dict[str, Any]]]) -
         tables.append({"name": "fiducials", "title": "Ablation: fiducials used for the per-episode realignment",
                        "columns": ["N_fid", "Method", "residual median mm", "residual p95 mm",
                                    "grasp dev mm", "success"], "rows": rows})
-    bufs = [_buffer(r) for r in runs]
-    if len({b for b in bufs if b is not None}) > 1:
-        rows = [[b[0] if b else None, b[1] if b else None, b[2] if b else None, lab,
-                 rnd(_agg(r, "grasp_deviation_mm"), 3), rnd(_agg(r, "grasping_latency_frames"), 2),
-                 _count(r, "success")] for lab, r, b in zip(labels, runs, bufs)]
+    rows = [row for lab, r in zip(labels, runs) for row in _buffer_rows(lab, r)]
+    if len({tuple(row[:3]) for row in rows}) > 1:
         tables.append({"name": "buffer", "title": "Ablation: action buffer (weighting, decay m, window N)",
                        "columns": ["weighting", "m", "N", "Method", "grasp dev mm", "latency frames",
                                    "success"], "rows": rows})
