@@ -507,10 +507,12 @@ def demo(
     seed: int = typer.Option(0, "--seed", help=fh(DC, "seed")),
     steps: Optional[int] = typer.Option(None, "--steps", help=fh(DC, "steps")),
     trials: Optional[int] = typer.Option(None, "--trials", help=fh(DC, "trials")),
+    episodes: Optional[int] = typer.Option(None, "--episodes", "-n", help=fh(DC, "episodes")),
     json_out: bool = JSON_OPT,
 ) -> None:
     """Run the whole chain (ingest ... report), keeping every stage's files under --out."""
-    cfg = DC(raw=raw, out=out, preset=preset, workers=workers, seed=seed, steps=steps, trials=trials)
+    cfg = DC(raw=raw, out=out, preset=preset, workers=workers, seed=seed, steps=steps, trials=trials,
+             episodes=episodes)
     with progress_bar(not json_out) as bar:
         res = demo_stage.run(cfg, bar)
     if json_out:

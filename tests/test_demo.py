@@ -39,3 +39,20 @@ def test_demo_runs_every_stage(tmp_path):
 def test_demo_bad_preset():
     r = runner.invoke(app, ["demo", "--preset", "huge"])
     assert r.exit_code == 2 and "--preset" in r.output
+
+
+def test_demo_episodes_override_is_checked():
+    r = runner.invoke(app, ["demo", "--episodes", "50"])  # quick preset: uses the given raw episodes
+    assert r.exit_code == 2 and "--preset full" in r.output
+    r = runner.invoke(app, ["demo", "--preset", "full", "--episodes", "3"])
+    assert r.exit_code == 2 and "at least 5" in r.output
+
+
+def test_full_preset_deploys_with_the_measured_runtime(tmp_path):
+    """The full preset's rollouts use the binary gripper and ACT ensembling of docs/results.md."""
+    from rcmact_cli.stages import demo, rollout
+
+    cfg = rollout.RolloutConfig(run=tmp_path, **demo.PRESETS["full"].runtime)
+    assert (cfg.gripper, cfg.gripper_close_above, cfg.gripper_open_below) == ("binary", 0.15, 0.5)
+    assert (cfg.weighting, cfg.n_chunks) == ("act", 15)
+    assert demo.PRESETS["quick"].runtime is None  # the quick preset keeps the paper's runtime

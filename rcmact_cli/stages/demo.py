@@ -4,10 +4,12 @@
         evaluate offline -> closed-loop rollouts -> failure-classify -> report, on the raw
         episodes given (sample_data/); minutes on a 2-core CPU. The policy is undertrained:
         the quick preset shows the chain, not the paper's numbers.
-  full: first simulates 30 expert demonstrations (DART noise 0.3 mm), then trains RCM-ACT
-        (cpu preset, chunk 90, relative-xy targets, 3-px shared image shift, 3500 steps) on
-        split 1/5 and runs 20 closed-loop trials: the reproduction recorded in
-        docs/results.md (the same sequence as docs/reproduce.sh).
+  full: first simulates 30 expert demonstrations (DART noise 0.3 mm; `episodes` overrides the
+        count), then trains RCM-ACT (cpu preset, chunk 90, relative-xy targets, 3-px shared
+        image shift, 3500 steps) on split 1/5 and runs 20 closed-loop trials with the binary
+        gripper and ACT ensembling over 15 chunks: the reproduction recorded in
+        docs/results.md (docs/reproduce.sh runs it, plus the paper-runtime deployment and a
+        second set of fresh scenes).
 
 Both presets train with the recipe docs/results.md arrived at (in-plane offsets as targets,
 shifted frames); the quick preset's sample_data episodes were recorded without DART noise.
@@ -41,13 +43,22 @@ class Preset:
     dart_noise_mm: float = 0.0  # of the simulated demonstrations
     action_mode: str = "relative-xy"
     image_shift: int = 3
+    # The deployment runtime (rollout.RolloutConfig); None keeps the paper's (continuous gripper,
+    # exp weighting, m 0.8, N 3).
+    runtime: Optional[dict[str, Any]] = None
+
+
+# Binary gripper (early close, armed release) + ACT ensembling over 15 chunks: the deployment
+# runtime docs/results.md measured the full task with.
+BINARY_ACT15 = dict(gripper="binary", gripper_close_above=0.15, gripper_open_below=0.5, weighting="act",
+                    n_chunks=15)
 
 
 PRESETS = {
     "quick": Preset(simulate_episodes=0, train_steps=150, chunk=90, split=None, trials=2,
                     time_limit_s=12.0),
     "full": Preset(simulate_episodes=30, train_steps=3500, chunk=90, split="1/5", trials=20,
-                   time_limit_s=25.0, dart_noise_mm=0.3),
+                   time_limit_s=25.0, dart_noise_mm=0.3, runtime=BINARY_ACT15),
 }
 
 
@@ -60,6 +71,7 @@ class DemoConfig:
     seed: int = doc(0, help="Seed of the simulated demonstrations and of training.")
     steps: Optional[int] = doc(None, help="Override the preset's training steps.")
     trials: Optional[int] = doc(None, help="Override the preset's closed-loop trials.")
+    episodes: Optional[int] = doc(None, help="Override the number of simulated demonstrations (full preset).")
     time_limit_s: Optional[float] = doc(None, help="Override the preset's trial time limit (s).")
 
     def __post_init__(self):
@@ -67,6 +79,12 @@ class DemoConfig:
             raise ConfigError("preset", self.preset, f"use one of {', '.join(PRESETS)}")
         if self.workers < 1:
             raise ConfigError("workers", self.workers, "need at least one worker")
+        if self.episodes is not None:
+            if not PRESETS[self.preset].simulate_episodes:
+                raise ConfigError("episodes", self.episodes, "the quick preset uses the given raw "
+                                  "episodes; --episodes applies to --preset full")
+            if self.episodes < 5:
+                raise ConfigError("episodes", self.episodes, "need at least 5 to split 1/5")
 
 
 @dataclass
@@ -101,7 +119,7 @@ def run(cfg: DemoConfig, progress: Optional[ProgressFn] = None) -> DemoResult:
     raw = cfg.raw or Path("sample_data")
     if p.simulate_episodes:
         raw = out / "raw"
-        simulate.run(simulate.DemosConfig(out=raw, episodes=p.simulate_episodes, seed=cfg.seed,
+        simulate.run(simulate.DemosConfig(out=raw, episodes=cfg.episodes or p.simulate_episodes, seed=cfg.seed,
                                           workers=cfg.workers, dart_noise_mm=p.dart_noise_mm), progress)
     done("simulate")
     ingest.run(ingest.IngestConfig(inputs=(raw,), out=out / "ingested", strict=True), progress)
@@ -124,7 +142,8 @@ def run(cfg: DemoConfig, progress: Optional[ProgressFn] = None) -> DemoResult:
     done("evaluate-offline")
     rollout.run(rollout.RolloutConfig(run=run_dir, out=out / "rollouts", trials=cfg.trials or p.trials,
                                       workers=cfg.workers,
-                                      time_limit_s=cfg.time_limit_s or p.time_limit_s), progress)
+                                      time_limit_s=cfg.time_limit_s or p.time_limit_s,
+                                      **(p.runtime or {})), progress)
     done("rollout")
     res.evaluation = evaluate.run(evaluate.EvaluateConfig(run=run_dir, rollouts=out / "rollouts"),
                                   progress)
