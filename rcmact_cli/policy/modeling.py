@@ -184,9 +184,10 @@ class DecoderLayer(nn.Module):
 
     def forward(self, x: torch.Tensor, query_pos: torch.Tensor, memory: torch.Tensor,
                 memory_pos: torch.Tensor, zero_input: bool = False) -> torch.Tensor:
-        if zero_input:
+        if zero_input and (self.self_attn.dropout == 0 or not self.training):
             # x == 0 (the first layer, DETR/ACT): every value is the bias b_v and attention weights
-            # sum to 1, so self-attention returns out_proj(b_v) at every query, whatever it attends.
+            # sum to 1, so self-attention returns out_proj(b_v) at every query, whatever it attends
+            # (with attention dropout in training the weights no longer sum to 1: computed in full).
             d = x.shape[-1]
             sa = self.self_attn.out_proj(self.self_attn.in_proj_bias[2 * d:]).expand_as(x)  # (B, K, D)
         else:
