@@ -264,10 +264,14 @@ def test_cli_simulate_demos(tmp_path):
 
     out = tmp_path / "raw"
     r = CliRunner().invoke(app, ["simulate", "demos", "--episodes", "1", "--seed", "1", "--out", str(out),
-                                 "--image-size", "32x24", "--camera-hz", "10", "--json"])
+                                 "--image-size", "32x24", "--camera-hz", "10", "--dart-noise", "0.2",
+                                 "--roll-follow", "--json"])
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
     assert d["episodes"][0]["success"] and (out / "ep_000.h5").exists() and (out / "phantom.json").exists()
+    with h5py.File(out / "ep_000.h5") as f:
+        rec = F.read_provenance(f)["config"]
+    assert rec["dart_noise_mm"] == 0.2 and rec["roll_follow"] is True  # the options are on record
     bad = CliRunner().invoke(app, ["simulate", "demos", "--episodes", "0", "--out", str(out)])
     assert bad.exit_code == 2 and "--episodes" in bad.output
 
