@@ -243,6 +243,11 @@ class ACTModel(nn.Module):
         self.query_embed = nn.Embedding(k, d)
         self.decoder_layers = nn.ModuleList(DecoderLayer(d, cfg.n_heads, cfg.dim_feedforward, cfg.dropout, cfg.attn_dropout)
                                             for _ in range(cfg.n_decoder_layers))
+        if cfg.attn_dropout == 0:
+            # Layer 0's self-attention is computed in closed form from its biases (DecoderLayer), so its
+            # q/k/v weights take no part in training: frozen, which DistributedDataParallel requires of
+            # parameters that produce no gradient. They stay in the state dict and parameter counts.
+            self.decoder_layers[0].self_attn.in_proj_weight.requires_grad_(False)
         self.decoder_norm = nn.LayerNorm(d)
         self.action_head = nn.Linear(d, action_dim)
         self._pos_cache: dict[tuple[int, int], torch.Tensor] = {}
@@ -331,4 +336,4 @@ def act_loss(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor, mu:
 
 
 def count_parameters(model: nn.Module) -> int:
-    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+    return sum(p.numel() for p in model.parameters())  # frozen ones too: they are in every checkpoint
