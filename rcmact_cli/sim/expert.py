@@ -103,7 +103,7 @@ def follow_roll(env, traj_c0: np.ndarray, offsets_c0: np.ndarray, plan: dict[str
     the correction is 0, so an on-plan expert is unchanged.
     """
     G, bc = plan["grasp_point"], centre
-    _, th_plan = rim_grasp(env, bc, plan["phi"], G[2])
+    _, th_plan = rim_grasp(env, bc, plan["phi"], G[2])  # the plan's roll without its noise
     closed = np.flatnonzero(traj_c0[:, 4] > 0)
     pre = np.arange(len(traj_c0)) < (closed[0] if len(closed) else len(traj_c0))
     w = np.clip(1.0 - np.linalg.norm(traj_c0[:, :2] - G[:2], axis=1) / ramp_mm, 0.0, 1.0) * pre
@@ -207,9 +207,9 @@ def run_expert_episode(env, seed, cfg: ExpertConfig | None = None, recorder=None
     roll = (dart_offsets(traj, env.dt_ctrl, cfg, np.random.default_rng([*np.atleast_1d(seed), 8]),
                          std=np.radians(cfg.dart_roll_deg), dims=1)[:, 0]
             if cfg.dart_roll_deg > 0 else np.zeros(len(traj)))
-    if cfg.roll_follow:  # the intended roll itself follows the executed tip
-        c0 = np.concatenate([traj_c0, np.repeat(traj_c0[-1:], len(hold), axis=0)])
-        traj[:, 3] += follow_roll(env, c0, offsets @ env.R0, plan, env.ring_pose("black")[0])
+    if cfg.roll_follow:  # the intended roll itself follows the executed tip (task part; the hold is after the grasp)
+        n = len(traj_c0)
+        traj[:n, 3] += follow_roll(env, traj_c0, offsets[:n] @ env.R0, plan, env.ring_pose("black")[0])
     if recorder is not None:
         recorder.start(env, fids)
     for target, off, droll in zip(traj, offsets, roll):

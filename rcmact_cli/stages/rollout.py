@@ -56,11 +56,9 @@ def gripper_state(command: float, state: str, close_above: float = CLOSE_ABOVE,
         return "closed" if command > close_above else "open"
     if state == "closed":
         return "armed" if command >= open_below else "closed"
-    if state == "armed":
-        if command >= open_below:
-            return "armed"
-        return "open" if command <= close_above else "released"
-    return "open" if command <= close_above else "released"
+    if state == "armed" and command >= open_below:
+        return "armed"
+    return "open" if command <= close_above else "released"  # armed and let go, or released
 
 
 @dataclass(frozen=True)
