@@ -2,11 +2,13 @@
 
     python benchmarks/bench_policy.py params
     python benchmarks/bench_policy.py latency [--preset cpu]
-    python benchmarks/bench_policy.py throughput [--preset cpu] [--steps 40]
+    python benchmarks/bench_policy.py throughput [--preset cpu] [--steps 40] [--procs 2]
     python benchmarks/bench_policy.py localise [--steps 1500] [--size 64x48]
 
 `throughput` trains through the real data path (ChunkDataset over memory-mapped caches of
-on-disk episodes) and splits the time into data and model. `localise` trains the cpu preset
+on-disk episodes) and splits the time into data and model; `--procs 2` runs the same
+training as two DistributedDataParallel processes (gloo, one thread each, each taking half
+of every global batch), the way `torchrun --nproc-per-node 2 -m rcmact_cli train` does. `localise` trains the cpu preset
 on 30 synthetic 128x96 stereo episodes whose tool goes to a 1.5 mm dark ring at a random
 place, then reports the held-out error of the predicted final target in mm.
 Figures go to docs/performance.md (Policy section).
@@ -60,7 +62,16 @@ def latency(name: str) -> None:
               f"(p90 {np.percentile(ts, 90) * 1e3:.1f}) with {threads} thread(s)")
 
 
-def throughput(name: str, steps: int) -> None:
+def _throughput_rank(rank: int, procs: int, port: int, cfg_kwargs: dict) -> None:
+    import os
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(procs),
+                      LOCAL_RANK=str(rank))
+    T.run(T.TrainConfig(**cfg_kwargs))
+    import torch.distributed as dist
+    dist.destroy_process_group()
+
+
+def throughput(name: str, steps: int, procs: int = 1) -> None:
     cfg = preset(name)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -68,14 +79,24 @@ def throughput(name: str, steps: int) -> None:
         (tmp / "eps").mkdir()
         for i in range(6):
             make_episode(tmp / "eps" / f"e{i}.h5", rng, f"e{i}", rows=150, hw=(96, 128))
+        kwargs = dict(episodes=tmp / "eps", out=tmp / "run", policy=cfg, steps=steps, log_every=steps,
+                      eval_every=10 ** 6, checkpoint_every=10 ** 6, val_fraction=0, device="cpu")
         t = time.perf_counter()
-        T.run(T.TrainConfig(episodes=tmp / "eps", out=tmp / "run", policy=cfg, steps=steps, log_every=steps,
-                            eval_every=10 ** 6, checkpoint_every=10 ** 6, val_fraction=0))
+        if procs == 1:
+            T.run(T.TrainConfig(**kwargs))
+        else:
+            import socket
+            import torch.multiprocessing as mp
+            with socket.socket() as s:
+                s.bind(("127.0.0.1", 0))
+                port = s.getsockname()[1]
+            mp.start_processes(_throughput_rank, args=(procs, port, kwargs), nprocs=procs, start_method="spawn")
         wall = time.perf_counter() - t
         import json
         row = [json.loads(ln) for ln in (tmp / "run/metrics.jsonl").read_text().splitlines() if "samples_per_s" in ln][-1]
-        print(f"{name}: {row['samples_per_s']:.0f} samples/s over {steps} steps of batch {cfg.batch_size} "
-              f"(data {row['data_s']:.2f} s, model {row['model_s']:.2f} s; run incl. cache build {wall:.1f} s)")
+        print(f"{name}, {procs} process(es): {row['samples_per_s']:.0f} samples/s over {steps} steps of batch "
+              f"{cfg.batch_size} (rank 0: data {row['data_s']:.2f} s, model {row['model_s']:.2f} s; "
+              f"run incl. cache build {wall:.1f} s)")
 
 
 def localise(steps: int, size: tuple[int, int]) -> None:
@@ -119,13 +140,14 @@ def main() -> None:
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--size", default="64x48")
+    ap.add_argument("--procs", type=int, default=1, help="throughput: DDP processes (gloo, 1 thread each)")
     a = ap.parse_args()
     if a.what == "params":
         params()
     elif a.what == "latency":
         latency(a.preset)
     elif a.what == "throughput":
-        throughput(a.preset, a.steps or 40)
+        throughput(a.preset, a.steps or 40, a.procs)
     else:
         w, h = (int(v) for v in a.size.split("x"))
         localise(a.steps or 1500, (w, h))

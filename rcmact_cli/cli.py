@@ -276,6 +276,7 @@ def train(
                                                      help=fh(PC, "image_shift_independent")),
     gripper_input: Optional[bool] = typer.Option(None, "--gripper-input/--no-gripper-input",
                                                  help=fh(PC, "gripper_input")),
+    roll_input: Optional[bool] = typer.Option(None, "--roll-input/--no-roll-input", help=fh(PC, "roll_input")),
     val_fraction: float = typer.Option(0.1, "--val-fraction", help=fh(TC, "val_fraction")),
     eval_every: int = typer.Option(500, "--eval-every", help=fh(TC, "eval_every")),
     checkpoint_every: int = typer.Option(500, "--checkpoint-every", help=fh(TC, "checkpoint_every")),
@@ -289,7 +290,7 @@ def train(
                            image_width=size[0] if size else None, image_height=size[1] if size else None,
                            dim_model=dim_model, n_decoder_layers=n_decoder_layers, dropout=dropout,
                            state_noise=state_noise, keypoints=keypoints, action_mode=action_mode,
-                           image_shift=image_shift, gripper_input=gripper_input,
+                           image_shift=image_shift, gripper_input=gripper_input, roll_input=roll_input,
                            precision=precision, image_shift_independent=shift_independent)
     cfg = TC(episodes=episodes, out=out, policy=policy, preset=preset, steps=steps, epochs=epochs, split=split,
              val_fraction=val_fraction, seed=seed, resume=resume, device=device, eval_every=eval_every,

@@ -10,7 +10,7 @@ from policy_helpers import TINY
 from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.policy.checkpoint import load_checkpoint, save_checkpoint
 from rcmact_cli.policy.configuration import PRESETS, PolicyConfig, policy_config_from_dict, preset
-from rcmact_cli.policy.modeling import ACTModel, Dropout, act_loss, count_parameters, sine_2d
+from rcmact_cli.policy.modeling import ACTModel, Dropout, act_loss, attention, count_parameters, sine_2d
 
 
 def batch(cfg, b=3, seed=0):
@@ -75,6 +75,37 @@ def test_shortcuts_equal_the_full_computation():
     full = dec(y0, qpos, mem, mpos)
     assert torch.allclose(dec(y0, qpos, mem, mpos, zero_input=True), full, atol=1e-5)
     assert not torch.allclose(full[:, 0], full[:, 1])  # the test is not vacuous: queries differ
+
+
+@pytest.mark.parametrize("case", ["self", "self_padded", "cross", "cls_rows"])
+def test_attention_equals_the_multihead_attention_module(case):
+    """`attention` (batch-first projections + scaled_dot_product_attention) gives the module's
+    output and the same gradients, with q is k, a key padding mask, and distinct q / k / v."""
+    torch.manual_seed(0)
+    mha = torch.nn.MultiheadAttention(16, 4, batch_first=True)
+    for p in mha.parameters():
+        p.data += 0.1 * torch.randn_like(p)  # non-zero biases
+    g = torch.Generator().manual_seed(1)
+    x, y = torch.randn(3, 7, 16, generator=g), torch.randn(3, 5, 16, generator=g)
+    pad = None
+    if case == "self_padded":
+        pad = torch.zeros(3, 7, dtype=torch.bool)
+        pad[0, 4:] = pad[2, 6:] = True
+    q, k, v = {"self": (x, x, y[:, :0].new_ones(3, 7, 16)), "self_padded": (x, x, x),
+               "cross": (y, x, x * 2), "cls_rows": (x[:, :1], x, x)}.get(case)
+    outs = []
+    for fn in (lambda: attention(mha, q, k, v, pad),
+               lambda: mha(q, k, v, key_padding_mask=pad, need_weights=False)[0]):
+        mha.zero_grad()
+        out = fn()
+        out.square().sum().backward()
+        outs.append((out.detach(), torch.cat([p.grad.flatten() for p in mha.parameters()])))
+    assert torch.allclose(outs[0][0], outs[1][0], atol=1e-6)
+    assert torch.allclose(outs[0][1], outs[1][1], rtol=1e-5, atol=1e-5)
+    if pad is not None:  # a padded key changes nothing
+        v2 = v.clone()
+        v2[0, 5] += 100.0
+        assert torch.allclose(attention(mha, q, k, v2, pad)[0], outs[0][0][0], atol=1e-5)
 
 
 def test_loss_ignores_padded_entries_and_averages_over_valid_ones():

@@ -128,6 +128,34 @@ def test_without_gripper_input_the_prediction_ignores_the_gripper_state():
             assert "state_keep" not in m.state_dict()  # old checkpoints load unchanged
 
 
+def test_without_roll_input_the_prediction_ignores_the_roll_state():
+    from rcmact_cli.policy.modeling import ACTModel
+
+    rng = np.random.default_rng(1)
+    img = torch.as_tensor(rng.integers(0, 256, (2, 2, 24, 32, 3), dtype=np.uint8))
+    q = torch.randn(2, 5)
+    q_roll, q_grip = q.clone(), q.clone()
+    q_roll[:, 3] += 3.0  # only the roll differs
+    q_grip[:, 4] += 3.0  # only the gripper differs
+    for flag in (False, True):
+        torch.manual_seed(0)
+        m = ACTModel(dataclasses.replace(TINY, roll_input=flag), 5, 5, 2).eval()
+        with torch.no_grad():
+            assert torch.allclose(m(q, img)[0], m(q_roll, img)[0]) is not flag
+            assert not torch.allclose(m(q, img)[0], m(q_grip, img)[0])  # the gripper is still read
+
+
+def test_cli_train_takes_no_roll_input(tmp_path):
+    with pytest.raises(ConfigError, match="absolute roll target"):
+        dataclasses.replace(TINY, roll_input=False, action_mode="relative")
+    eps = make_episodes(tmp_path / "eps", n=3)
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "ok"), "--chunk", "8", "--steps", "2",
+                                 "--no-roll-input", "--val-fraction", "0", "--json"])
+    assert r.exit_code == 0, r.output
+    cfg = load_checkpoint(tmp_path / "ok" / "checkpoints" / "last.pt")["policy_config"]
+    assert (cfg["roll_input"], cfg["gripper_input"]) == (False, True)
+
+
 def test_bf16_training_runs_learns_and_is_validated(tmp_path):
     with pytest.raises(ConfigError):
         dataclasses.replace(TINY, precision="fp16")

@@ -75,6 +75,9 @@ class PolicyConfig:
     gripper_input: bool = doc(True, "Feed the measured gripper opening (the state's last entry) to the policy; "
                                      "False zeroes it, so closing is decided from the images and the pose, "
                                      "not extrapolated from a closure already under way.")
+    roll_input: bool = doc(True, "Feed the measured roll theta (the state's fourth entry) to the policy; False "
+                                 "zeroes it, so the roll target is read from where the images place the tip "
+                                 "and the ring rather than copied from the current roll.")
     image_shift: int = doc(0, "Training augmentation: shift each sample's frames by up to this many pixels "
                               "(edge-replicated; all cameras alike, keeping stereo disparity); 0 = off.")
     image_shift_independent: bool = doc(False, "Shift each camera on its own instead (spoils disparity).")
@@ -118,6 +121,9 @@ class PolicyConfig:
             raise ConfigError("precision", self.precision, f"must be one of {', '.join(PRECISIONS)}")
         if self.action_mode not in ACTION_MODES:
             raise ConfigError("action_mode", self.action_mode, f"must be one of {', '.join(ACTION_MODES)}")
+        if not self.roll_input and self.action_mode == "relative":
+            raise ConfigError("roll_input", False, "needs an absolute roll target: action_mode 'absolute' or "
+                                                   "'relative-xy' (the 'relative' roll is an offset from the roll it would not see)")
         if not isinstance(self.image_shift, int) or self.image_shift < 0 or \
                 2 * self.image_shift >= min(self.image_width, self.image_height):
             raise ConfigError("image_shift", self.image_shift, "must be an integer >= 0 and under half the image side")

@@ -149,10 +149,40 @@ class Dropout(nn.Module):
         n = x.numel()
         bits = torch.empty((n + 7) // 8, dtype=torch.int64, device=x.device).random_(-2 ** 63, None)
         keep = bits.view(torch.uint8)[:n].view(x.shape) >= self.threshold
-        return x * keep * (256.0 / (256 - self.threshold))
+        # One float mask with the scale folded in: one multiply forward and one backward (x * keep *
+        # scale promoted the bool mask to float in both passes and multiplied twice).
+        return x * keep.to(x.dtype).mul_(256.0 / (256 - self.threshold))
 
 
 # --- transformer layers (DETR style: positions added to queries and keys, never values) ---
+def attention(mha: nn.MultiheadAttention, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+              key_padding_mask: torch.Tensor | None = None) -> torch.Tensor:
+    """nn.MultiheadAttention's computation on batch-first tensors, with its own parameters.
+
+    q (B, Sq, D), k and v (B, Sk, D) -> (B, Sq, D). Projects batch-first (one matmul for q and
+    k when they are the same tensor) and calls scaled_dot_product_attention on (B, H, S, Dh)
+    views, so none of the (S, B, D) transposes and copies of the module's own forward are
+    made: same function, same state dict, ~3 % of a cpu-preset training step saved (profiled).
+    key_padding_mask (B, Sk), True = ignore, as for the module.
+    """
+    b, sq, d = q.shape
+    h = mha.num_heads
+    w, bias = mha.in_proj_weight, mha.in_proj_bias
+    if q is k:
+        qk = F.linear(q, w[:2 * d], bias[:2 * d])  # (B, Sq, 2D)
+        qp, kp = qk[..., :d], qk[..., d:]
+    else:
+        qp, kp = F.linear(q, w[:d], bias[:d]), F.linear(k, w[d:2 * d], bias[d:2 * d])
+    vp = F.linear(v, w[2 * d:], bias[2 * d:])  # (B, Sk, D)
+    sk = kp.shape[1]
+    heads = lambda t, s: t.reshape(b, s, h, d // h).transpose(1, 2)  # noqa: E731  (B, H, S, Dh)
+    mask = None if key_padding_mask is None else ~key_padding_mask[:, None, None, :]  # (B, 1, 1, Sk) True = attend
+    o = F.scaled_dot_product_attention(heads(qp, sq), heads(kp, sk), heads(vp, sk), attn_mask=mask,
+                                       dropout_p=mha.dropout if mha.training else 0.0)  # (B, H, Sq, Dh)
+    return mha.out_proj(o.transpose(1, 2).reshape(b, sq, d))  # (B, Sq, D)
+
+
+
 class EncoderLayer(nn.Module):
     def __init__(self, d: int, heads: int, ff: int, p: float, p_attn: float):
         super().__init__()
@@ -167,7 +197,7 @@ class EncoderLayer(nn.Module):
         and compute nothing else for the other tokens (the CVAE's last layer needs only CLS)."""
         k = x + pos  # (B, S, D)
         q = k if rows is None else k[:, :rows]  # queries (B, S or rows, D)
-        a = self.attn(q, k, x, key_padding_mask=pad, need_weights=False)[0]  # (B, S or rows, D)
+        a = attention(self.attn, q, k, x, pad)  # (B, S or rows, D)
         x = x if rows is None else x[:, :rows]
         x = self.norm1(x + self.drop1(a))
         return self.norm2(x + self.drop2(self.ff(x)))  # (B, S or rows, D)
@@ -192,9 +222,9 @@ class DecoderLayer(nn.Module):
             sa = self.self_attn.out_proj(self.self_attn.in_proj_bias[2 * d:]).expand_as(x)  # (B, K, D)
         else:
             q = x + query_pos  # (B, K, D)
-            sa = self.self_attn(q, q, x, need_weights=False)[0]  # (B, K, D)
+            sa = attention(self.self_attn, q, q, x)  # (B, K, D)
         x = self.norm1(x + self.drop1(sa))
-        a = self.cross_attn(x + query_pos, memory + memory_pos, memory, need_weights=False)[0]  # (B, K, D)
+        a = attention(self.cross_attn, x + query_pos, memory + memory_pos, memory)  # (B, K, D)
         x = self.norm2(x + self.drop2(a))
         return self.norm3(x + self.drop3(self.ff(x)))  # (B, K, D)
 
@@ -254,6 +284,8 @@ class ACTModel(nn.Module):
         keep = torch.ones(state_dim)
         if not cfg.gripper_input:
             keep[-1] = 0.0  # the gripper opening is the state's last entry
+        if not cfg.roll_input:
+            keep[3] = 0.0  # the roll theta: q = [x, y, z, theta, gripper]
         self.register_buffer("state_keep", keep, persistent=False)
 
     def image_tokens(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -300,8 +332,8 @@ class ACTModel(nn.Module):
                 is_pad: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """Predict the chunk (B, K, A); with `actions` (training) also return mu, logvar of z."""
         b = qpos.shape[0]  # qpos (B, A_state), images (B, N, H, W, 3), actions (B, K, A)
-        if not self.cfg.gripper_input:
-            qpos = qpos * self.state_keep  # (B, A_state), gripper entry zeroed
+        if not (self.cfg.gripper_input and self.cfg.roll_input):
+            qpos = qpos * self.state_keep  # (B, A_state), gripper and/or roll entry zeroed
         if actions is not None:
             if is_pad is None:
                 is_pad = torch.zeros(actions.shape[:2], dtype=torch.bool, device=qpos.device)
