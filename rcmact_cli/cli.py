@@ -259,6 +259,7 @@ def train(
     resume: bool = typer.Option(False, "--resume", help=fh(TC, "resume")),
     device: str = typer.Option("auto", "--device", help=fh(TC, "device")),
     seed: int = typer.Option(0, "--seed", help=fh(TC, "seed")),
+    split_seed: Optional[int] = typer.Option(None, "--split-seed", help=fh(TC, "split_seed")),
     loss: Optional[str] = typer.Option(None, "--loss", help=fh(PC, "loss")),
     batch_size: Optional[int] = typer.Option(None, "--batch-size", help=fh(PC, "batch_size")),
     lr: Optional[float] = typer.Option(None, "--lr", help=fh(PC, "lr")),
@@ -293,7 +294,7 @@ def train(
                            image_shift=image_shift, gripper_input=gripper_input, roll_input=roll_input,
                            precision=precision, image_shift_independent=shift_independent)
     cfg = TC(episodes=episodes, out=out, policy=policy, preset=preset, steps=steps, epochs=epochs, split=split,
-             val_fraction=val_fraction, seed=seed, resume=resume, device=device, eval_every=eval_every,
+             val_fraction=val_fraction, seed=seed, split_seed=split_seed, resume=resume, device=device, eval_every=eval_every,
              checkpoint_every=checkpoint_every, threads=threads, cache_dir=cache_dir)
     extra = "loss {task.fields[loss]:.4f}  lr {task.fields[lr]:.1e}  {task.fields[sps]:.0f} samples/s"
     show = not json_out and int(os.environ.get("RANK", "0")) == 0

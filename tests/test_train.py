@@ -104,6 +104,22 @@ def test_split_is_seeded_and_recorded(tmp_path):
     assert T.split_episodes([f"ep_{i:03d}" for i in range(10)], 2, 0.1, 1)[2] != conf["test"]
 
 
+def test_split_seed_keeps_the_split_and_changes_the_training(tmp_path):
+    eps = make_episodes(tmp_path / "ten", n=10, rows=20)
+    runs = {"s0": dict(seed=0), "s1": dict(seed=1), "s1_split0": dict(seed=1, split_seed=0)}
+    for name, kw in runs.items():
+        T.run(cfg(eps, tmp_path / name, split="2/5", steps=2, **kw))
+    split = {n: json.loads((tmp_path / n / "config.json").read_text())["split"] for n in runs}
+    weights = {n: load_checkpoint(tmp_path / n / "checkpoints/last.pt")["model"] for n in runs}
+    pick = lambda c: (c["train"], c["val"], c["test"], c["seed"])  # noqa: E731
+    assert pick(split["s1_split0"]) == pick(split["s0"]) != pick(split["s1"])
+    assert any(not torch.equal(weights["s0"][k], weights["s1_split0"][k]) for k in weights["s0"])
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "cli"), "--chunk", "8", "--steps", "1",
+                                 "--split", "2/5", "--seed", "1", "--split-seed", "0", "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "cli/config.json").read_text())["split"]["test"] == split["s0"]["test"]
+
+
 def test_method_names(tmp_path):
     rng = np.random.default_rng(0)
     for name, fmt, resampled in (("ACT", F.SYNCED_FORMAT, True), ("RCM-ACT w/o resample", F.CALIBRATED_FORMAT, False)):

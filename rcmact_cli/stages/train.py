@@ -53,6 +53,8 @@ class TrainConfig:
     split: Optional[str] = doc(None, help="K/5: hold out fold K of five seeded episode folds as the test set.")
     val_fraction: float = doc(0.1, help="Fraction of training episodes held out for validation (>= 1 if any).")
     seed: int = doc(0, help="Seed of the split, the initial weights, the data order and dropout.")
+    split_seed: Optional[int] = doc(None, help="Seed of the split alone (default: --seed): several training "
+                                               "seeds on the same train/val/test episodes.")
     resume: bool = doc(False, help="Continue RUN from checkpoints/last.pt, exactly where it stopped.")
     device: str = doc("auto", help="auto | cpu | cuda (torchrun sets one process per GPU).")
     log_every: int = doc(25, help="Steps between metrics.jsonl lines.")
@@ -77,6 +79,10 @@ class TrainConfig:
             raise ConfigError("device", self.device, "must be auto, cpu or cuda")
         if self.split is not None:
             parse_split(self.split)
+
+    @property
+    def effective_split_seed(self) -> int:
+        return self.seed if self.split_seed is None else self.split_seed
 
     @property
     def fold(self) -> Optional[int]:
@@ -187,7 +193,8 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
     # --- inputs, split, checks before anything is written
     infos = D.scan_episodes(F.list_h5(config.episodes))
     by_id = {e.episode_id: e for e in infos}
-    train_ids, val_ids, test_ids = split_episodes(list(by_id), config.fold, config.val_fraction, config.seed)
+    train_ids, val_ids, test_ids = split_episodes(list(by_id), config.fold, config.val_fraction,
+                                                   config.effective_split_seed)
     longest = max(e.task_rows for e in infos)
     if cfg.chunk > longest:
         raise InputError(f"--chunk {cfg.chunk} is longer than every episode (longest has {longest} task rows)",
@@ -324,7 +331,7 @@ def write_run_config(out: Path, config: TrainConfig, cfg: PolicyConfig, method: 
         "total_steps": total, "policy": dataclasses.asdict(cfg), "train": {**to_jsonable(config), "policy": None},
         "episodes": [{"episode_id": e.episode_id, "path": str(e.path.resolve()), "sha256": e.sha256,
                       "rows": e.rows, "task_start_index": e.task_start} for e in sorted(infos, key=lambda e: e.episode_id)],
-        "split": {"fold": config.fold, "n_folds": N_FOLDS, "seed": config.seed, "train": train, "val": val,
+        "split": {"fold": config.fold, "n_folds": N_FOLDS, "seed": config.effective_split_seed, "train": train, "val": val,
                   "test": test, "test_paths": [str(by_id[i].path.resolve()) for i in test]},
         "checkpoints": {"best": "checkpoints/best.pt", "last": "checkpoints/last.pt"},
     })
