@@ -342,6 +342,7 @@ def simulate_rollout(
     gripper: str = typer.Option("continuous", "--gripper", help=fh(RC, "gripper")),
     close_above: float = typer.Option(0.5, "--close-above", help=fh(RC, "gripper_close_above")),
     open_below: float = typer.Option(0.3, "--open-below", help=fh(RC, "gripper_open_below")),
+    ensemble: Optional[list[Path]] = typer.Option(None, "--ensemble", help=fh(RC, "ensemble") + " Repeat for each run."),
     json_out: bool = JSON_OPT,
 ) -> None:
     """Deploy a trained policy in closed loop on the simulated rig, recording every trial."""
@@ -349,7 +350,7 @@ def simulate_rollout(
              time_limit_s=time_limit, query_hz=query_hz, control_hz=control_hz,
              inference_delay_ms=delay_ms, weighting=weighting, m=m, n_chunks=n_chunks,
              fiducials=fiducials, image_size=parse_size(image_size), video=video, gripper=gripper,
-             gripper_close_above=close_above, gripper_open_below=open_below)
+             gripper_close_above=close_above, gripper_open_below=open_below, ensemble=tuple(ensemble or ()))
     with progress_bar(not json_out) as bar:
         res = rollout_stage.run(cfg, bar)
     if json_out:

@@ -154,6 +154,20 @@ def test_cli_rollout_json(chain):
     assert res["trials"][0]["trial"] == 0
 
 
+def test_cli_rollout_with_an_ensemble_records_its_members(chain, tmp_path):
+    r = runner.invoke(app, ["simulate", "rollout", str(chain / "run"), "--trials", "1", "--time-limit", "1",
+                            "--image-size", "32x24", "--out", str(tmp_path / "ens"), "--ensemble",
+                            str(chain / "run"), "--json"])
+    assert r.exit_code == 0, r.output
+    index = json.loads((tmp_path / "ens" / "rollouts.json").read_text())
+    assert [e["sha256"] for e in index["ensemble"]] == [index["checkpoint"]["sha256"]]
+    assert index["config"]["ensemble"] == [str(chain / "run")]
+    r = runner.invoke(app, ["simulate", "rollout", str(chain / "run"), "--trials", "1", "--out",
+                            str(tmp_path / "bad"), "--ensemble", str(tmp_path / "nowhere")])
+    assert r.exit_code == 2 and "run directory not found" in r.output
+    assert not (tmp_path / "bad").exists()
+
+
 def test_binary_gripper_state_has_hysteresis_and_an_armed_release():
     from rcmact_cli.core.errors import ConfigError
     from rcmact_cli.stages.rollout import RolloutConfig, gripper_state

@@ -93,3 +93,34 @@ def test_observation_errors(ckpt):
         pol.act({"qpos": np.zeros(5), "images": {c: np.zeros((24, 32, 3)) for c in ("left", "right")}}, 0.0)
     with pytest.raises(InputError, match="qpos must be"):
         pol.predict_chunk(np.zeros((2, 3)), {})
+
+
+def _other_ckpt(tmp_path, ckpt, **changes):
+    """A second checkpoint: other weights (seed 1) and other statistics; `changes` to its config."""
+    from rcmact_cli.policy.checkpoint import load_checkpoint
+    data = dict(load_checkpoint(ckpt))
+    cfg = dataclasses.replace(TINY, **changes)
+    torch.manual_seed(1)
+    data["model"] = ACTModel(cfg, 5, 5, 2).state_dict()
+    data["policy_config"] = dataclasses.asdict(cfg)
+    data["stats"] = {**data["stats"], "action_mean": [4, 4, 2, 0.1, 0.4]}
+    p = tmp_path / "other.pt"
+    save_checkpoint(p, data)
+    return p
+
+
+def test_an_ensemble_averages_its_members_chunks(ckpt, tmp_path):
+    other = _other_ckpt(tmp_path, ckpt)
+    q = np.array([[5.0, 4.0, 3.0, 0.1, 0.0], [4.0, 5.0, 2.5, -0.1, 1.0]])
+    ims = obs(q[0])["images"]
+    batch = {c: np.stack([v, v[::-1]]) for c, v in ims.items()}
+    a, b = Policy.load(ckpt).predict_chunk(q, batch), Policy.load(other).predict_chunk(q, batch)
+    assert not np.allclose(a, b)
+    both = Policy.load(ckpt, ensemble=[other]).predict_chunk(q, batch)
+    np.testing.assert_allclose(both, (a + b) / 2, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(Policy.load(ckpt, ensemble=[]).predict_chunk(q, batch), a)
+
+
+def test_an_ensemble_of_mismatched_policies_is_refused(ckpt, tmp_path):
+    with pytest.raises(InputError, match="member 1 differs .*chunk"):
+        Policy.load(ckpt, ensemble=[_other_ckpt(tmp_path, ckpt, chunk=TINY.chunk + 2)])

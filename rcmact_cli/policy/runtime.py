@@ -8,12 +8,16 @@
 `act` may be called at any rate: the model is queried every 1/query_hz s (paper: 5 Hz)
 and the action buffer indexes chunks by time, so the control rate (paper: 15 Hz) is the
 caller's choice. Offline evaluation uses `predict_chunk` on batches in frame C0.
+
+`Policy.load(ckpt, ensemble=[ckpt2, ...])` deploys several trained models as one policy: each
+predicts its chunk with its own normalisation, and the chunks (in C0 units) are averaged
+before the action buffer, e.g. training seeds of one recipe on the same episodes.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -44,7 +48,7 @@ class Policy:
 
     def __init__(self, data: Mapping[str, Any], device: str = "cpu", query_hz: float = 5.0,
                  weighting: str = "exp", m: float = 0.8, n_chunks: int = 3, act_k: float = 0.01,
-                 inference_delay_s: float = 0.0):
+                 inference_delay_s: float = 0.0, ensemble: Sequence[Mapping[str, Any]] = ()):
         self.device = torch.device(device)
         self.model, self.config = build_model(data)
         self.model.to(self.device)
@@ -56,6 +60,19 @@ class Policy:
         self.a_mean, self.a_std = np.asarray(s["action_mean"]), np.asarray(s["action_std"])
         # Absolute-action spread, the unit of evaluation's MSE (equal to a_std in absolute mode).
         self.abs_a_std = np.asarray(s.get("abs_action_std", s["action_std"]))
+        self.members = [(self.model, self.config, self.q_mean, self.q_std, self.a_mean, self.a_std)]
+        for k, other in enumerate(ensemble):
+            model, cfg = build_model(other)
+            same = {"cameras": tuple(other["cameras"]) == self.cameras,
+                    "rate_hz": abs(float(other["rate_hz"]) - self.rate_hz) < 1e-9,
+                    "chunk": cfg.chunk == self.config.chunk, "image size": cfg.image_size == self.config.image_size,
+                    "state/action dims": (other["state_dim"], other["action_dim"]) == (data["state_dim"], data["action_dim"])}
+            if not all(same.values()):
+                raise InputError(f"ensemble member {k + 1} differs from the first policy in "
+                                 f"{', '.join(n for n, ok in same.items() if not ok)}", field="ensemble")
+            o = other["stats"]
+            self.members.append((model.to(self.device), cfg, np.asarray(o["qpos_mean"]), np.asarray(o["qpos_std"]),
+                                 np.asarray(o["action_mean"]), np.asarray(o["action_std"])))
         if query_hz <= 0:
             raise InputError(f"query_hz must be > 0, got {query_hz}", field="query_hz")
         self.query_hz = query_hz
@@ -63,9 +80,12 @@ class Policy:
         self.reset()
 
     @classmethod
-    def load(cls, checkpoint: str | Path, device: str = "cpu", **runtime: Any) -> "Policy":
-        """Load a checkpoint file (or a run directory: its best.pt); `runtime` sets query_hz, weighting, ..."""
-        return cls(load_checkpoint(checkpoint, map_location=device), device=device, **runtime)
+    def load(cls, checkpoint: str | Path, device: str = "cpu", ensemble: Sequence[str | Path] = (),
+             **runtime: Any) -> "Policy":
+        """Load a checkpoint file (or a run directory: its best.pt), and any `ensemble` members'
+        checkpoints to average with it; `runtime` sets query_hz, weighting, ..."""
+        return cls(load_checkpoint(checkpoint, map_location=device), device=device,
+                   ensemble=[load_checkpoint(c, map_location=device) for c in ensemble], **runtime)
 
     @property
     def chunk(self) -> int:
@@ -119,10 +139,13 @@ class Policy:
         qpos_c0 = np.asarray(qpos_c0, dtype=np.float64)
         if qpos_c0.ndim != 2 or qpos_c0.shape[1] != len(self.q_mean):
             raise InputError(f"qpos must be (B, {len(self.q_mean)}), got {qpos_c0.shape}", field="qpos")
-        q = torch.as_tensor((qpos_c0 - self.q_mean) / self.q_std, dtype=torch.float32, device=self.device)  # (B, S)
         img = torch.as_tensor(self._images(images, batched=True), device=self.device)  # (B, N, H, W, 3)
-        pred = self.model(q, img)[0].double().cpu().numpy()  # (B, K, A) normalised
-        return from_targets(pred * self.a_std + self.a_mean, qpos_c0, self.config.action_mode)  # (B, K, A)
+        out = 0.0
+        for model, cfg, q_mean, q_std, a_mean, a_std in self.members:  # one, or an ensemble's models
+            q = torch.as_tensor((qpos_c0 - q_mean) / q_std, dtype=torch.float32, device=self.device)  # (B, S)
+            pred = model(q, img)[0].double().cpu().numpy()  # (B, K, A) normalised
+            out = out + from_targets(pred * a_std + a_mean, qpos_c0, cfg.action_mode)  # (B, K, A) in C0
+        return out / len(self.members)  # (B, K, A)
 
     def act(self, observation: Mapping[str, Any], t_s: float | None = None) -> np.ndarray:
         """The target state (5,) in the robot frame for time t_s (s; default: call count / 15 Hz)."""

@@ -91,6 +91,9 @@ class RolloutConfig:
                                                        "the jaws are sent shut (0 open .. 1 closed).")
     gripper_open_below: float = doc(OPEN_BELOW, help="Binary gripper: shut jaws open again once the command, "
                                                      "having been at or above this while shut, falls below it.")
+    ensemble: tuple[Path, ...] = doc((), help="More training runs deployed together with RUN as one policy: "
+                                             "every query averages their chunks with RUN's (e.g. training "
+                                             "seeds on the same episodes). Each must match RUN's inputs.")
 
     def __post_init__(self):
         if self.trials < 1:
@@ -177,7 +180,7 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
             image_width=cfg.image_size[0], image_height=cfg.image_size[1])
         env = EyeSimEnv(env_cfg)
         policy = Policy.load(run_info["checkpoint"], query_hz=cfg.query_hz, weighting=cfg.weighting,
-                             m=cfg.m, n_chunks=cfg.n_chunks,
+                             m=cfg.m, n_chunks=cfg.n_chunks, ensemble=run_info["ensemble"],
                              inference_delay_s=cfg.inference_delay_ms / 1000.0)
         rng = np.random.default_rng(seed)
         env.reset(rng, drift=cfg.drift)
@@ -268,6 +271,14 @@ def run(cfg: RolloutConfig, progress: Optional[ProgressFn] = None) -> RolloutRes
     progress = progress_or_default(progress)
     run_info = read_run(cfg.run)
     run_info["checkpoint_record"] = F.input_record(run_info["checkpoint"])
+    run_info["ensemble"] = []
+    for member in cfg.ensemble:
+        other = read_run(member)
+        for key in ("calibrated", "phantom_id", "fiducials"):
+            if other[key] != run_info[key]:
+                raise InputError(f"ensemble run differs from {cfg.run} in {key} "
+                                 f"({other[key]!r} vs {run_info[key]!r})", member, key)
+        run_info["ensemble"].append(other["checkpoint"])
     if (cfg.out / INDEX).exists() and any(cfg.out.glob("trial_*.h5")):
         old = F.read_json(cfg.out / INDEX, "rollouts index")
         if old.get("phantom_id") not in (None, run_info["phantom_id"]) and run_info["phantom_id"]:
@@ -299,5 +310,6 @@ def run(cfg: RolloutConfig, progress: Optional[ProgressFn] = None) -> RolloutRes
         F.A_RCMACT_VERSION: F.Provenance("", "", {}, []).rcmact_version,
         F.A_CONFIG: to_jsonable(replace(cfg, out=cfg.out)), "run": str(cfg.run),
         "method": res.method, "checkpoint": run_info["checkpoint_record"],
+        "ensemble": [F.input_record(c) for c in run_info["ensemble"]],
         "phantom_id": phantom, "trials": rows})
     return res
