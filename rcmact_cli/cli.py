@@ -342,6 +342,7 @@ def simulate_rollout(
     gripper: str = typer.Option("continuous", "--gripper", help=fh(RC, "gripper")),
     close_above: float = typer.Option(0.5, "--close-above", help=fh(RC, "gripper_close_above")),
     open_below: float = typer.Option(0.3, "--open-below", help=fh(RC, "gripper_open_below")),
+    checkpoint: str = typer.Option("best", "--checkpoint", help=fh(RC, "checkpoint")),
     ensemble: Optional[list[Path]] = typer.Option(None, "--ensemble", help=fh(RC, "ensemble") + " Repeat for each run."),
     json_out: bool = JSON_OPT,
 ) -> None:
@@ -350,7 +351,8 @@ def simulate_rollout(
              time_limit_s=time_limit, query_hz=query_hz, control_hz=control_hz,
              inference_delay_ms=delay_ms, weighting=weighting, m=m, n_chunks=n_chunks,
              fiducials=fiducials, image_size=parse_size(image_size), video=video, gripper=gripper,
-             gripper_close_above=close_above, gripper_open_below=open_below, ensemble=tuple(ensemble or ()))
+             gripper_close_above=close_above, gripper_open_below=open_below, checkpoint=checkpoint,
+             ensemble=tuple(ensemble or ()))
     with progress_bar(not json_out) as bar:
         res = rollout_stage.run(cfg, bar)
     if json_out:
@@ -373,11 +375,13 @@ def evaluate(
     m: float = typer.Option(0.8, "--buffer-m", help=fh(EC, "m")),
     n_chunks: int = typer.Option(3, "--buffer-n", help=fh(EC, "n_chunks")),
     all_episodes: bool = typer.Option(False, "--all-episodes", help=fh(EC, "all_episodes")),
+    checkpoint: str = typer.Option("best", "--checkpoint", help=fh(EC, "checkpoint")),
     json_out: bool = JSON_OPT,
 ) -> None:
     """Score a run offline against held-out expert episodes and/or its closed-loop rollouts."""
     cfg = EC(run=run, episodes=episodes, rollouts=rollouts, query_hz=query_hz,
-             weighting=weighting, m=m, n_chunks=n_chunks, all_episodes=all_episodes)
+             weighting=weighting, m=m, n_chunks=n_chunks, all_episodes=all_episodes,
+             checkpoint=checkpoint)
     run_stage(evaluate_stage.run, cfg, json_out, print_evaluation)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -165,6 +166,25 @@ def test_cli_rollout_with_an_ensemble_records_its_members(chain, tmp_path):
     r = runner.invoke(app, ["simulate", "rollout", str(chain / "run"), "--trials", "1", "--out",
                             str(tmp_path / "bad"), "--ensemble", str(tmp_path / "nowhere")])
     assert r.exit_code == 2 and "run directory not found" in r.output
+    assert not (tmp_path / "bad").exists()
+
+
+def test_checkpoint_option_picks_best_or_last(chain, tmp_path):
+    r = runner.invoke(app, ["simulate", "rollout", str(chain / "run"), "--trials", "1", "--time-limit", "1",
+                            "--image-size", "32x24", "--out", str(tmp_path / "last"), "--checkpoint", "last", "--json"])
+    assert r.exit_code == 0, r.output
+    index = json.loads((tmp_path / "last" / "rollouts.json").read_text())
+    assert index["checkpoint"]["path"].endswith("last.pt")
+    run = tmp_path / "run"
+    shutil.copytree(chain / "run", run)
+    r = runner.invoke(app, ["evaluate", str(run), "--episodes", str(chain / "cal"), "--all-episodes",
+                            "--checkpoint", "last", "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads((run / "eval" / "offline.json").read_text())["checkpoint"]["path"].endswith("last.pt")
+    for cmd in (["simulate", "rollout", str(chain / "run"), "--out", str(tmp_path / "bad")],
+                ["evaluate", str(run), "--episodes", str(chain / "cal")]):
+        r = runner.invoke(app, cmd + ["--checkpoint", "final"])
+        assert r.exit_code == 2 and "checkpoint" in r.output, r.output
     assert not (tmp_path / "bad").exists()
 
 

@@ -32,7 +32,7 @@ import numpy as np
 from rcmact_cli.core import formats as F
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
 from rcmact_cli.core.errors import ConfigError, InputError
-from rcmact_cli.stages.rollout import INDEX, ROLLOUTS_FORMAT, WEIGHTINGS, read_run
+from rcmact_cli.stages.rollout import CHECKPOINTS, INDEX, ROLLOUTS_FORMAT, WEIGHTINGS, read_run
 
 STAGE = "evaluate"
 GRIP_CLOSED = 0.5
@@ -53,12 +53,15 @@ class EvaluateConfig:
     n_chunks: int = doc(3, help="Chunks kept in the buffer, N.")
     all_episodes: bool = doc(False, help="Evaluate every episode found, not only the held-out "
                                          "ones (flagged in-sample in the output).")
+    checkpoint: str = doc("best", help="Which checkpoint is evaluated offline: best or last.")
 
     def __post_init__(self):
         if self.episodes is None and self.rollouts is None:
             raise ConfigError("episodes", None, "give --episodes DIR, --rollouts DIR, or both")
         if self.weighting not in WEIGHTINGS:
             raise ConfigError("weighting", self.weighting, f"use one of {', '.join(WEIGHTINGS)}")
+        if self.checkpoint not in CHECKPOINTS:
+            raise ConfigError("checkpoint", self.checkpoint, f"use one of {', '.join(CHECKPOINTS)}")
 
 
 @dataclass
@@ -257,7 +260,7 @@ def evaluate_deployment(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -
 def run(cfg: EvaluateConfig, progress: Optional[ProgressFn] = None) -> EvaluateResult:
     """Score the run offline and/or in deployment; write RUN/eval/*.json."""
     progress = progress_or_default(progress)
-    info = read_run(cfg.run)
+    info = read_run(cfg.run, cfg.checkpoint)
     res = EvaluateResult(run=cfg.run, method=info["config"].get("method", "?"))
     if cfg.episodes is not None:
         res.offline = evaluate_offline(cfg, info, progress)

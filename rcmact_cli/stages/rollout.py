@@ -91,6 +91,8 @@ class RolloutConfig:
                                                        "the jaws are sent shut (0 open .. 1 closed).")
     gripper_open_below: float = doc(OPEN_BELOW, help="Binary gripper: shut jaws open again once the command, "
                                                      "having been at or above this while shut, falls below it.")
+    checkpoint: str = doc("best", help="Which checkpoint of each run is deployed: best (lowest validation "
+                                      "loss) or last (the end of training).")
     ensemble: tuple[Path, ...] = doc((), help="More training runs deployed together with RUN as one policy: "
                                              "every query averages their chunks with RUN's (e.g. training "
                                              "seeds on the same episodes). Each must match RUN's inputs.")
@@ -112,6 +114,8 @@ class RolloutConfig:
         for name in ("gripper_close_above", "gripper_open_below"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(name, getattr(self, name), "must be in 0..1")
+        if self.checkpoint not in CHECKPOINTS:
+            raise ConfigError("checkpoint", self.checkpoint, f"use one of {', '.join(CHECKPOINTS)}")
         if self.fiducials not in (None, 1, 2, 3):
             raise ConfigError("fiducials", self.fiducials, "use 1, 2 or 3 fiducials")
 
@@ -128,13 +132,20 @@ class RolloutResult:
         return sum(bool(t.get("outcome", {}).get("success")) for t in self.trials)
 
 
-def read_run(run: Path) -> dict[str, Any]:
-    """RUN/config.json plus the C0 reference and fiducial count of its calibrated episodes."""
+CHECKPOINTS = ("best", "last")
+
+
+def read_run(run: Path, checkpoint: str = "best") -> dict[str, Any]:
+    """RUN/config.json plus the C0 reference and fiducial count of its calibrated episodes;
+    `checkpoint` picks the run's best.pt (lowest validation loss) or last.pt (end of training)."""
     run = Path(run)
     if not run.is_dir():
         raise InputError("run directory not found", run)
+    if checkpoint not in CHECKPOINTS:
+        raise InputError(f"checkpoint must be one of {', '.join(CHECKPOINTS)}, got {checkpoint!r}",
+                         field="--checkpoint")
     cfg = F.read_json(run / "config.json", "run config (config.json; is this a training run?)")
-    ckpt = run / cfg.get("checkpoints", {}).get("best", "checkpoints/best.pt")
+    ckpt = run / cfg.get("checkpoints", {}).get(checkpoint, f"checkpoints/{checkpoint}.pt")
     if not ckpt.is_file():
         raise InputError("run has no checkpoint (train it first)", ckpt)
     info = {"config": cfg, "checkpoint": ckpt, "calibrated": cfg.get("input_format") == F.CALIBRATED_FORMAT,
@@ -269,11 +280,11 @@ def _worker(args) -> dict:
 def run(cfg: RolloutConfig, progress: Optional[ProgressFn] = None) -> RolloutResult:
     """Run every trial and write rollouts.json."""
     progress = progress_or_default(progress)
-    run_info = read_run(cfg.run)
+    run_info = read_run(cfg.run, cfg.checkpoint)
     run_info["checkpoint_record"] = F.input_record(run_info["checkpoint"])
     run_info["ensemble"] = []
     for member in cfg.ensemble:
-        other = read_run(member)
+        other = read_run(member, cfg.checkpoint)
         for key in ("calibrated", "phantom_id", "fiducials"):
             if other[key] != run_info[key]:
                 raise InputError(f"ensemble run differs from {cfg.run} in {key} "
