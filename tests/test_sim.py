@@ -265,15 +265,33 @@ def test_cli_simulate_demos(tmp_path):
     out = tmp_path / "raw"
     r = CliRunner().invoke(app, ["simulate", "demos", "--episodes", "1", "--seed", "1", "--out", str(out),
                                  "--image-size", "32x24", "--camera-hz", "10", "--dart-noise", "0.2",
-                                 "--roll-follow", "--json"])
+                                 "--roll-follow", "--grasp-spread", "5", "--json"])
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
     assert d["episodes"][0]["success"] and (out / "ep_000.h5").exists() and (out / "phantom.json").exists()
     with h5py.File(out / "ep_000.h5") as f:
         rec = F.read_provenance(f)["config"]
     assert rec["dart_noise_mm"] == 0.2 and rec["roll_follow"] is True  # the options are on record
+    assert rec["grasp_spread_deg"] == 5.0
     bad = CliRunner().invoke(app, ["simulate", "demos", "--episodes", "0", "--out", str(out)])
     assert bad.exit_code == 2 and "--episodes" in bad.output
+    bad = CliRunner().invoke(app, ["simulate", "demos", "--grasp-spread", "95", "--out", str(tmp_path / "x")])
+    assert bad.exit_code == 2 and "grasp" in bad.output and not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("spread", [0.0, 5.0, 20.0])
+def test_grasp_point_spread_stays_within_its_bound(env, spread):
+    from rcmact_cli.sim.expert import ExpertConfig, grasp_plan
+
+    env.reset(np.random.default_rng(3))
+    bc = env.ring_pose("black")[0]
+    nominal = np.arctan2(bc[1] - env.port[1], bc[0] - env.port[0]) + np.pi / 2
+    phis = np.array([grasp_plan(env, np.random.default_rng(i), ExpertConfig(grasp_spread_deg=spread))["phi"]
+                     for i in range(40)])
+    dev = np.degrees((phis - nominal + np.pi) % (2 * np.pi) - np.pi)
+    assert np.abs(dev).max() <= spread + 1e-9
+    if spread:
+        assert np.abs(dev).max() > 0.7 * spread  # the spread is used, not just bounded
 
 
 def test_env_renders_stereo_images_that_differ():

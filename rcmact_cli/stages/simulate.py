@@ -41,6 +41,8 @@ class DemosConfig:
     dart_noise_mm: float = doc(0.0, "DART noise: std of a smooth offset added to the executed tip position "
                                     "but not to the recorded action (mm; faded out at the grasp); 0 = off.")
     dart_roll_deg: float = doc(0.0, "DART noise on the roll: std of the executed-roll offset (deg); 0 = off.")
+    grasp_spread_deg: float = doc(20.0, "The expert's grasp point on the rim is drawn uniformly within "
+                                        "+- this of the nominal point (deg of azimuth).")
     roll_follow: bool = doc(False, "The expert turns the jaws to the rim point under the executed tip while "
                                    "approaching the grasp (roll as a function of where the tip is; "
                                    "matters with DART noise).")
@@ -65,6 +67,8 @@ class DemosConfig:
             raise ConfigError("dart_noise_mm", self.dart_noise_mm, "must be in 0..1 mm")
         if not 0 <= self.dart_roll_deg <= 45:
             raise ConfigError("dart_roll_deg", self.dart_roll_deg, "must be in 0..45 deg")
+        if not 0 <= self.grasp_spread_deg <= 90:
+            raise ConfigError("grasp_spread_deg", self.grasp_spread_deg, "must be in 0..90 deg")
         if self.rcm_translation_mm < 0 or self.rcm_rotation_deg < 0:
             raise ConfigError("rcm_translation_mm", (self.rcm_translation_mm, self.rcm_rotation_deg),
                               "offsets must be >= 0")
@@ -100,6 +104,7 @@ def simulate_episode(cfg: DemosConfig, index: int, env=None) -> dict[str, Any]:
     rec = Recorder(cfg.encoding, cfg.jpeg_quality)
     res = run_expert_episode(env, [cfg.seed, index], ExpertConfig(dart_noise_mm=cfg.dart_noise_mm,
                                                                   dart_roll_deg=cfg.dart_roll_deg,
+                                                                  grasp_spread_deg=cfg.grasp_spread_deg,
                                                                   roll_follow=cfg.roll_follow),
                              recorder=rec, drift=cfg.drift)
     out = res["outcome"]
