@@ -169,14 +169,18 @@ def test_cli_train_json_and_error_exit(tmp_path):
     eps = make_episodes(tmp_path / "eps", n=2)
     r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "run"), "--steps", "2",
                                  "--chunk", "8", "--image-size", "32x24", "--dim-model", "32", "--batch-size", "4",
-                                 "--loss", "l1", "--threads", "1", "--json"])
+                                 "--loss", "l1", "--threads", "1", "--ema-decay", "0.99", "--json"])
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout)
     assert out["steps"] == 2 and out["method"] == "RCM-ACT" and out["parameters"] > 0
+    assert json.loads((tmp_path / "run/config.json").read_text())["policy"]["ema_decay"] == 0.99
+    assert "train_model" in load_checkpoint(tmp_path / "run/checkpoints/last.pt")
     r = CliRunner().invoke(app, ["train", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "directory not found" in r.output
     r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "y"), "--split", "7/5"])
     assert r.exit_code == 2 and "--split" in r.output
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "z"), "--ema-decay", "1.5"])
+    assert r.exit_code == 2 and "--ema-decay" in r.output and not (tmp_path / "z").exists()
     assert "--resume" in CliRunner().invoke(app, ["train", "--help"]).output
 
 
@@ -222,3 +226,46 @@ def test_state_noise_is_validated_and_changes_training(tmp_path):
     eps = make_episodes(tmp_path / "eps", n=3)
     a, b = (tiny_weights(eps, tmp_path / f"run{noise}", state_noise=noise) for noise in (0.0, 0.5))
     assert any(not torch.equal(a[k], b[k]) for k in a)  # the noise really reached the input
+
+
+def test_ema_weights_are_deployed_and_resume_stays_exact(eps, tmp_path):
+    ema_cfg = dataclasses.replace(TINY, ema_decay=0.9)
+    T.run(cfg(eps, tmp_path / "a", policy=ema_cfg, eval_every=12))
+    last = load_checkpoint(tmp_path / "a/checkpoints/last.pt")
+    avg, raw = last["model"], last["train_model"]
+    assert any(not torch.equal(avg[k], raw[k]) for k in avg)  # the average is not the last iterate
+    # the same training without the average ends at the same raw weights
+    T.run(cfg(eps, tmp_path / "plain"))
+    plain = weights(tmp_path / "plain/checkpoints/last.pt")
+    assert all(torch.equal(raw[k], plain[k]) for k in raw)
+    best = load_checkpoint(tmp_path / "a/checkpoints/best.pt")
+    assert best["step"] == 12 and all(torch.equal(best["model"][k], avg[k]) for k in avg)  # the average is validated and saved
+    pol = Policy.load(tmp_path / "a/checkpoints/last.pt")
+    assert all(torch.equal(v, avg[k]) for k, v in pol.model.state_dict().items())
+
+    class Stop(Exception):
+        pass
+
+    def stop_at_8(task, done, total, **_):
+        if task == "train" and done == 8:
+            raise Stop
+
+    with pytest.raises(Stop):
+        T.run(cfg(eps, tmp_path / "c", policy=ema_cfg), progress=stop_at_8)
+    T.run(cfg(eps, tmp_path / "c", policy=ema_cfg, resume=True))
+    resumed = load_checkpoint(tmp_path / "c/checkpoints/last.pt")
+    for key in ("model", "train_model"):
+        assert all(torch.equal(resumed[key][k], last[key][k]) for k in last[key]), key
+
+
+def test_update_ema_by_hand():
+    a, b = torch.nn.Linear(2, 1), torch.nn.Linear(2, 1)
+    with torch.no_grad():
+        a.weight.fill_(1.0), b.weight.fill_(3.0)
+    T.update_ema(a, b, 0.99, step=0)  # warm-up: d = min(0.99, 1/10) = 0.1
+    assert torch.allclose(a.weight, torch.full_like(a.weight, 0.1 * 1 + 0.9 * 3))
+    T.update_ema(a, b, 0.5, step=1000)  # d = 0.5
+    assert torch.allclose(a.weight, torch.full_like(a.weight, 0.5 * 2.8 + 0.5 * 3))
+    with pytest.raises(InputError, match="must be in") as e:
+        dataclasses.replace(TINY, ema_decay=1.0)
+    assert e.value.field == "--ema-decay"

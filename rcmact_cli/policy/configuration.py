@@ -61,6 +61,9 @@ class PolicyConfig:
     beta2: float = doc(0.95, "AdamW beta2 (paper: 0.95).")
     weight_decay: float = doc(1e-4, "AdamW weight decay (ACT: 1e-4).")
     grad_clip: float = doc(10.0, "Gradient-norm clip (LeRobot ACT: 10); 0 disables.")
+    ema_decay: float = doc(0.0, "Keep an exponential moving average of the weights (decay per step, warmed up as "
+                                "min(decay, (1 + step) / (10 + step))); when on, validation, best.pt and "
+                                "last.pt's deployable weights are the average. 0 = off.")
     batch_size: int = doc(32, "Samples per optimiser step, summed over DDP processes (paper: 32).")
     kl_weight: float = doc(0.5, "beta, the weight of the KL term (paper: 0.5).")
     state_noise: float = doc(0.0, "Std of Gaussian noise added to the normalised state input in training "
@@ -107,7 +110,7 @@ class PolicyConfig:
             raise ConfigError("n_heads", self.n_heads, f"must divide dim_model={self.dim_model}")
         if self.dim_model % 4:
             raise ConfigError("dim_model", self.dim_model, "must be a multiple of 4 (2-D sine positions)")
-        for name in ("dropout", "attn_dropout"):
+        for name in ("dropout", "attn_dropout", "ema_decay"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ConfigError(name, getattr(self, name), "must be in [0, 1)")
         for name in ("lr", "beta1", "beta2"):

@@ -6,6 +6,8 @@ Writes into the run directory RUN:
   RUN/checkpoints/last.pt     everything needed to resume exactly (weights, optimiser, scheduler, step)
   RUN/checkpoints/best.pt     lowest validation loss (deployable; no optimiser state)
   RUN/cache/                  uint8 frame caches keyed by episode SHA-256 and image size
+With --ema, "model" in both checkpoints is the weight average (what validation scored and what is
+deployed) and last.pt keeps the raw training weights as "train_model" for --resume.
 
 Exact resume needs no saved RNG state: the data order and the torch seed of every step are
 pure functions of (seed, step, rank), so step s of a resumed run sees what it would have seen.
@@ -14,6 +16,7 @@ Calibrated inputs give "RCM-ACT"; synced inputs give the "ACT" baseline through 
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -238,8 +241,11 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: lr_factor(s, total, cfg.warmup_steps, cfg.lr_min_ratio))
     start, best_val = 0, None
+    ema = copy.deepcopy(model).requires_grad_(False) if cfg.ema_decay > 0 else None
     if resume_data is not None:
-        model.load_state_dict(resume_data["model"])
+        model.load_state_dict(resume_data["train_model" if ema is not None else "model"])
+        if ema is not None:
+            ema.load_state_dict(resume_data["model"])
         opt.load_state_dict(resume_data["optimizer"])
         sched.load_state_dict(resume_data["scheduler"])
         start, best_val = int(resume_data["step"]), resume_data.get("best_val_loss")
@@ -283,6 +289,8 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         opt.step()
         sched.step()
+        if ema is not None:
+            update_ema(ema, model, cfg.ema_decay, step)
         t2 = time.perf_counter()
         data_s, model_s, window_n = data_s + (t1 - t0), model_s + (t2 - t1), window_n + len(idx) * world
         loss_val = float(losses["loss"].detach())
@@ -297,17 +305,19 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
                     "data_s": data_s, "model_s": model_s})
             window_t, window_n, data_s, model_s = now, 0, 0.0, 0.0
         if done % config.eval_every == 0 or done == total:
-            val = validate(model, val_ds, val_idx, cfg, device) if val_ds else loss_val
+            deployable = ema if ema is not None else model
+            val = validate(deployable, val_ds, val_idx, cfg, device) if val_ds else loss_val
             if rank == 0:
                 append_metrics(out / "metrics.jsonl", {"step": done, "val_loss": val if val_ds else None})
             if best_val is None or val < best_val:
                 best_val = val
                 if rank == 0:
-                    save_checkpoint(best_path, {**meta, "model": model.state_dict(), "step": done,
+                    save_checkpoint(best_path, {**meta, "model": deployable.state_dict(), "step": done,
                                                 "val_loss": val if val_ds else None, "best_val_loss": best_val})
         if done % config.checkpoint_every == 0 or done == total:
             if rank == 0:
-                save_checkpoint(last_path, {**meta, "model": model.state_dict(), "optimizer": opt.state_dict(),
+                averaged = {} if ema is None else {"model": ema.state_dict(), "train_model": model.state_dict()}
+                save_checkpoint(last_path, {**meta, "model": model.state_dict(), **averaged, "optimizer": opt.state_dict(),
                                             "scheduler": sched.state_dict(), "step": done, "total_steps": total,
                                             "best_val_loss": best_val})
         report("train", done, total, loss=loss_val, lr=sched.get_last_lr()[0], sps=sps)
@@ -319,6 +329,17 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
                        best_val_loss=best_val if val_ds else None, samples_per_s=sps,
                        seconds=time.perf_counter() - t_start, resumed_from=start if config.resume else None,
                        best_checkpoint=best_path, last_checkpoint=last_path)
+
+
+def update_ema(ema: torch.nn.Module, model: torch.nn.Module, decay: float, step: int) -> None:
+    """ema <- d * ema + (1 - d) * model, d = min(decay, (1 + step) / (10 + step)) (the warm-up keeps
+    the first steps' random weights from lingering); buffers are copied."""
+    d = min(decay, (1 + step) / (10 + step))
+    with torch.no_grad():
+        e, m = list(ema.parameters()), list(model.parameters())
+        torch._foreach_lerp_(e, m, 1.0 - d)
+        for be, bm in zip(ema.buffers(), model.buffers()):
+            be.copy_(bm)
 
 
 def write_run_config(out: Path, config: TrainConfig, cfg: PolicyConfig, method: str, infos: list[D.EpisodeInfo],
