@@ -279,6 +279,7 @@ def train(
     gripper_input: Optional[bool] = typer.Option(None, "--gripper-input/--no-gripper-input",
                                                  help=fh(PC, "gripper_input")),
     roll_input: Optional[bool] = typer.Option(None, "--roll-input/--no-roll-input", help=fh(PC, "roll_input")),
+    xy_input: Optional[bool] = typer.Option(None, "--xy-input/--no-xy-input", help=fh(PC, "xy_input")),
     ema: Optional[float] = typer.Option(None, "--ema-decay", metavar="DECAY", help=fh(PC, "ema_decay")),
     val_fraction: float = typer.Option(0.1, "--val-fraction", help=fh(TC, "val_fraction")),
     eval_every: int = typer.Option(500, "--eval-every", help=fh(TC, "eval_every")),
@@ -294,6 +295,7 @@ def train(
                            dim_model=dim_model, n_decoder_layers=n_decoder_layers, dropout=dropout,
                            state_noise=state_noise, keypoints=keypoints, action_mode=action_mode,
                            image_shift=image_shift, gripper_input=gripper_input, roll_input=roll_input,
+                           xy_input=xy_input,
                            precision=precision, image_shift_independent=shift_independent, ema_decay=ema)
     cfg = TC(episodes=episodes, out=out, policy=policy, preset=preset, steps=steps, epochs=epochs, split=split,
              val_fraction=val_fraction, seed=seed, split_seed=split_seed, resume=resume, device=device, eval_every=eval_every,

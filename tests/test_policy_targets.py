@@ -156,6 +156,34 @@ def test_cli_train_takes_no_roll_input(tmp_path):
     assert (cfg["roll_input"], cfg["gripper_input"]) == (False, True)
 
 
+def test_without_xy_input_the_prediction_ignores_the_in_plane_position():
+    from rcmact_cli.policy.modeling import ACTModel
+
+    rng = np.random.default_rng(2)
+    img = torch.as_tensor(rng.integers(0, 256, (2, 2, 24, 32, 3), dtype=np.uint8))
+    q = torch.randn(2, 5)
+    q_xy, q_z = q.clone(), q.clone()
+    q_xy[:, :2] += 3.0  # only x, y differ
+    q_z[:, 2] += 3.0  # only z differs
+    for flag in (False, True):
+        torch.manual_seed(0)
+        m = ACTModel(dataclasses.replace(TINY, xy_input=flag), 5, 5, 2).eval()
+        with torch.no_grad():
+            assert torch.allclose(m(q, img)[0], m(q_xy, img)[0]) is not flag
+            assert not torch.allclose(m(q, img)[0], m(q_z, img)[0])  # depth is still read
+    eps_cfg = dataclasses.replace(TINY, xy_input=False)
+    assert ACTModel(eps_cfg, 5, 5, 2).state_dict().keys() == ACTModel(TINY, 5, 5, 2).state_dict().keys()
+
+
+def test_cli_train_takes_no_xy_input(tmp_path):
+    eps = make_episodes(tmp_path / "eps", n=3)
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "ok"), "--chunk", "8", "--steps", "2",
+                                 "--no-xy-input", "--action-mode", "relative-xy", "--val-fraction", "0", "--json"])
+    assert r.exit_code == 0, r.output
+    cfg = load_checkpoint(tmp_path / "ok" / "checkpoints" / "last.pt")["policy_config"]
+    assert (cfg["xy_input"], cfg["roll_input"], cfg["action_mode"]) == (False, True, "relative-xy")
+
+
 def test_bf16_training_runs_learns_and_is_validated(tmp_path):
     with pytest.raises(ConfigError):
         dataclasses.replace(TINY, precision="fp16")

@@ -81,6 +81,10 @@ class PolicyConfig:
     roll_input: bool = doc(True, "Feed the measured roll theta (the state's fourth entry) to the policy; False "
                                  "zeroes it, so the roll target is read from where the images place the tip "
                                  "and the ring rather than copied from the current roll.")
+    xy_input: bool = doc(True, "Feed the measured in-plane tip position x, y (the state's first two entries) to "
+                               "the policy; False zeroes them, so in-plane targets can only be read from where "
+                               "the images place the ring relative to the tip (with 'relative-xy' targets the "
+                               "policy is then translation-invariant in plane).")
     image_shift: int = doc(0, "Training augmentation: shift each sample's frames by up to this many pixels "
                               "(edge-replicated; all cameras alike, keeping stereo disparity); 0 = off.")
     image_shift_independent: bool = doc(False, "Shift each camera on its own instead (spoils disparity).")

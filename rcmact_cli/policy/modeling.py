@@ -286,7 +286,10 @@ class ACTModel(nn.Module):
             keep[-1] = 0.0  # the gripper opening is the state's last entry
         if not cfg.roll_input:
             keep[3] = 0.0  # the roll theta: q = [x, y, z, theta, gripper]
+        if not cfg.xy_input:
+            keep[:2] = 0.0  # the in-plane tip position
         self.register_buffer("state_keep", keep, persistent=False)
+        self.mask_state = bool((keep == 0).any())
 
     def image_tokens(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Backbone features of every camera as tokens, with their positions."""
@@ -332,8 +335,8 @@ class ACTModel(nn.Module):
                 is_pad: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """Predict the chunk (B, K, A); with `actions` (training) also return mu, logvar of z."""
         b = qpos.shape[0]  # qpos (B, A_state), images (B, N, H, W, 3), actions (B, K, A)
-        if not (self.cfg.gripper_input and self.cfg.roll_input):
-            qpos = qpos * self.state_keep  # (B, A_state), gripper and/or roll entry zeroed
+        if self.mask_state:
+            qpos = qpos * self.state_keep  # (B, A_state), the entries left out (gripper, roll, x-y) zeroed
         if actions is not None:
             if is_pad is None:
                 is_pad = torch.zeros(actions.shape[:2], dtype=torch.bool, device=qpos.device)
