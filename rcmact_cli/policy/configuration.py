@@ -3,7 +3,7 @@
 Two presets share one dataclass (lerobot's `configuration_act.py` pattern):
 
 * `cpu`   small CNN (stride 16) + 128-wide transformer on 96x72 stereo frames with
-          spatial-softmax keypoint tokens: 146-210 samples/s on 2 CPU cores
+          spatial-softmax keypoint tokens: 146-225 samples/s on 2 CPU cores
           (docs/performance.md), 0.12 mm per pixel of the simulated microscope, and as fast as
           the earlier 64x48 stride-8 grid-token preset (a first measurement that suggested 6x
           was taken on a loaded machine and did not hold).
