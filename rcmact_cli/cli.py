@@ -295,8 +295,8 @@ def train(
                            dim_model=dim_model, n_decoder_layers=n_decoder_layers, dropout=dropout,
                            state_noise=state_noise, keypoints=keypoints, action_mode=action_mode,
                            image_shift=image_shift, gripper_input=gripper_input, roll_input=roll_input,
-                           xy_input=xy_input,
-                           precision=precision, image_shift_independent=shift_independent, ema_decay=ema)
+                           xy_input=xy_input, precision=precision, image_shift_independent=shift_independent,
+                           ema_decay=ema)
     cfg = TC(episodes=episodes, out=out, policy=policy, preset=preset, steps=steps, epochs=epochs, split=split,
              val_fraction=val_fraction, seed=seed, split_seed=split_seed, resume=resume, device=device, eval_every=eval_every,
              checkpoint_every=checkpoint_every, threads=threads, cache_dir=cache_dir)

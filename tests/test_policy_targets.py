@@ -171,8 +171,8 @@ def test_without_xy_input_the_prediction_ignores_the_in_plane_position():
         with torch.no_grad():
             assert torch.allclose(m(q, img)[0], m(q_xy, img)[0]) is not flag
             assert not torch.allclose(m(q, img)[0], m(q_z, img)[0])  # depth is still read
-    eps_cfg = dataclasses.replace(TINY, xy_input=False)
-    assert ACTModel(eps_cfg, 5, 5, 2).state_dict().keys() == ACTModel(TINY, 5, 5, 2).state_dict().keys()
+    no_xy = dataclasses.replace(TINY, xy_input=False)
+    assert ACTModel(no_xy, 5, 5, 2).state_dict().keys() == ACTModel(TINY, 5, 5, 2).state_dict().keys()
 
 
 def test_cli_train_takes_no_xy_input(tmp_path):

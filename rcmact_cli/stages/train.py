@@ -6,7 +6,7 @@ Writes into the run directory RUN:
   RUN/checkpoints/last.pt     everything needed to resume exactly (weights, optimiser, scheduler, step)
   RUN/checkpoints/best.pt     lowest validation loss (deployable; no optimiser state)
   RUN/cache/                  uint8 frame caches keyed by episode SHA-256 and image size
-With --ema, "model" in both checkpoints is the weight average (what validation scored and what is
+With --ema-decay, "model" in both checkpoints is the weight average (what validation scored and what is
 deployed) and last.pt keeps the raw training weights as "train_model" for --resume.
 
 Exact resume needs no saved RNG state: the data order and the torch seed of every step are
@@ -242,6 +242,7 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
         opt, lambda s: lr_factor(s, total, cfg.warmup_steps, cfg.lr_min_ratio))
     start, best_val = 0, None
     ema = copy.deepcopy(model).requires_grad_(False) if cfg.ema_decay > 0 else None
+    deployable = ema if ema is not None else model  # what is validated, saved as "model" and deployed
     if resume_data is not None:
         model.load_state_dict(resume_data["train_model" if ema is not None else "model"])
         if ema is not None:
@@ -305,7 +306,6 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
                     "data_s": data_s, "model_s": model_s})
             window_t, window_n, data_s, model_s = now, 0, 0.0, 0.0
         if done % config.eval_every == 0 or done == total:
-            deployable = ema if ema is not None else model
             val = validate(deployable, val_ds, val_idx, cfg, device) if val_ds else loss_val
             if rank == 0:
                 append_metrics(out / "metrics.jsonl", {"step": done, "val_loss": val if val_ds else None})
@@ -316,8 +316,10 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
                                                 "val_loss": val if val_ds else None, "best_val_loss": best_val})
         if done % config.checkpoint_every == 0 or done == total:
             if rank == 0:
-                averaged = {} if ema is None else {"model": ema.state_dict(), "train_model": model.state_dict()}
-                save_checkpoint(last_path, {**meta, "model": model.state_dict(), **averaged, "optimizer": opt.state_dict(),
+                weights = {"model": deployable.state_dict()}
+                if ema is not None:
+                    weights["train_model"] = model.state_dict()  # the raw weights, for --resume
+                save_checkpoint(last_path, {**meta, **weights, "optimizer": opt.state_dict(),
                                             "scheduler": sched.state_dict(), "step": done, "total_steps": total,
                                             "best_val_loss": best_val})
         report("train", done, total, loss=loss_val, lr=sched.get_last_lr()[0], sps=sps)
