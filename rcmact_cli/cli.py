@@ -415,6 +415,37 @@ def print_evaluation(res) -> None:
         console.print(f"[dim]wrote {p}[/]")
 
 
+# -- select (stages/select.py) --
+from rcmact_cli.stages import select as select_stage  # noqa: E402
+
+SC = select_stage.SelectConfig
+
+
+@app.command()
+@command
+def select(
+    runs: List[Path] = typer.Argument(..., help=fh(SC, "runs"), show_default=False),
+    metric: str = typer.Option("grasp_deviation_mm", "--metric", help=fh(SC, "metric")),
+    statistic: str = typer.Option("mean", "--statistic", help=fh(SC, "statistic")),
+    out: Path = typer.Option(Path("select.json"), "--out", "-o", help=fh(SC, "out")),
+    link: Optional[Path] = typer.Option(None, "--link", help=fh(SC, "link")),
+    json_out: bool = JSON_OPT,
+) -> None:
+    """Pick the run to deploy among several (e.g. the five --split folds) by offline score."""
+    cfg = SC(runs=tuple(runs), metric=metric, statistic=statistic, out=out, link=link)
+    res = select_stage.run(cfg)
+    if json_out:
+        return print_json(res)
+    console.print(table(f"selected {res.selected} (lowest {statistic} {metric} on its held-out episodes)",
+                        ["rank", "run", "fold", "seed", metric, "MSE", "grasp dev mm", "latency frames"],
+                        [[c["rank"], c["run"], c["fold"], c["seed"], c["value"], c["mse"],
+                          c["grasp_deviation_mm"], c["grasping_latency_frames"]] for c in res.candidates]))
+    for note in res.notes:
+        warn(note)
+    for p in res.written:
+        console.print(f"[dim]wrote {p}[/]")
+
+
 # -- failure-classify and report (stages/failure_classify.py, stages/report.py) --
 from rcmact_cli.stages import failure_classify as failure_stage  # noqa: E402
 

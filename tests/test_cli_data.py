@@ -34,7 +34,8 @@ def test_default_directories_chain(tmp_path, raw_dir):
 def test_help_lists_every_stage():
     r = runner.invoke(app, ["--help"])
     assert r.exit_code == 0
-    for cmd in ("ingest", "sync", "calibrate"):
+    for cmd in ("ingest", "sync", "calibrate", "train", "evaluate", "select", "failure-classify",
+                "simulate", "report", "demo"):
         assert cmd in r.output
     r = runner.invoke(app, ["sync", "--help"])
     assert "--no-resample" in r.output and "--rate" in r.output
