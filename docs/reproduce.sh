@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The full reproduction (docs/results.md): 30 simulated demonstrations, RCM-ACT with chunk 90
-# on split 1/5, offline evaluation on the held-out episodes, 20 closed-loop trials.
+# trained on each of the five splits, the one with the lowest held-out grasp deviation
+# selected (the paper's model selection), 20 closed-loop trials.
 # The recipe (DART noise in the demos, relative-xy targets, shared image shift) is the one
 # docs/results.md arrived at; the paper's plain ACT targets are `--action-mode absolute`.
 # Usage: bash docs/reproduce.sh [WORKDIR] (default: repro/). `rcmact demo --preset full` runs the
@@ -19,9 +20,20 @@ stamp simulate;  $RCMACT simulate demos --episodes "${EPISODES:-30}" --seed 0 --
 stamp ingest;    $RCMACT ingest raw --out ingested --strict
 stamp sync;      $RCMACT sync ingested --out synced
 stamp calibrate; $RCMACT calibrate synced --out calibrated
-stamp train;     $RCMACT train calibrated --out runs/rcm-act --chunk 90 --split 1/5 --steps 3500 \
-                   --action-mode relative-xy --image-shift 3 ${TRAIN_ARGS:-}
-stamp evaluate;  $RCMACT evaluate runs/rcm-act --episodes calibrated
+# The paper's model selection (Sec. IV-A, docs/evaluation.md): the recipe trained on each of the
+# five train/test splits, two trainings at a time with one thread each (JOBS, THREADS), each
+# evaluated on its own held-out fold; `rcmact select` links runs/rcm-act to the run with the
+# lowest held-out grasp deviation, and that run is deployed. FOLDS=1 trains split 1/5 alone.
+JOBS=${JOBS:-2}
+THREADS=${THREADS:-$(( $(nproc) / JOBS > 0 ? $(nproc) / JOBS : 1 ))}
+stamp "train folds 1-${FOLDS:-5} ($JOBS at a time)"
+mkdir -p runs
+seq 1 "${FOLDS:-5}" | xargs -P "$JOBS" -I{} sh -c "$RCMACT train calibrated --out runs/fold{} \
+    --chunk 90 --split {}/5 --steps 3500 --action-mode relative-xy --image-shift 3 \
+    --threads $THREADS ${TRAIN_ARGS:-} > runs/fold{}.train.log 2>&1 || { tail -3 runs/fold{}.train.log; exit 255; }"
+stamp evaluate
+for K in $(seq 1 "${FOLDS:-5}"); do $RCMACT evaluate runs/fold$K --episodes calibrated; done
+stamp select;    $RCMACT select runs/fold[1-5] --link runs/rcm-act --out runs/select.json
 stamp rollout;   $RCMACT simulate rollout runs/rcm-act --trials 20 --out rollouts --workers 2
 stamp score;     $RCMACT evaluate runs/rcm-act --rollouts rollouts
 stamp failures;  $RCMACT failure-classify rollouts --out rollouts/failures.json

@@ -562,6 +562,11 @@ def demo(
                            "report": res.report.tables})
     console.print(table(f"demo ({res.preset}) in {sum(res.seconds.values()):.0f} s -> {res.out}",
                         ["stage", "seconds"], list(res.seconds.items())))
+    if res.selection is not None:
+        best = res.selection.candidates[0]
+        console.print(f"deployed {res.selection.selected}: the lowest held-out grasp deviation "
+                      f"({best['value']} mm) of {len(res.selection.candidates)} folds "
+                      f"({res.out / 'runs' / 'select.json'})")
     print_report_tables(res.report)
 
 

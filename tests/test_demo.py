@@ -56,3 +56,25 @@ def test_full_preset_deploys_with_the_measured_runtime(tmp_path):
     assert (cfg.gripper, cfg.gripper_close_above, cfg.gripper_open_below) == ("binary", 0.15, 0.5)
     assert (cfg.weighting, cfg.n_chunks) == ("act", 15)
     assert demo.PRESETS["quick"].runtime is None  # the quick preset keeps the paper's runtime
+
+
+def test_full_preset_trains_five_folds_and_deploys_the_selected_one(tmp_path):
+    """Model selection in the full preset (a few steps and one short trial instead of the budget)."""
+    from rcmact_cli.stages import demo
+
+    out = tmp_path / "full"
+    r = runner.invoke(app, ["demo", "--preset", "full", "--episodes", "5", "--steps", "2", "--trials", "1",
+                            "--out", str(out), "-j", "2"])
+    assert r.exit_code == 0, r.output
+    assert "deployed" in r.output
+    sel = json.loads((out / "runs" / "select.json").read_text())
+    assert sorted(c["fold"] for c in sel["candidates"]) == [1, 2, 3, 4, 5]
+    for k in range(1, 6):  # every fold held out a different episode and was scored on it
+        assert (out / "runs" / f"fold{k}" / "eval" / "offline.json").is_file()
+    assert len({tuple(c["test_episodes"]) for c in sel["candidates"]}) == 5
+    link = out / "runs" / "rcm-act"
+    assert link.is_symlink() and link.resolve() == Path(sel["selected"]).resolve()
+    assert sel["candidates"][0]["run"] == sel["selected"]
+    dep = json.loads((link / "eval" / "deployment.json").read_text())
+    assert dep["n_trials"] == 1
+    assert list(demo.STAGES).index("select") == list(demo.STAGES).index("evaluate-offline") + 1

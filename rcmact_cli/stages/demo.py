@@ -6,10 +6,12 @@
         the quick preset shows the chain, not the paper's numbers.
   full: first simulates 30 expert demonstrations (DART noise 0.3 mm; `episodes` overrides the
         count), then trains RCM-ACT (cpu preset, chunk 90, relative-xy targets, 3-px shared
-        image shift, 3500 steps) on split 1/5 and runs 20 closed-loop trials with the binary
-        gripper and ACT ensembling over 15 chunks: the reproduction recorded in
-        docs/results.md (docs/reproduce.sh runs it, plus the paper-runtime deployment and a
-        second set of fresh scenes).
+        image shift, 3500 steps) on each of the five splits 1/5 .. 5/5, evaluates each on its
+        held-out fold, deploys the one with the lowest held-out grasp deviation (the paper's
+        model selection, `rcmact select`; runs/rcm-act links to it) and runs 20 closed-loop
+        trials with the binary gripper and ACT ensembling over 15 chunks: the reproduction
+        recorded in docs/results.md (docs/reproduce.sh runs it two trainings at a time, plus
+        the paper-runtime deployment and a second set of fresh scenes).
 
 Both presets train with the recipe docs/results.md arrived at (in-plane offsets as targets,
 shifted frames); the quick preset's sample_data episodes were recorded without DART noise.
@@ -28,7 +30,7 @@ from typing import Any, Optional
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
 from rcmact_cli.core.errors import ConfigError
 
-STAGES = ("simulate", "ingest", "sync", "calibrate", "train", "evaluate-offline", "rollout",
+STAGES = ("simulate", "ingest", "sync", "calibrate", "train", "evaluate-offline", "select", "rollout",
           "evaluate-deployment", "failure-classify", "report")
 
 
@@ -46,6 +48,9 @@ class Preset:
     # The deployment runtime (rollout.RolloutConfig); None keeps the paper's (continuous gripper,
     # exp weighting, m 0.8, N 3).
     runtime: Optional[dict[str, Any]] = None
+    # Model selection (stages/select.py): train on splits 1/5 .. folds/5 and deploy the run with
+    # the lowest held-out grasp deviation; 1 trains `split` alone.
+    folds: int = 1
 
 
 # Binary gripper (early close, armed release) + ACT ensembling over 15 chunks: the deployment
@@ -58,7 +63,7 @@ PRESETS = {
     "quick": Preset(simulate_episodes=0, train_steps=150, chunk=90, split=None, trials=2,
                     time_limit_s=12.0),
     "full": Preset(simulate_episodes=30, train_steps=3500, chunk=90, split="1/5", trials=20,
-                   time_limit_s=25.0, dart_noise_mm=0.3, runtime=BINARY_ACT15),
+                   time_limit_s=25.0, dart_noise_mm=0.3, runtime=BINARY_ACT15, folds=5),
 }
 
 
@@ -95,13 +100,14 @@ class DemoResult:
     report: Any = None
     failures: Any = None
     evaluation: Any = None
+    selection: Any = None  # select.SelectResult when the preset trains several folds
 
 
 def run(cfg: DemoConfig, progress: Optional[ProgressFn] = None) -> DemoResult:
     """Run every stage in order; returns timings and the final report."""
     from rcmact_cli.policy.configuration import PRESETS as POLICY_PRESETS
     from rcmact_cli.stages import (calibrate, evaluate, failure_classify, ingest, report, rollout,
-                                   simulate, sync, train)
+                                   select, simulate, sync, train)
 
     progress = progress_or_default(progress)
     p = PRESETS[cfg.preset]
@@ -131,15 +137,23 @@ def run(cfg: DemoConfig, progress: Optional[ProgressFn] = None) -> DemoResult:
     run_dir = out / "runs" / "rcm-act"
     policy = dataclasses.replace(POLICY_PRESETS["cpu"], chunk=p.chunk, action_mode=p.action_mode,
                                  image_shift=p.image_shift)
-    train.run(train.TrainConfig(episodes=out / "calibrated", out=run_dir, policy=policy,
-                                steps=cfg.steps or p.train_steps, split=p.split, seed=cfg.seed,
-                                eval_every=min(500, max(50, (cfg.steps or p.train_steps or 6000) // 10))),
-              progress)
+    folds = ([(run_dir, p.split)] if p.folds == 1 else
+             [(out / "runs" / f"fold{k}", f"{k}/5") for k in range(1, p.folds + 1)])
+    for fold_dir, split in folds:
+        train.run(train.TrainConfig(episodes=out / "calibrated", out=fold_dir, policy=policy,
+                                    steps=cfg.steps or p.train_steps, split=split, seed=cfg.seed,
+                                    eval_every=min(500, max(50, (cfg.steps or p.train_steps or 6000) // 10))),
+                  progress)
     done("train")
     held_out_all = p.split is None  # no split: nothing is held out, say so (in-sample)
-    evaluate.run(evaluate.EvaluateConfig(run=run_dir, episodes=out / "calibrated",
-                                         all_episodes=held_out_all), progress)
+    for fold_dir, _ in folds:
+        evaluate.run(evaluate.EvaluateConfig(run=fold_dir, episodes=out / "calibrated",
+                                             all_episodes=held_out_all), progress)
     done("evaluate-offline")
+    if p.folds > 1:
+        res.selection = select.run(select.SelectConfig(runs=tuple(d for d, _ in folds),
+                                                       out=out / "runs" / "select.json", link=run_dir))
+    done("select")
     rollout.run(rollout.RolloutConfig(run=run_dir, out=out / "rollouts", trials=cfg.trials or p.trials,
                                       workers=cfg.workers,
                                       time_limit_s=cfg.time_limit_s or p.time_limit_s,

@@ -304,7 +304,11 @@ def run(cfg: RolloutConfig, progress: Optional[ProgressFn] = None) -> RolloutRes
             rows.append(run_trial(*job))
             progress("rollouts", i + 1, cfg.trials)
     else:
-        with ProcessPoolExecutor(cfg.workers) as pool:
+        import multiprocessing as mp
+
+        # spawn, not fork: the caller may hold torch's thread pools (rcmact demo trains in this
+        # process first), and a forked child can deadlock on their locks
+        with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as pool:
             rows = []
             for i, r in enumerate(pool.map(_worker, jobs)):
                 rows.append(r)
