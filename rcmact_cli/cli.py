@@ -418,21 +418,21 @@ def print_evaluation(res) -> None:
 # -- select (stages/select.py) --
 from rcmact_cli.stages import select as select_stage  # noqa: E402
 
-SC = select_stage.SelectConfig
+SLC = select_stage.SelectConfig
 
 
 @app.command()
 @command
 def select(
-    runs: List[Path] = typer.Argument(..., help=fh(SC, "runs"), show_default=False),
-    metric: str = typer.Option("grasp_deviation_mm", "--metric", help=fh(SC, "metric")),
-    statistic: str = typer.Option("mean", "--statistic", help=fh(SC, "statistic")),
-    out: Path = typer.Option(Path("select.json"), "--out", "-o", help=fh(SC, "out")),
-    link: Optional[Path] = typer.Option(None, "--link", help=fh(SC, "link")),
+    runs: List[Path] = typer.Argument(..., help=fh(SLC, "runs"), show_default=False),
+    metric: str = typer.Option("grasp_deviation_mm", "--metric", help=fh(SLC, "metric")),
+    statistic: str = typer.Option("mean", "--statistic", help=fh(SLC, "statistic")),
+    out: Path = typer.Option(Path("select.json"), "--out", "-o", help=fh(SLC, "out")),
+    link: Optional[Path] = typer.Option(None, "--link", help=fh(SLC, "link")),
     json_out: bool = JSON_OPT,
 ) -> None:
     """Pick the run to deploy among several (e.g. the five --split folds) by offline score."""
-    cfg = SC(runs=tuple(runs), metric=metric, statistic=statistic, out=out, link=link)
+    cfg = SLC(runs=tuple(runs), metric=metric, statistic=statistic, out=out, link=link)
     res = select_stage.run(cfg)
     if json_out:
         return print_json(res)
