@@ -437,9 +437,9 @@ def select(
     if json_out:
         return print_json(res)
     console.print(table(f"selected {res.selected} (lowest {statistic} {metric} on its held-out episodes)",
-                        ["rank", "run", "fold", "seed", metric, "MSE", "grasp dev mm", "latency frames"],
-                        [[c["rank"], c["run"], c["fold"], c["seed"], c["value"], c["mse"],
-                          c["grasp_deviation_mm"], c["grasping_latency_frames"]] for c in res.candidates]))
+                        ["rank", "run", "fold", "seed", f"{statistic} {metric}", "missed grasps", "mean MSE"],
+                        [[c["rank"], c["run"], c["fold"], c["seed"], c["value"], c["missed_grasps"], c["mse"]]
+                         for c in res.candidates]))
     for note in res.notes:
         warn(note)
     for p in res.written:
