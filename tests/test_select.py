@@ -85,6 +85,28 @@ def test_grasp_deviation_ranking_ties_and_missed_grasps(folds, tmp_path):
     assert (tmp_path / "best").resolve() == a.resolve()
 
 
+def test_runner_up_within_the_standard_error_is_flagged(folds, tmp_path):
+    _, _, runs = folds
+    a = with_grasp_scores(runs[0], tmp_path / "a", 0.088)
+    b = with_grasp_scores(runs[1], tmp_path / "b", 0.089)
+    c = with_grasp_scores(runs[2], tmp_path / "c", 0.300)
+    for run, sd in ((a, 0.03), (b, 0.03), (c, 0.03)):
+        ev = offline(run)
+        ev["aggregate"]["grasp_deviation_mm"].update(std=sd, n=6)
+        F.write_json(run / "eval" / "offline.json", ev)
+    res = select.run(select.SelectConfig(runs=(a, b, c), out=tmp_path / "s.json"))
+    by = {Path(x["run"]).name: x for x in res.candidates}
+    se = 0.03 / 5 ** 0.5  # population std over 6 episodes -> standard error of the mean
+    assert by["a"]["standard_error"] == pytest.approx(se)
+    assert by["a"]["within_noise"] is None  # the winner
+    assert by["b"]["within_noise"] is True and by["c"]["within_noise"] is False
+    assert any("cannot separate" in n and str(b) in n for n in res.notes)
+    assert not any("cannot separate" in n and str(c) in n for n in res.notes)
+    # the median has no standard error here: nothing is flagged
+    med = select.run(select.SelectConfig(runs=(a, b, c), statistic="median", out=tmp_path / "m.json"))
+    assert all(x["standard_error"] is None and not x["within_noise"] for x in med.candidates)
+
+
 def test_other_statistics_and_metrics(folds, tmp_path):
     _, _, runs = folds
     res = select.run(select.SelectConfig(runs=tuple(runs), metric="first_frame_endpoint_mm",
@@ -155,7 +177,7 @@ def test_recipe_differences_are_noted(folds, tmp_path):
     assert any("differs" in n and "steps" in n for n in res.notes)
     assert any("same held-out episodes" in n for n in res.notes)
     plain = select.run(select.SelectConfig(runs=tuple(runs), metric="mse", out=tmp_path / "s2.json"))
-    assert not plain.notes
+    assert not [n for n in plain.notes if "cannot separate" not in n]
 
 
 def test_cli(folds, tmp_path):

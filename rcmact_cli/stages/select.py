@@ -10,7 +10,10 @@ Rule: the lowest `statistic` (mean by default) of `metric` over the run's held-o
 episodes, grasp deviation by default (the paper's headline offline number); ties go to the
 lower MSE, then to the run path. Grasp deviation and latency exist only for episodes on which
 the policy closed the gripper, so for those metrics a run that missed fewer grasps always
-ranks above one that missed more (a policy that never closes has no score and ranks last). Candidates must be comparable: trained from the same
+ranks above one that missed more (a policy that never closes has no score and ranks last).
+With the mean, a runner-up within one standard error of the difference from the winner is
+flagged (`within_noise`, and a note): six held-out episodes often cannot separate two runs
+whose closed loops differ widely (docs/results.md, session 6). Candidates must be comparable: trained from the same
 demonstrations (same episode files by SHA-256), evaluated out of sample, with the same
 replay buffer and query rate, on the checkpoint the run holds now. Recipes that differ in
 anything but split and seed are allowed (the paper chose the chunk size this way) but listed
@@ -101,6 +104,7 @@ def _candidate(run: Path, cfg: SelectConfig) -> dict[str, Any]:
             "seed": train.get("seed"), "split_seed": split.get("seed"),
             "test_episodes": list(split.get("test") or []),
             "value": None if value is None else float(value), "missed_grasps": misses,
+            "standard_error": _standard_error(agg[cfg.metric]) if cfg.statistic == "mean" else None,
             "mse": agg.get("mse", {}).get("mean"),
             "grasp_deviation_mm": agg.get("grasp_deviation_mm", {}).get("mean"),
             "grasping_latency_frames": agg.get("grasping_latency_frames", {}).get("mean"),
@@ -110,6 +114,12 @@ def _candidate(run: Path, cfg: SelectConfig) -> dict[str, Any]:
             "_replay": (ev.get("buffer"), ev.get("query_hz")),
             "_recipe": ({k: v for k, v in train.items() if k not in _FREE_TRAIN_KEYS},
                         conf.get("policy"))}
+
+
+def _standard_error(st: dict) -> Optional[float]:
+    """Standard error of a mean from evaluate's statistics (std there is the population std)."""
+    n, sd = st.get("n") or 0, st.get("std")
+    return None if n < 2 or sd is None else float(sd) / (n - 1) ** 0.5
 
 
 def _differences(a: dict, b: dict) -> list[str]:
@@ -148,6 +158,21 @@ def run(cfg: SelectConfig) -> SelectResult:
         if c["missed_grasps"]:
             notes.append(f"{c['run']}: the policy never closed on {c['missed_grasps']} of its held-out "
                          f"episodes; ranked below every run that grasped more often")
+    best = ranked[0]
+    for c in ranked[1:]:
+        # A runner-up within one standard error of the difference: the held-out episodes do
+        # not tell the two apart, and the choice between them is a coin flip.
+        ses = (best["standard_error"], c["standard_error"])
+        c["within_noise"] = bool(
+            None not in ses and c["value"] is not None and best["value"] is not None
+            and c["missed_grasps"] == best["missed_grasps"]
+            and c["value"] - best["value"] <= (ses[0] ** 2 + ses[1] ** 2) ** 0.5)
+        if c["within_noise"]:
+            notes.append(f"{c['run']} scores within one standard error of {best['run']} "
+                         f"({c['value']:.4g} vs {best['value']:.4g}, s.e. of the difference "
+                         f"{(ses[0] ** 2 + ses[1] ** 2) ** 0.5:.2g}): its held-out episodes cannot "
+                         "separate the two")
+    best["within_noise"] = None
     for rank, c in enumerate(ranked, 1):
         c["rank"] = rank
         for k in [k for k in c if k.startswith("_")]:
