@@ -7,7 +7,8 @@
 # Usage: bash docs/reproduce.sh [WORKDIR] (default: repro/). `rcmact demo --preset full` runs the
 # same chain up to the first report (without the binary-gripper deployment).
 # EPISODES=100 bash docs/reproduce.sh DIR simulates 100 demonstrations instead of the paper's 30
-# (docs/results.md, "more scenes"); TRAIN_ARGS adds options to `rcmact train`.
+# (docs/results.md, "more scenes"); TRAIN_ARGS adds options to `rcmact train`; FOLDS, JOBS and
+# THREADS set how many splits are trained, how many at once, and each one's torch threads.
 set -euo pipefail
 W=${1:-repro}
 RCMACT=${RCMACT:-rcmact}
