@@ -52,5 +52,6 @@ for SEED in 1000 2000; do  # 2000: 20 fresh scenes, a check on the settings chos
   $RCMACT evaluate $R --rollouts rollouts-binary-s$SEED
   $RCMACT failure-classify rollouts-binary-s$SEED --out rollouts-binary-s$SEED/failures.json
 done
-stamp report;    $RCMACT report runs/rcm-act runs/rcm-act-binary runs/rcm-act-binary-s2000 --out report
+stamp report;    $RCMACT report runs/rcm-act runs/rcm-act-binary runs/rcm-act-binary-s2000 --out report \
+                   --selection runs/select.json
 stamp done

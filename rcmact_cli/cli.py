@@ -503,6 +503,7 @@ def report(
     fmt: str = typer.Option("table", "--format", "-f", help=fh(RPC, "format")),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help=fh(RPC, "out")),
     no_figures: bool = typer.Option(False, "--no-figures", help="Skip the PNG figures."),
+    selection: Optional[Path] = typer.Option(None, "--selection", help=fh(RPC, "selection")),
     json_out: bool = JSON_OPT,
 ) -> None:
     """Print the paper's tables (Table I, ablations, calibration) for evaluated runs; draw the figures."""
@@ -510,7 +511,8 @@ def report(
         runs = sorted(p.parent for p in Path("runs").glob("*/config.json"))
         if not runs:
             raise ConfigError("runs", "runs/*", "no run directories given and none under ./runs/")
-    cfg = RPC(runs=tuple(runs), format="json" if json_out else fmt, out=out, figures=not no_figures)
+    cfg = RPC(runs=tuple(runs), format="json" if json_out else fmt, out=out, figures=not no_figures,
+              selection=selection)
     with progress_bar(not json_out) as bar:
         res = report_stage.run(cfg, bar)
     if json_out or fmt == "json":

@@ -78,3 +78,5 @@ def test_full_preset_trains_five_folds_and_deploys_the_selected_one(tmp_path):
     dep = json.loads((link / "eval" / "deployment.json").read_text())
     assert dep["n_trials"] == 1
     assert list(demo.STAGES).index("select") == list(demo.STAGES).index("evaluate-offline") + 1
+    report = json.loads((out / "report" / "report.json").read_text())
+    assert "selection" in [t["name"] for t in report["tables"]]

@@ -197,3 +197,24 @@ def test_cli(folds, tmp_path):
         assert r.exit_code == 2 and "--statistic" in r.output
     finally:
         os.chdir(cwd)
+
+
+def test_report_shows_the_selection(folds, tmp_path):
+    from rcmact_cli.stages import report
+
+    _, _, runs = folds
+    sel = select.run(select.SelectConfig(runs=tuple(runs), metric="mse", out=tmp_path / "s.json"))
+    res = report.run(report.ReportConfig(runs=tuple(runs), selection=tmp_path / "s.json", figures=False,
+                                         format="markdown", out=tmp_path / "rep"))
+    table = next(t for t in res.tables if t["name"] == "selection")
+    assert [row[1] for row in table["rows"]] == [c["run"] for c in sel.candidates]
+    assert str(sel.selected) in table["title"]
+    assert "Model selection" in res.text and str(sel.selected) in res.text
+    saved = json.loads((tmp_path / "rep" / "report.json").read_text())
+    assert F.sha256_file(tmp_path / "s.json") in {i["sha256"] for i in saved["inputs"]}
+    (tmp_path / "bad.json").write_text(json.dumps({"format": "rcmact-report"}))
+    with pytest.raises(InputError, match="not a model selection"):
+        report.run(report.ReportConfig(runs=tuple(runs), selection=tmp_path / "bad.json", figures=False))
+    r = runner.invoke(app, ["report", *map(str, runs), "--selection", str(tmp_path / "nope.json"),
+                            "--no-figures", "--out", str(tmp_path / "r2")])
+    assert r.exit_code == 2 and "nope.json" in r.output

@@ -165,6 +165,8 @@ def run(cfg: DemoConfig, progress: Optional[ProgressFn] = None) -> DemoResult:
     res.failures = failure_classify.run(failure_classify.FailureConfig(
         rollouts=out / "rollouts", out=out / "rollouts" / "failures.json"), progress)
     done("failure-classify")
-    res.report = report.run(report.ReportConfig(runs=(run_dir,), out=out / "report"), progress)
+    res.report = report.run(report.ReportConfig(
+        runs=(run_dir,), out=out / "report",
+        selection=out / "runs" / "select.json" if p.folds > 1 else None), progress)
     done("report")
     return res

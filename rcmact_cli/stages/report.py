@@ -53,6 +53,8 @@ class ReportConfig:
     out: Optional[Path] = doc(None, help="Output directory for figures and the report file "
                                          "(default RUN/report for one run, ./report for several).")
     figures: bool = doc(True, help="Draw the PNG figures.")
+    selection: Optional[Path] = doc(None, help="A select.json (rcmact select) whose ranking is added "
+                                               "as the model-selection table.")
 
     def __post_init__(self) -> None:
         if not self.runs:
@@ -306,6 +308,19 @@ def build_tables(runs: list[dict[str, Any]], cals: list[list[dict[str, Any]]]) -
     return tables
 
 
+def selection_table(sel: dict[str, Any]) -> dict[str, Any]:
+    """The ranking of a select.json: which run was deployed, and how clearly it won."""
+    rule = sel.get("rule", {})
+    rows = [[c.get("rank"), c.get("run"), c.get("fold"), c.get("seed"), rnd(c.get("value"), 4),
+             rnd(c.get("standard_error"), 4), c.get("within_noise"), c.get("missed_grasps"),
+             rnd(c.get("mse"), 6)] for c in sel.get("candidates", [])]
+    return {"name": "selection",
+            "title": f"Model selection: lowest {rule.get('statistic')} {rule.get('metric')} on the "
+                     f"held-out episodes; deployed {sel.get('selected')}",
+            "columns": ["rank", "run", "fold", "seed", "value", "s.e.", "within noise of the winner",
+                        "missed grasps", "MSE"], "rows": rows}
+
+
 def _success_rate(r: dict[str, Any]) -> Optional[float]:
     t = (r["deployment"] or {}).get("totals")
     return rnd(t["success"] / t["n"], 3) if t and t.get("n") else None
@@ -367,16 +382,24 @@ def run(cfg: ReportConfig, progress: Optional[ProgressFn] = None) -> ReportResul
     cache: dict[str, Any] = {}
     cals = [calibration_of_run(r, cache) for r in runs]
     tables = build_tables(runs, cals)
+    inputs = [i for r in runs for i in r["inputs"]]
+    if cfg.selection is not None:
+        sel = F.read_json(cfg.selection, "model selection (select.json from rcmact select)")
+        if sel.get(F.A_FORMAT) != "rcmact-select":
+            raise InputError("not a model selection (select.json from rcmact select)", cfg.selection)
+        tables.append(selection_table(sel))
+        inputs.append(F.input_record(cfg.selection))
     out = cfg.out_dir
     result = ReportResult(out=out, format=cfg.format, tables=tables)
     for r, c in zip(runs, cals):
         if not c and r["config"].get("input_format") == F.CALIBRATED_FORMAT:
             result.notes.append(f"{r['run']}: calibrated episodes listed in config.json not found")
+    if cfg.selection is not None:
+        result.notes.extend(sel.get("notes", []))
     if cfg.figures:
         progress("drawing figures", 0, 1)
         result.figures = draw_figures(out, runs, cals, labels_of(runs))
         progress("drawing figures", 1, 1)
-    inputs = [i for r in runs for i in r["inputs"]]
     docu = {F.A_FORMAT: FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
             F.A_RCMACT_VERSION: __version__, F.A_CONFIG: to_jsonable(cfg), F.A_INPUTS: inputs,
             "runs": [str(r["run"]) for r in runs], "tables": tables,
