@@ -150,9 +150,10 @@ def run(cfg: DemoConfig, progress: Optional[ProgressFn] = None) -> DemoResult:
         evaluate.run(evaluate.EvaluateConfig(run=fold_dir, episodes=out / "calibrated",
                                              all_episodes=held_out_all), progress)
     done("evaluate-offline")
-    if p.folds > 1:
+    selection = out / "runs" / "select.json" if p.folds > 1 else None
+    if selection is not None:
         res.selection = select.run(select.SelectConfig(runs=tuple(d for d, _ in folds),
-                                                       out=out / "runs" / "select.json", link=run_dir))
+                                                       out=selection, link=run_dir))
     done("select")
     rollout.run(rollout.RolloutConfig(run=run_dir, out=out / "rollouts", trials=cfg.trials or p.trials,
                                       workers=cfg.workers,
@@ -165,8 +166,7 @@ def run(cfg: DemoConfig, progress: Optional[ProgressFn] = None) -> DemoResult:
     res.failures = failure_classify.run(failure_classify.FailureConfig(
         rollouts=out / "rollouts", out=out / "rollouts" / "failures.json"), progress)
     done("failure-classify")
-    res.report = report.run(report.ReportConfig(
-        runs=(run_dir,), out=out / "report",
-        selection=out / "runs" / "select.json" if p.folds > 1 else None), progress)
+    res.report = report.run(report.ReportConfig(runs=(run_dir,), out=out / "report", selection=selection),
+                            progress)
     done("report")
     return res

@@ -83,7 +83,8 @@ class ReportResult:
 
 
 # --- reading ----------------------------------------------------------------------------
-def _read_eval(path: Path, fmt: str) -> Optional[dict[str, Any]]:
+def read_eval(path: Path, fmt: str) -> Optional[dict[str, Any]]:
+    """An evaluation JSON checked for its format; None when the file is absent."""
     if not path.is_file():
         return None
     d = F.read_json(path, "evaluation file")
@@ -102,8 +103,8 @@ def load_run(run: Path) -> dict[str, Any]:
     cfg = F.read_json(cfg_path, "run config")
     if cfg.get(F.A_FORMAT) != RUN_FORMAT:
         raise InputError(f"format is {cfg.get(F.A_FORMAT)!r}, expected {RUN_FORMAT!r}", cfg_path, F.A_FORMAT)
-    offline = _read_eval(run / "eval" / "offline.json", OFFLINE_FORMAT)
-    deployment = _read_eval(run / "eval" / "deployment.json", DEPLOYMENT_FORMAT)
+    offline = read_eval(run / "eval" / "offline.json", OFFLINE_FORMAT)
+    deployment = read_eval(run / "eval" / "deployment.json", DEPLOYMENT_FORMAT)
     if offline is None and deployment is None:
         raise InputError("no evaluation results (eval/offline.json or eval/deployment.json); "
                          "run `rcmact evaluate` first", run)
@@ -383,18 +384,17 @@ def run(cfg: ReportConfig, progress: Optional[ProgressFn] = None) -> ReportResul
     cals = [calibration_of_run(r, cache) for r in runs]
     tables = build_tables(runs, cals)
     inputs = [i for r in runs for i in r["inputs"]]
-    if cfg.selection is not None:
-        sel = F.read_json(cfg.selection, "model selection (select.json from rcmact select)")
-        if sel.get(F.A_FORMAT) != "rcmact-select":
-            raise InputError("not a model selection (select.json from rcmact select)", cfg.selection)
-        tables.append(selection_table(sel))
-        inputs.append(F.input_record(cfg.selection))
     out = cfg.out_dir
     result = ReportResult(out=out, format=cfg.format, tables=tables)
     for r, c in zip(runs, cals):
         if not c and r["config"].get("input_format") == F.CALIBRATED_FORMAT:
             result.notes.append(f"{r['run']}: calibrated episodes listed in config.json not found")
     if cfg.selection is not None:
+        sel = F.read_json(cfg.selection, "model selection (select.json from rcmact select)")
+        if sel.get(F.A_FORMAT) != "rcmact-select":
+            raise InputError("not a model selection (select.json from rcmact select)", cfg.selection)
+        tables.append(selection_table(sel))
+        inputs.append(F.input_record(cfg.selection))
         result.notes.extend(sel.get("notes", []))
     if cfg.figures:
         progress("drawing figures", 0, 1)

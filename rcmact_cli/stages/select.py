@@ -34,6 +34,7 @@ from typing import Any, Optional
 from rcmact_cli.core import formats as F
 from rcmact_cli.core.config import doc
 from rcmact_cli.core.errors import ConfigError, InputError
+from rcmact_cli.stages.report import OFFLINE_FORMAT, RUN_FORMAT, read_eval
 
 STAGE = "select"
 FORMAT = "rcmact-select"
@@ -73,16 +74,14 @@ class SelectResult:
 
 def _candidate(run: Path, cfg: SelectConfig) -> dict[str, Any]:
     conf = F.read_json(run / "config.json", "run config (config.json; is this a training run?)")
-    if conf.get(F.A_FORMAT) != "rcmact-train-run":
+    if conf.get(F.A_FORMAT) != RUN_FORMAT:
         raise InputError("not a training run (config.json format is "
                          f"{conf.get(F.A_FORMAT)!r})", run / "config.json")
     path = run / "eval" / "offline.json"
-    if not path.is_file():
+    ev = read_eval(path, OFFLINE_FORMAT)
+    if ev is None:
         raise InputError(f"run has no offline evaluation: run `rcmact evaluate {run} --episodes DIR` first",
                          path)
-    ev = F.read_json(path, "offline evaluation")
-    if ev.get(F.A_FORMAT) != "rcmact-eval-offline":
-        raise InputError("not an offline evaluation", path)
     if ev.get("in_sample"):
         raise InputError("evaluated in-sample (--all-episodes): selecting on training episodes "
                          "would reward memorising them", path)
@@ -163,15 +162,14 @@ def run(cfg: SelectConfig) -> SelectResult:
         # A runner-up within one standard error of the difference: the held-out episodes do
         # not tell the two apart, and the choice between them is a coin flip.
         ses = (best["standard_error"], c["standard_error"])
+        se = None if None in ses else (ses[0] ** 2 + ses[1] ** 2) ** 0.5
         c["within_noise"] = bool(
-            None not in ses and c["value"] is not None and best["value"] is not None
-            and c["missed_grasps"] == best["missed_grasps"]
-            and c["value"] - best["value"] <= (ses[0] ** 2 + ses[1] ** 2) ** 0.5)
+            se is not None and c["value"] is not None and best["value"] is not None
+            and c["missed_grasps"] == best["missed_grasps"] and c["value"] - best["value"] <= se)
         if c["within_noise"]:
             notes.append(f"{c['run']} scores within one standard error of {best['run']} "
                          f"({c['value']:.4g} vs {best['value']:.4g}, s.e. of the difference "
-                         f"{(ses[0] ** 2 + ses[1] ** 2) ** 0.5:.2g}): its held-out episodes cannot "
-                         "separate the two")
+                         f"{se:.2g}): its held-out episodes cannot separate the two")
     best["within_noise"] = None
     for rank, c in enumerate(ranked, 1):
         c["rank"] = rank
