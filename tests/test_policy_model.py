@@ -270,3 +270,54 @@ def test_dropout_drops_its_fraction_uniformly_and_keeps_the_mean():
     torch.manual_seed(0)
     assert torch.equal(d(x), y)  # seeded
     assert torch.equal(d.eval()(x), x)
+
+
+@pytest.mark.parametrize("frame", ["image", "centred"])
+def test_centred_keypoints_ignore_a_shift_of_the_whole_scene(monkeypatch, frame):
+    """Moving every keypoint of every camera by the same offset (what a shift of the whole scene
+    in the frames does) changes nothing in 'centred' coordinates and everything in 'image' ones;
+    an offset of one camera only (a change of disparity, i.e. of depth) always shows."""
+    import rcmact_cli.policy.modeling as M
+
+    cfg = dataclasses.replace(TINY, keypoints=4, keypoint_frame=frame)
+    torch.manual_seed(0)
+    m = ACTModel(cfg, 5, 5, 2).eval()
+    q, img, _, _ = batch(cfg)
+    real = M.spatial_softmax
+
+    def moved(offset):
+        monkeypatch.setattr(M, "spatial_softmax", lambda lg, t: real(lg, t) + offset)
+        with torch.no_grad():
+            return m(q, img)[0]
+
+    base = moved(torch.zeros(2))
+    both = moved(torch.tensor([0.3, -0.2]))  # (B*N, K, 2) + (2,): every camera alike
+    left_only = torch.zeros(img.shape[0], 2, 1, 2)  # (B, N, 1, 2)
+    left_only[:, 0, 0, 0] = 0.3
+    one = moved(left_only.reshape(-1, 1, 2))  # rows of (B*N, K, 2) are batch-major, camera-minor
+    assert torch.allclose(base, both, atol=1e-5) is (frame == "centred")
+    assert not torch.allclose(base, one, atol=1e-5)
+
+
+def test_without_the_pooled_token_only_keypoints_are_tokens_and_the_deep_stages_are_frozen():
+    cfg = dataclasses.replace(TINY, keypoints=4, pooled_token=False)
+    m = ACTModel(cfg, 5, 5, 2)
+    q, img, a, pad = batch(cfg)
+    tokens, pos = m.image_tokens(img)
+    assert tokens.shape[1] == pos.shape[1] == 2 * 4  # 4 keypoints x 2 cameras, no pooled token
+    with_pooled = ACTModel(dataclasses.replace(cfg, pooled_token=True), 5, 5, 2)
+    assert with_pooled.image_tokens(img)[0].shape[1] == 2 * 5
+    assert m.state_dict().keys() == with_pooled.state_dict().keys()  # one checkpoint layout
+    pred, mu, logvar = m(q, img, a, pad)
+    act_loss(pred, a, pad, mu, logvar)["loss"].backward()
+    frozen = {n for n, p in m.named_parameters() if not p.requires_grad}
+    assert frozen >= {"image_proj.weight", "backbone.body.2.0.weight"}
+    assert all(p.grad is not None for n, p in m.named_parameters() if p.requires_grad)  # DDP needs this
+    assert m.keypoint_logits.weight.grad.abs().sum() > 0
+
+
+def test_keypoint_options_are_validated():
+    with pytest.raises(ConfigError, match="keypoint-frame"):
+        dataclasses.replace(TINY, keypoints=4, keypoint_frame="world")
+    with pytest.raises(ConfigError, match="keypoints > 0"):
+        dataclasses.replace(TINY, keypoints=0, pooled_token=False)

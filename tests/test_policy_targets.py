@@ -196,3 +196,16 @@ def test_bf16_training_runs_learns_and_is_validated(tmp_path):
     assert np.isfinite(res.final_loss) and losses[-1] < losses[0]
     data = load_checkpoint(out / "checkpoints" / "last.pt")
     assert all(v.dtype == torch.float32 for v in data["model"].values() if v.is_floating_point())
+
+
+def test_cli_train_takes_centred_keypoints_without_the_pooled_token(tmp_path):
+    eps = make_episodes(tmp_path / "eps", n=3)
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "ok"), "--chunk", "8", "--steps", "2",
+                                 "--keypoint-frame", "centred", "--no-pooled-token", "--image-size", "32x24",
+                                 "--val-fraction", "0", "--json"])
+    assert r.exit_code == 0, r.output
+    cfg = load_checkpoint(tmp_path / "ok" / "checkpoints" / "last.pt")["policy_config"]
+    assert (cfg["keypoints"], cfg["keypoint_frame"], cfg["pooled_token"]) == (16, "centred", False)
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "bad"), "--steps", "2",
+                                 "--keypoint-frame", "world"])
+    assert r.exit_code != 0 and "keypoint" in r.output

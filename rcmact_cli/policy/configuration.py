@@ -26,6 +26,7 @@ from rcmact_cli.core.errors import ConfigError
 BACKBONES = ("small", "resnet18")
 LOSSES = ("mse", "l1")
 ACTION_MODES = ("absolute", "relative", "relative-xy")
+KEYPOINT_FRAMES = ("image", "centred")
 PRECISIONS = ("fp32", "bf16")
 
 
@@ -43,6 +44,12 @@ class PolicyConfig:
     backbone_stride: int = doc(16, "Total downsampling of the backbone (small: 4, 8 or 16; resnet18: 32).")
     keypoints: int = doc(0, "Image tokens: 0 = one token per backbone cell (ACT); K > 0 = K spatial-softmax "
                             "keypoints per camera, read at stride 4, plus one pooled token (small backbone).")
+    keypoint_frame: str = doc("image", "Coordinates of the keypoint tokens: 'image' (each keypoint's place in its "
+                                       "frame) or 'centred' (minus the mean of every keypoint of every camera, so "
+                                       "a shift of the whole scene in the frames changes no token and disparities "
+                                       "are kept).")
+    pooled_token: bool = doc(True, "With keypoints, add one token per camera of the mean-pooled final map (a "
+                                   "summary of the whole view); False leaves the keypoints alone.")
     # --- transformer
     dim_model: int = doc(128, "Transformer width.")
     n_heads: int = doc(4, "Attention heads.")
@@ -103,6 +110,11 @@ class PolicyConfig:
             raise ConfigError("loss", self.loss, f"must be one of {', '.join(LOSSES)}")
         if self.keypoints < 0 or (self.keypoints and self.backbone != "small"):
             raise ConfigError("keypoints", self.keypoints, "must be >= 0, and 0 for the resnet18 backbone")
+        if self.keypoint_frame not in KEYPOINT_FRAMES:
+            raise ConfigError("keypoint_frame", self.keypoint_frame, f"must be one of {', '.join(KEYPOINT_FRAMES)}")
+        if not self.keypoints and (self.keypoint_frame != "image" or not self.pooled_token):
+            raise ConfigError("keypoint_frame", self.keypoint_frame,
+                              "keypoint_frame and pooled_token apply only with keypoints > 0")
         allowed = (4, 8, 16) if self.backbone == "small" else (32,)
         if self.backbone_stride not in allowed:
             raise ConfigError("backbone_stride", self.backbone_stride,

@@ -278,6 +278,13 @@ class ACTModel(nn.Module):
             # q/k/v weights take no part in training: frozen, which DistributedDataParallel requires of
             # parameters that produce no gradient. They stay in the state dict and parameter counts.
             self.decoder_layers[0].self_attn.in_proj_weight.requires_grad_(False)
+        if cfg.keypoints and not cfg.pooled_token:
+            # Without the pooled token the backbone past its stride-4 map, the final map's projection
+            # and the pooled token's embedding are never computed: frozen, as DDP requires of
+            # parameters without gradient, and kept in the state dict so every checkpoint has one layout.
+            unused = [*self.backbone.body[2:].parameters(), *self.image_proj.parameters()]
+            for p in unused:
+                p.requires_grad_(False)
         self.decoder_norm = nn.LayerNorm(d)
         self.action_head = nn.Linear(d, action_dim)
         self._pos_cache: dict[tuple[int, int], torch.Tensor] = {}
@@ -308,14 +315,22 @@ class ACTModel(nn.Module):
 
     def keypoint_tokens(self, x: torch.Tensor, b: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
         """K keypoint tokens (content = projected (x, y)) and one pooled token per camera."""
-        final, mid = self.backbone.forward_with_mid(x)  # (B*N, C, h, w), (B*N, C_mid, H/4, W/4)
+        if self.cfg.pooled_token:
+            final, mid = self.backbone.forward_with_mid(x)  # (B*N, C, h, w), (B*N, C_mid, H/4, W/4)
+        else:
+            mid = self.backbone.body[:2](x)  # (B*N, C_mid, H/4, W/4): the deeper stages feed only the pooled token
         kp = spatial_softmax(self.keypoint_logits(mid), self.keypoint_temperature)  # (B*N, K, 2)
-        kp_tok = self.keypoint_proj(kp)  # (B*N, K, D)
-        pooled = self.image_proj(final).mean(dim=(2, 3))[:, None]  # (B*N, 1, D)
-        tokens = torch.cat([kp_tok, pooled], dim=1)  # (B*N, K+1, D)
+        if self.cfg.keypoint_frame == "centred":
+            k = kp.shape[1]
+            kp = kp.reshape(b, n * k, 2)
+            kp = (kp - kp.mean(dim=1, keepdim=True)).reshape(b * n, k, 2)  # one offset for all cameras
+        tokens = self.keypoint_proj(kp)  # (B*N, K, D)
+        if self.cfg.pooled_token:
+            pooled = self.image_proj(final).mean(dim=(2, 3))[:, None]  # (B*N, 1, D)
+            tokens = torch.cat([tokens, pooled], dim=1)  # (B*N, K+1, D)
         t, d = tokens.shape[1], tokens.shape[2]
-        pos = self.keypoint_embed.weight[None] + self.camera_embed.weight[:, None, :]  # (N, K+1, D)
-        return tokens.reshape(b, n * t, d), pos.reshape(1, n * t, d)  # (B, N*(K+1), D), (1, N*(K+1), D)
+        pos = self.keypoint_embed.weight[None, :t] + self.camera_embed.weight[:, None, :]  # (N, T, D)
+        return tokens.reshape(b, n * t, d), pos.reshape(1, n * t, d)  # (B, N*T, D), (1, N*T, D)
 
     def encode_latent(self, qpos: torch.Tensor, actions: torch.Tensor,
                       is_pad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
