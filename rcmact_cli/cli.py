@@ -273,6 +273,7 @@ def train(
     keypoints: Optional[int] = typer.Option(None, "--keypoints", help=fh(PC, "keypoints")),
     keypoint_frame: Optional[str] = typer.Option(None, "--keypoint-frame", help=fh(PC, "keypoint_frame")),
     pooled_token: Optional[bool] = typer.Option(None, "--pooled-token/--no-pooled-token", help=fh(PC, "pooled_token")),
+    aim_aux: Optional[float] = typer.Option(None, "--aim-aux", metavar="WEIGHT", help=fh(PC, "aim_aux")),
     action_mode: Optional[str] = typer.Option(None, "--action-mode", help=fh(PC, "action_mode")),
     precision: Optional[str] = typer.Option(None, "--precision", help=fh(PC, "precision")),
     image_shift: Optional[int] = typer.Option(None, "--image-shift", help=fh(PC, "image_shift")),
@@ -298,7 +299,8 @@ def train(
                            state_noise=state_noise, keypoints=keypoints, action_mode=action_mode,
                            image_shift=image_shift, gripper_input=gripper_input, roll_input=roll_input,
                            xy_input=xy_input, precision=precision, image_shift_independent=shift_independent,
-                           ema_decay=ema, keypoint_frame=keypoint_frame, pooled_token=pooled_token)
+                           ema_decay=ema, keypoint_frame=keypoint_frame, pooled_token=pooled_token,
+                           aim_aux=aim_aux)
     cfg = TC(episodes=episodes, out=out, policy=policy, preset=preset, steps=steps, epochs=epochs, split=split,
              val_fraction=val_fraction, seed=seed, split_seed=split_seed, resume=resume, device=device, eval_every=eval_every,
              checkpoint_every=checkpoint_every, threads=threads, cache_dir=cache_dir)

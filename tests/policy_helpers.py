@@ -25,8 +25,9 @@ TINY = PolicyConfig(chunk=8, image_width=32, image_height=24, backbone_width=8, 
 def make_episode(path: Path, rng: np.random.Generator, episode_id: str, rows: int = 40, hw=(24, 32),
                  fmt: str = F.CALIBRATED_FORMAT, cameras: Sequence[str] = ("left", "right"),
                  task_start: int = 4, rate_hz: float = 15.0, resampled: bool = True, dim: int = 5,
-                 ring_px: float = 2.0) -> Path:
-    """One episode; `ring_px` is the ring's outer radius in pixels (an annulus from 2.5 px up)."""
+                 ring_px: float = 2.0, tip_px: float = 0.0) -> Path:
+    """One episode; `ring_px` is the ring's outer radius in pixels (an annulus from 2.5 px up);
+    `tip_px` > 0 draws the tool tip too, a bright disc of that radius where q places it."""
     h, w = hw
     ring = rng.uniform([0.2, 0.2], [0.8, 0.8])  # (u, v) in image fractions
     target = np.array([ring[0] * 10.0, ring[1] * 8.0, 2.0])  # mm
@@ -47,6 +48,10 @@ def make_episode(path: Path, rng: np.random.Generator, episode_id: str, rows: in
         blob = (r2 < ring_px ** 2) & ((r2 >= (ring_px / 2) ** 2) if ring_px >= 2.5 else True)
         base = np.full((rows, h, w, 3), 170, np.uint8)
         base[:, blob] = 20
+        if tip_px > 0:
+            for t in range(rows):
+                tx, ty = pos[t, 0] / 10.0 * w + (w / 16 if c else 0), pos[t, 1] / 8.0 * h
+                base[t, (xx - tx) ** 2 + (yy - ty) ** 2 < tip_px ** 2] = 250
         base += rng.integers(0, 8, base.shape, dtype=np.uint8)
         images[cam] = base
     prov = F.Provenance(format=fmt, stage="test", config={}, inputs=[])

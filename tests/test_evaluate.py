@@ -13,7 +13,8 @@ from typer.testing import CliRunner
 
 from rcmact_cli.cli import app
 from rcmact_cli.stages import calibrate, evaluate, ingest, rollout, simulate, sync, train
-from rcmact_cli.stages.evaluate import episode_metrics, grasp_frame, reached_orange
+from rcmact_cli.policy.data import grasp_frame
+from rcmact_cli.stages.evaluate import episode_metrics, reached_orange
 from tests.policy_helpers import TINY
 
 runner = CliRunner()

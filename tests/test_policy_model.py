@@ -303,7 +303,7 @@ def test_without_the_pooled_token_only_keypoints_are_tokens_and_the_deep_stages_
     cfg = dataclasses.replace(TINY, keypoints=4, pooled_token=False)
     m = ACTModel(cfg, 5, 5, 2)
     q, img, a, pad = batch(cfg)
-    tokens, pos = m.image_tokens(img)
+    tokens, pos, _ = m.image_tokens(img)
     assert tokens.shape[1] == pos.shape[1] == 2 * 4  # 4 keypoints x 2 cameras, no pooled token
     with_pooled = ACTModel(dataclasses.replace(cfg, pooled_token=True), 5, 5, 2)
     assert with_pooled.image_tokens(img)[0].shape[1] == 2 * 5
@@ -321,3 +321,37 @@ def test_keypoint_options_are_validated():
         dataclasses.replace(TINY, keypoints=4, keypoint_frame="world")
     with pytest.raises(ConfigError, match="keypoints > 0"):
         dataclasses.replace(TINY, keypoints=0, pooled_token=False)
+
+
+def test_the_aim_reads_keypoint_differences_and_is_trained_by_its_own_loss_only(monkeypatch):
+    import rcmact_cli.policy.modeling as M
+
+    cfg = dataclasses.replace(TINY, keypoints=4, aim_aux=1.0)
+    torch.manual_seed(0)
+    m = ACTModel(cfg, 5, 5, 2)
+    q, img, a, pad = batch(cfg)
+    pred, mu, logvar, aim = m(q, img, a, pad, return_aim=True)
+    assert aim.shape == (3, 2) and len(m(q, img, a, pad)) == 3
+    # the policy's loss does not reach the aim head (its token reads a detached estimate) ...
+    act_loss(pred, a, pad, mu, logvar)["loss"].backward(retain_graph=True)
+    assert m.aim_head.weight.grad is None and m.aim_proj.weight.grad.abs().sum() > 0
+    # ... the auxiliary loss does, down to the keypoint detector
+    m.keypoint_logits.weight.grad = None
+    aim.pow(2).sum().backward()
+    assert m.aim_head.weight.grad.abs().sum() > 0 and m.keypoint_logits.weight.grad.abs().sum() > 0
+    # a shift of every keypoint alike leaves the aim unchanged; moving keypoint 0 alone does not
+    m.eval()
+    real = M.spatial_softmax
+
+    def aim_with(offset):
+        monkeypatch.setattr(M, "spatial_softmax", lambda lg, t: real(lg, t) + offset)
+        with torch.no_grad():
+            return m(q, img, return_aim=True)[3]
+
+    base = aim_with(torch.zeros(2))
+    assert torch.allclose(base, aim_with(torch.tensor([0.2, -0.1])), atol=1e-6)
+    first = torch.zeros(4, 2)
+    first[0] = torch.tensor([0.2, 0.0])
+    assert not torch.allclose(base, aim_with(first), atol=1e-4)
+    with pytest.raises(ConfigError, match="aim-aux"):
+        dataclasses.replace(TINY, keypoints=1, aim_aux=1.0)

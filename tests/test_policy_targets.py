@@ -209,3 +209,33 @@ def test_cli_train_takes_centred_keypoints_without_the_pooled_token(tmp_path):
     r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "bad"), "--steps", "2",
                                  "--keypoint-frame", "world"])
     assert r.exit_code != 0 and "keypoint" in r.output
+
+
+def test_aim_labels_are_the_offset_to_the_grasp_point_before_the_closure(tmp_path):
+    paths = sorted(make_episodes(tmp_path / "eps", n=2, rows=30).glob("*.h5"))
+    eps = [D.load_episode(D.read_episode_info(p), TINY.image_size, tmp_path / "cache") for p in paths]
+    stats = D.compute_stats(eps, chunk=5, action_mode="relative-xy")
+    ds = D.ChunkDataset(eps, 5, stats, "relative-xy")
+    b = ds.batch(np.arange(len(ds)))
+    q_std = np.asarray(stats["qpos_std"])[:2]
+    rows = 0
+    for e in eps:
+        g = int(np.flatnonzero(e.action[:, 4] > 0.5)[0])  # by hand: the first closing command
+        want = (e.action[g, :2] - e.qpos[:, :2]) / q_std  # (T, 2)
+        got, valid = b["aim"][rows:rows + len(e)], b["aim_valid"][rows:rows + len(e)]
+        assert valid[:g].all() and not valid[g:].any()
+        assert np.allclose(got[:g], want[:g], atol=1e-5) and not got[g:].any()
+        rows += len(e)
+
+
+def test_training_with_the_aim_learns_it_and_the_cli_stores_it(tmp_path):
+    eps = make_episodes(tmp_path / "eps", n=4, rows=40, ring_px=3.0, tip_px=1.5)  # ring and tip in view
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "ok"), "--chunk", "8", "--steps", "300", "--lr", "1e-3",
+                                 "--image-size", "32x24", "--keypoints", "4", "--aim-aux", "1",
+                                 "--val-fraction", "0", "--json"])
+    assert r.exit_code == 0, r.output
+    cfg = load_checkpoint(tmp_path / "ok" / "checkpoints" / "last.pt")["policy_config"]
+    assert cfg["aim_aux"] == 1.0
+    aims = [json.loads(line)["aim"] for line in (tmp_path / "ok" / "metrics.jsonl").read_text().splitlines()
+            if "aim" in line]
+    assert len(aims) >= 6 and np.mean(aims[-3:]) < 0.5 * np.mean(aims[:3]), aims

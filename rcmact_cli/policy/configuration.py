@@ -50,6 +50,11 @@ class PolicyConfig:
                                        "are kept).")
     pooled_token: bool = doc(True, "With keypoints, add one token per camera of the mean-pooled final map (a "
                                    "summary of the whole view); False leaves the keypoints alone.")
+    aim_aux: float = doc(0.0, "Weight of an auxiliary 'aim' loss (0 = off): keypoints 0 and 1 of each camera, "
+                              "through one linear map of their stereo difference, must give the offset from the "
+                              "tip to the episode's grasp point (the tip's place at the demo's first closure, "
+                              "normalised by the state std) on every row before it; the estimate enters the "
+                              "encoder as one more token. The labels come from the demos' own kinematics.")
     # --- transformer
     dim_model: int = doc(128, "Transformer width.")
     n_heads: int = doc(4, "Attention heads.")
@@ -115,6 +120,8 @@ class PolicyConfig:
         if not self.keypoints and (self.keypoint_frame != "image" or not self.pooled_token):
             raise ConfigError("keypoint_frame", self.keypoint_frame,
                               "keypoint_frame and pooled_token apply only with keypoints > 0")
+        if self.aim_aux < 0 or (self.aim_aux > 0 and self.keypoints < 2):
+            raise ConfigError("aim_aux", self.aim_aux, "must be >= 0, and needs keypoints >= 2")
         allowed = (4, 8, 16) if self.backbone == "small" else (32,)
         if self.backbone_stride not in allowed:
             raise ConfigError("backbone_stride", self.backbone_stride,

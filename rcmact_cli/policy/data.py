@@ -22,6 +22,7 @@ from rcmact_cli.core.errors import InputError
 from rcmact_cli.core.images import resize
 
 STD_MIN = 1e-2  # std clip of the original ACT (act.md section 1): near-constant axes stay finite
+GRIP_CLOSED = 0.5  # a grasp keyframe: the first row whose gripper command exceeds this
 INPUT_FORMATS = (F.SYNCED_FORMAT, F.CALIBRATED_FORMAT)
 
 
@@ -111,6 +112,12 @@ def method_name(infos: Sequence[EpisodeInfo]) -> str:
     """The paper's name of the method these inputs make (Table I)."""
     base = "RCM-ACT" if infos[0].format == F.CALIBRATED_FORMAT else "ACT"
     return base if all(e.resampled for e in infos) else f"{base} w/o resample"
+
+
+def grasp_frame(gripper: np.ndarray) -> int | None:
+    """The first frame the gripper command closes (> 0.5), None if it never does."""
+    idx = np.flatnonzero(np.asarray(gripper) > GRIP_CLOSED)
+    return int(idx[0]) if len(idx) else None
 
 
 # --- frame cache -----------------------------------------------------------------------------
@@ -256,6 +263,9 @@ class ChunkDataset:
         self.episodes, self.chunk, self.action_mode = list(episodes), chunk, action_mode
         self.q_mean, self.q_std = np.asarray(stats["qpos_mean"]), np.asarray(stats["qpos_std"])
         self.a_mean, self.a_std = np.asarray(stats["action_mean"]), np.asarray(stats["action_std"])
+        # Each episode's grasp point: the commanded tip place at its first closure (None: never closes).
+        self.grasp_row = [grasp_frame(e.action[:, -1]) for e in self.episodes]
+        self.grasp = [None if g is None else e.action[g, :2] for e, g in zip(self.episodes, self.grasp_row)]
         self.index = np.concatenate([np.stack([np.full(len(e), i), np.arange(len(e))], 1)
                                      for i, e in enumerate(self.episodes)]) if self.episodes else np.zeros((0, 2), int)
 
@@ -263,7 +273,9 @@ class ChunkDataset:
         return len(self.index)
 
     def batch(self, indices: Sequence[int]) -> dict[str, np.ndarray]:
-        """qpos (B, S) f32, images (B, N, H, W, 3) u8, action (B, K, A) f32, is_pad (B, K) bool."""
+        """qpos (B, S) f32, images (B, N, H, W, 3) u8, action (B, K, A) f32, is_pad (B, K) bool, and the
+        aim label: aim (B, 2) f32, the offset from the tip to the episode's grasp point over the state std
+        of x, y, with aim_valid (B,) bool, True on rows before the episode's first closure."""
         b, k = len(indices), self.chunk
         e0 = self.episodes[0]
         n_cam = len(e0.frames)
@@ -272,6 +284,8 @@ class ChunkDataset:
         images = np.empty((b, n_cam, h, w, 3), np.uint8)
         action = np.zeros((b, k, e0.action.shape[1]), np.float32)  # padded entries stay 0 (normalised mean)
         is_pad = np.ones((b, k), bool)
+        aim = np.zeros((b, 2), np.float32)
+        aim_valid = np.zeros(b, bool)
         for j, s in enumerate(indices):
             ei, t = self.index[s]
             e = self.episodes[ei]
@@ -281,4 +295,8 @@ class ChunkDataset:
             a = to_targets(e.action[t:t + k][None], e.qpos[t][None], self.action_mode)[0]  # (k', A), k' <= k
             action[j, :len(a)] = (a - self.a_mean) / self.a_std
             is_pad[j, :len(a)] = False
-        return {"qpos": qpos, "images": images, "action": action, "is_pad": is_pad}
+            if self.grasp[ei] is not None and t < self.grasp_row[ei]:
+                aim[j] = (self.grasp[ei] - e.qpos[t, :2]) / self.q_std[:2]
+                aim_valid[j] = True
+        return {"qpos": qpos, "images": images, "action": action, "is_pad": is_pad, "aim": aim,
+                "aim_valid": aim_valid}

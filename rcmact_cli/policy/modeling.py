@@ -263,6 +263,12 @@ class ACTModel(nn.Module):
             self.keypoint_temperature = nn.Parameter(torch.ones(()))
             self.keypoint_proj = nn.Linear(2, d)
             self.keypoint_embed = nn.Embedding(cfg.keypoints + 1, d)  # which keypoint; last = pooled token
+        if cfg.aim_aux > 0:
+            # the tip-to-grasp-point offset from keypoint 0 minus keypoint 1 of every camera (a
+            # difference: a shift of the whole scene in the frames leaves it unchanged), and its token
+            self.aim_head = nn.Linear(2 * n_cameras, 2)
+            self.aim_proj = nn.Linear(2, d)
+            self.aim_pos = nn.Embedding(1, d)
         self.camera_embed = nn.Embedding(n_cameras, d)
         self.latent_proj = nn.Linear(cfg.latent_dim, d)
         self.state_proj = nn.Linear(state_dim, d)
@@ -298,8 +304,9 @@ class ACTModel(nn.Module):
         self.register_buffer("state_keep", keep, persistent=False)
         self.mask_state = bool((keep == 0).any())
 
-    def image_tokens(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Backbone features of every camera as tokens, with their positions."""
+    def image_tokens(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Backbone features of every camera as tokens, with their positions, and the keypoints'
+        image coordinates (B, N, K, 2) (None with grid tokens)."""
         b, n, h_img, w_img, _ = images.shape  # (B, N, H, W, 3) uint8 or float in 0..255
         x = images.reshape(b * n, h_img, w_img, 3).permute(0, 3, 1, 2).float() / 255.0  # (B*N, 3, H, W)
         x = (x - self.image_mean) / self.image_std
@@ -311,7 +318,7 @@ class ACTModel(nn.Module):
         if (h, w) not in self._pos_cache:
             self._pos_cache[(h, w)] = sine_2d(h, w, d).to(f.device)
         pos = self._pos_cache[(h, w)][None] + self.camera_embed.weight[:, None, :]  # (N, h*w, D)
-        return tokens, pos.reshape(1, n * h * w, d)  # (B, N*h*w, D), (1, N*h*w, D)
+        return tokens, pos.reshape(1, n * h * w, d), None  # (B, N*h*w, D), (1, N*h*w, D)
 
     def keypoint_tokens(self, x: torch.Tensor, b: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
         """K keypoint tokens (content = projected (x, y)) and one pooled token per camera."""
@@ -319,7 +326,8 @@ class ACTModel(nn.Module):
             final, mid = self.backbone.forward_with_mid(x)  # (B*N, C, h, w), (B*N, C_mid, H/4, W/4)
         else:
             mid = self.backbone.body[:2](x)  # (B*N, C_mid, H/4, W/4): the deeper stages feed only the pooled token
-        kp = spatial_softmax(self.keypoint_logits(mid), self.keypoint_temperature)  # (B*N, K, 2)
+        kp_img = spatial_softmax(self.keypoint_logits(mid), self.keypoint_temperature)  # (B*N, K, 2)
+        kp = kp_img
         if self.cfg.keypoint_frame == "centred":
             k = kp.shape[1]
             kp = kp.reshape(b, n * k, 2)
@@ -330,7 +338,12 @@ class ACTModel(nn.Module):
             tokens = torch.cat([tokens, pooled], dim=1)  # (B*N, K+1, D)
         t, d = tokens.shape[1], tokens.shape[2]
         pos = self.keypoint_embed.weight[None, :t] + self.camera_embed.weight[:, None, :]  # (N, T, D)
-        return tokens.reshape(b, n * t, d), pos.reshape(1, n * t, d)  # (B, N*T, D), (1, N*T, D)
+        return (tokens.reshape(b, n * t, d), pos.reshape(1, n * t, d),  # (B, N*T, D), (1, N*T, D)
+                kp_img.reshape(b, n, -1, 2))  # (B, N, K, 2)
+
+    def aim(self, kp: torch.Tensor) -> torch.Tensor:
+        """The tip-to-grasp-point offset (B, 2), in state-normalised units, from keypoints (B, N, K, 2)."""
+        return self.aim_head((kp[:, :, 0] - kp[:, :, 1]).flatten(1))  # (B, 2*N) -> (B, 2)
 
     def encode_latent(self, qpos: torch.Tensor, actions: torch.Tensor,
                       is_pad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -347,8 +360,9 @@ class ACTModel(nn.Module):
         return stats.chunk(2, dim=1)  # (B, L), (B, L)
 
     def forward(self, qpos: torch.Tensor, images: torch.Tensor, actions: torch.Tensor | None = None,
-                is_pad: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-        """Predict the chunk (B, K, A); with `actions` (training) also return mu, logvar of z."""
+                is_pad: torch.Tensor | None = None, return_aim: bool = False) -> tuple[torch.Tensor | None, ...]:
+        """Predict the chunk (B, K, A); with `actions` (training) also return mu, logvar of z; with
+        `return_aim` (and aim_aux > 0) also the aim estimate (B, 2) that the auxiliary loss trains."""
         b = qpos.shape[0]  # qpos (B, A_state), images (B, N, H, W, 3), actions (B, K, A)
         if self.mask_state:
             qpos = qpos * self.state_keep  # (B, A_state), the entries left out (gripper, roll, x-y) zeroed
@@ -360,7 +374,13 @@ class ACTModel(nn.Module):
         else:
             mu = logvar = None
             z = qpos.new_zeros(b, self.cfg.latent_dim)  # z = 0 at inference (ACT)
-        img, img_pos = self.image_tokens(images)
+        img, img_pos, kp = self.image_tokens(images)
+        aim = None
+        if self.cfg.aim_aux > 0:
+            aim = self.aim(kp)  # (B, 2)
+            # The token reads the estimate without training it: only the auxiliary loss shapes the aim.
+            img = torch.cat([self.aim_proj(aim.detach())[:, None], img], dim=1)  # (B, 1 + N*T, D)
+            img_pos = torch.cat([self.aim_pos.weight[None], img_pos], dim=1)
         x = torch.cat([self.latent_proj(z)[:, None], self.state_proj(qpos)[:, None], img], dim=1)  # (B, S, D)
         pos = torch.cat([self.token_pos.weight[None], img_pos], dim=1)  # (1, S, D)
         for layer in self.encoder_layers:
@@ -369,7 +389,8 @@ class ACTModel(nn.Module):
         y = torch.zeros(b, self.cfg.chunk, self.cfg.dim_model, device=qpos.device)  # (B, K, D)
         for i, layer in enumerate(self.decoder_layers):  # every layer, output of the last one is used
             y = layer(y, query_pos, x, pos, zero_input=i == 0)
-        return self.action_head(self.decoder_norm(y)), mu, logvar  # (B, K, A)
+        out = self.action_head(self.decoder_norm(y))  # (B, K, A)
+        return (out, mu, logvar, aim) if return_aim else (out, mu, logvar)
 
 
 def act_loss(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor, mu: torch.Tensor | None,

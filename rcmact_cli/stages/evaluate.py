@@ -32,10 +32,10 @@ import numpy as np
 from rcmact_cli.core import formats as F
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
 from rcmact_cli.core.errors import ConfigError, InputError
+from rcmact_cli.policy.data import grasp_frame
 from rcmact_cli.stages.rollout import CHECKPOINTS, INDEX, ROLLOUTS_FORMAT, WEIGHTINGS, read_run
 
 STAGE = "evaluate"
-GRIP_CLOSED = 0.5
 REACH_MAX_Z_MM = 1.5
 METRICS = ("mse", "grasp_deviation_mm", "grasp_deviation_xy_mm", "grasp_deviation_z_mm",
            "grasping_latency_frames")
@@ -81,12 +81,6 @@ def stats(values: list[Optional[float]]) -> dict[str, Any]:
     return {"mean": float(v.mean()), "median": float(np.median(v)), "std": float(v.std()),
             "min": float(v.min()), "max": float(v.max()), "n": int(len(v)),
             "q1": float(np.percentile(v, 25)), "q3": float(np.percentile(v, 75))}
-
-
-def grasp_frame(gripper: np.ndarray) -> Optional[int]:
-    """The first frame the gripper command closes (> 0.5), None if it never does."""
-    idx = np.flatnonzero(np.asarray(gripper) > GRIP_CLOSED)
-    return int(idx[0]) if len(idx) else None
 
 
 def episode_metrics(pred: np.ndarray, expert: np.ndarray, a_std: np.ndarray) -> dict[str, Any]:

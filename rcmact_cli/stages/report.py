@@ -33,13 +33,13 @@ from rcmact_cli.core import formats as F
 from rcmact_cli.core import geometry as G
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default, to_jsonable
 from rcmact_cli.core.errors import ConfigError, InputError
+from rcmact_cli.policy.data import grasp_frame
 from rcmact_cli.report import formats as RF
 
 STAGE = "report"
 FORMAT = "rcmact-report"
 RUN_FORMAT = "rcmact-train-run"
 OFFLINE_FORMAT, DEPLOYMENT_FORMAT = "rcmact-eval-offline", "rcmact-eval-deployment"
-GRIP_CLOSED = 0.5  # an expert grasp keyframe: the first row whose gripper action exceeds this
 CALIBRATION_SUMMARY = "calibration.json"
 FAILURES_FILE = "failures.json"
 
@@ -143,15 +143,15 @@ def read_calibrated_episode(path: Path) -> Optional[dict[str, Any]]:
             out["all_residual_mm"] = [float(np.linalg.norm(G.apply(R, d, ref[i]) - meas[i]))
                                       for i in sorted(set(meas) & set(ref))]
         action = f[F.S_ACTION][()]
-        closed = np.flatnonzero(action[:, 4] > GRIP_CLOSED)
+        first = grasp_frame(action[:, 4])
         out["grasp_keyframe"], out["keyframe_relative_to"] = None, None
-        if len(closed):
-            kf = action[closed[0], :3]
+        if first is not None:
+            kf = action[first, :3]
             # Where the simulator recorded the ring, the keyframe is taken relative to it: the
             # rings lie somewhere new each episode, and the spread that matters is the grasp's.
             if "truth/rings/black/pos" in f and "truth/t_ns" in f and F.S_T_NS in f:
                 tt = f["truth/t_ns"][()]
-                j = min(int(np.searchsorted(tt, f[F.S_T_NS][closed[0]])), len(tt) - 1)
+                j = min(int(np.searchsorted(tt, f[F.S_T_NS][first])), len(tt) - 1)
                 kf = kf - f["truth/rings/black/pos"][j]
                 out["keyframe_relative_to"] = "black ring centre"
             out["grasp_keyframe"] = kf.tolist()

@@ -155,6 +155,12 @@ def batch_indices(step: int, n: int, batch: int, seed: int) -> np.ndarray:
     return perm[j * batch:(j + 1) * batch]
 
 
+def aim_loss(aim: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Mean squared aim error (B, 2) over the valid rows; 0 when none is valid."""
+    v = valid.to(aim.dtype)[:, None]  # (B, 1)
+    return (((aim - target) ** 2) * v).sum() / (2 * v.sum()).clamp(min=1.0)
+
+
 def to_tensors(b: dict[str, np.ndarray], device: torch.device) -> dict[str, torch.Tensor]:
     return {k: torch.from_numpy(v).to(device, non_blocking=True) for k, v in b.items()}
 
@@ -281,9 +287,12 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
         if cfg.state_noise > 0:  # drawn after the step's seed: resume stays exact
             q_in = q_in + cfg.state_noise * torch.randn_like(q_in)  # (B, S)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
-            pred, mu, logvar = net(q_in, b["images"], b["action"], b["is_pad"])  # (B, K, A)
+            pred, mu, logvar, aim = net(q_in, b["images"], b["action"], b["is_pad"], return_aim=True)  # (B, K, A)
         losses = act_loss(pred.float(), b["action"], b["is_pad"], mu.float(), logvar.float(), cfg.loss,
                           cfg.kl_weight)
+        if aim is not None:  # the auxiliary aim loss over the rows before each episode's grasp
+            losses["aim"] = aim_loss(aim.float(), b["aim"], b["aim_valid"])
+            losses["loss"] = losses["loss"] + cfg.aim_aux * losses["aim"]
         opt.zero_grad(set_to_none=True)
         losses["loss"].backward()
         if cfg.grad_clip > 0:
@@ -303,7 +312,8 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
                 append_metrics(out / "metrics.jsonl", {
                     "step": done, "epoch": done / per_epoch, "loss": loss_val, "recon": float(losses["recon"].detach()),
                     "kl": float(losses["kl"].detach()), "lr": sched.get_last_lr()[0], "samples_per_s": sps,
-                    "data_s": data_s, "model_s": model_s})
+                    "data_s": data_s, "model_s": model_s,
+                    **({"aim": float(losses["aim"].detach())} if "aim" in losses else {})})
             window_t, window_n, data_s, model_s = now, 0, 0.0, 0.0
         if done % config.eval_every == 0 or done == total:
             val = validate(deployable, val_ds, val_idx, cfg, device) if val_ds else loss_val
