@@ -323,7 +323,7 @@ def test_keypoint_options_are_validated():
         dataclasses.replace(TINY, keypoints=0, pooled_token=False)
 
 
-def test_the_aim_reads_keypoint_differences_and_is_trained_by_its_own_loss_only(monkeypatch):
+def test_the_aim_reads_keypoints_0_and_1_undoes_the_shift_and_is_trained_by_its_own_loss_only(monkeypatch):
     import rcmact_cli.policy.modeling as M
 
     cfg = dataclasses.replace(TINY, keypoints=4, aim_aux=1.0)
@@ -331,27 +331,31 @@ def test_the_aim_reads_keypoint_differences_and_is_trained_by_its_own_loss_only(
     m = ACTModel(cfg, 5, 5, 2)
     q, img, a, pad = batch(cfg)
     pred, mu, logvar, aim = m(q, img, a, pad, return_aim=True)
-    assert aim.shape == (3, 2) and len(m(q, img, a, pad)) == 3
-    # the policy's loss does not reach the aim head (its token reads a detached estimate) ...
+    assert aim.shape == (3, 2, 2) and len(m(q, img, a, pad)) == 3  # (B, tip/grasp, x/y)
+    # the policy's loss does not reach the aim map (its token reads a detached offset) ...
     act_loss(pred, a, pad, mu, logvar)["loss"].backward(retain_graph=True)
-    assert m.aim_head.weight.grad is None and m.aim_proj.weight.grad.abs().sum() > 0
+    assert m.aim_map.weight.grad is None and m.aim_proj.weight.grad.abs().sum() > 0
     # ... the auxiliary loss does, down to the keypoint detector
     m.keypoint_logits.weight.grad = None
     aim.pow(2).sum().backward()
-    assert m.aim_head.weight.grad.abs().sum() > 0 and m.keypoint_logits.weight.grad.abs().sum() > 0
-    # a shift of every keypoint alike leaves the aim unchanged; moving keypoint 0 alone does not
+    assert m.aim_map.weight.grad.abs().sum() > 0 and m.keypoint_logits.weight.grad.abs().sum() > 0
     m.eval()
     real = M.spatial_softmax
 
-    def aim_with(offset):
+    def aim_with(offset, shift=None):
         monkeypatch.setattr(M, "spatial_softmax", lambda lg, t: real(lg, t) + offset)
         with torch.no_grad():
-            return m(q, img, return_aim=True)[3]
+            return m(q, img, return_aim=True, shift=shift)[3]
 
     base = aim_with(torch.zeros(2))
-    assert torch.allclose(base, aim_with(torch.tensor([0.2, -0.1])), atol=1e-6)
-    first = torch.zeros(4, 2)
-    first[0] = torch.tensor([0.2, 0.0])
-    assert not torch.allclose(base, aim_with(first), atol=1e-4)
+    # content moved right by 4 px in every view: keypoints move by 4 px (the map spans cell centres,
+    # stride 4: 2 / (w - 1) per cell) and the given shift undoes it exactly
+    w_mid = cfg.image_width // 4
+    moved = torch.tensor([2.0 / (w_mid - 1), 0.0])
+    shift = torch.tensor([4.0, 0.0]).expand(3, 2, 2)
+    assert torch.allclose(base, aim_with(moved, shift), atol=1e-5)
+    assert not torch.allclose(base, aim_with(moved), atol=1e-4)
+    # the offset (grasp point - tip) is unchanged by a common move of both keypoints
+    assert torch.allclose(base[:, 1] - base[:, 0], (lambda x: x[:, 1] - x[:, 0])(aim_with(moved)), atol=1e-5)
     with pytest.raises(ConfigError, match="aim-aux"):
         dataclasses.replace(TINY, keypoints=1, aim_aux=1.0)

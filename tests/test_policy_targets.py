@@ -61,6 +61,11 @@ def test_shift_images_moves_content_with_edge_padding_and_is_seeded():
             ys, xs = np.nonzero(out[0, c, :, :, 0])
             k = c if independent else 0
             assert (ys[0], xs[0]) == (4 + 2 - dy[0, k], 5 + 2 - dx[0, k])  # moved by up to 2 px
+        same, shift = D.shift_images(img, 2, np.random.default_rng(5), independent, return_shift=True)
+        assert np.array_equal(same, out) and shift.shape == (1, 2, 2)
+        for c in range(2):  # the content's move (+x right, +y down), what the aim undoes
+            ys, xs = np.nonzero(out[0, c, :, :, 0])
+            assert (xs[0] - 5, ys[0] - 4) == tuple(shift[0, c])
     shared = D.shift_images(np.repeat(img, 20, axis=0), 2, np.random.default_rng(1))
     assert np.array_equal(shared[:, 0], shared[:, 1])  # both views alike: disparity kept
     assert len({tuple(np.argwhere(f[:, :, 0])[0]) for f in shared[:, 0]}) > 1
@@ -211,7 +216,7 @@ def test_cli_train_takes_centred_keypoints_without_the_pooled_token(tmp_path):
     assert r.exit_code != 0 and "keypoint" in r.output
 
 
-def test_aim_labels_are_the_offset_to_the_grasp_point_before_the_closure(tmp_path):
+def test_aim_labels_are_the_grasp_point_on_the_rows_before_the_closure(tmp_path):
     paths = sorted(make_episodes(tmp_path / "eps", n=2, rows=30).glob("*.h5"))
     eps = [D.load_episode(D.read_episode_info(p), TINY.image_size, tmp_path / "cache") for p in paths]
     stats = D.compute_stats(eps, chunk=5, action_mode="relative-xy")
@@ -221,16 +226,16 @@ def test_aim_labels_are_the_offset_to_the_grasp_point_before_the_closure(tmp_pat
     rows = 0
     for e in eps:
         g = int(np.flatnonzero(e.action[:, 4] > 0.5)[0])  # by hand: the first closing command
-        want = (e.action[g, :2] - e.qpos[:, :2]) / q_std  # (T, 2)
+        want = (e.action[g, :2] - np.asarray(stats["qpos_mean"])[:2]) / q_std  # (2,)
         got, valid = b["aim"][rows:rows + len(e)], b["aim_valid"][rows:rows + len(e)]
         assert valid[:g].all() and not valid[g:].any()
-        assert np.allclose(got[:g], want[:g], atol=1e-5) and not got[g:].any()
+        assert np.allclose(got[:g], want, atol=1e-5) and not got[g:].any()
         rows += len(e)
 
 
 def test_training_with_the_aim_learns_it_and_the_cli_stores_it(tmp_path):
     eps = make_episodes(tmp_path / "eps", n=4, rows=40, ring_px=3.0, tip_px=1.5)  # ring and tip in view
-    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "ok"), "--chunk", "8", "--steps", "300", "--lr", "1e-3",
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "ok"), "--chunk", "8", "--steps", "600", "--lr", "1e-3",
                                  "--image-size", "32x24", "--keypoints", "4", "--aim-aux", "1",
                                  "--val-fraction", "0", "--json"])
     assert r.exit_code == 0, r.output
@@ -238,4 +243,4 @@ def test_training_with_the_aim_learns_it_and_the_cli_stores_it(tmp_path):
     assert cfg["aim_aux"] == 1.0
     aims = [json.loads(line)["aim"] for line in (tmp_path / "ok" / "metrics.jsonl").read_text().splitlines()
             if "aim" in line]
-    assert len(aims) >= 6 and np.mean(aims[-3:]) < 0.5 * np.mean(aims[:3]), aims
+    assert len(aims) >= 20 and np.mean(aims[-3:]) < 0.75 * np.mean(aims[:3]), aims  # tip + grasp point

@@ -236,13 +236,14 @@ def compute_stats(episodes: Sequence[Episode], max_frames: int = 2000, chunk: in
 
 
 def shift_images(images: np.ndarray, max_px: int, rng: np.random.Generator,
-                 independent: bool = False) -> np.ndarray:
+                 independent: bool = False, return_shift: bool = False):
     """Translate each sample's frames (B, N, H, W, 3) by integers in [-max_px, max_px], replicating
     the edge. Shared (default): every camera of a sample moves alike, as the views of near-parallel
     microscope cameras do when the scene moves sideways, so stereo disparity (depth) is kept and
-    only the absolute in-plane place is spoiled. Independent: each camera moves on its own."""
+    only the absolute in-plane place is spoiled. Independent: each camera moves on its own.
+    With `return_shift`, also the content's move (B, N, 2) in pixels, (+x right, +y down)."""
     if max_px <= 0:
-        return images
+        return (images, np.zeros((*images.shape[:2], 2), np.float32)) if return_shift else images
     b, n, h, w, _ = images.shape
     padded = np.pad(images, ((0, 0), (0, 0), (max_px, max_px), (max_px, max_px), (0, 0)), mode="edge")
     dy, dx = rng.integers(0, 2 * max_px + 1, size=(2, b, n if independent else 1))
@@ -252,6 +253,8 @@ def shift_images(images: np.ndarray, max_px: int, rng: np.random.Generator,
     for i in range(b):
         for c in range(n):
             out[i, c] = padded[i, c, dy[i, c]:dy[i, c] + h, dx[i, c]:dx[i, c] + w]
+    if return_shift:
+        return out, np.stack([max_px - dx, max_px - dy], axis=-1).astype(np.float32)  # (B, N, 2)
     return out
 
 
@@ -274,8 +277,8 @@ class ChunkDataset:
 
     def batch(self, indices: Sequence[int]) -> dict[str, np.ndarray]:
         """qpos (B, S) f32, images (B, N, H, W, 3) u8, action (B, K, A) f32, is_pad (B, K) bool, and the
-        aim label: aim (B, 2) f32, the offset from the tip to the episode's grasp point over the state std
-        of x, y, with aim_valid (B,) bool, True on rows before the episode's first closure."""
+        aim label: aim (B, 2) f32, the episode's grasp point (the commanded x, y at its first closure)
+        normalised as the state's x, y, with aim_valid (B,) bool, True on rows before that closure."""
         b, k = len(indices), self.chunk
         e0 = self.episodes[0]
         n_cam = len(e0.frames)
@@ -296,7 +299,7 @@ class ChunkDataset:
             action[j, :len(a)] = (a - self.a_mean) / self.a_std
             is_pad[j, :len(a)] = False
             if self.grasp[ei] is not None and t < self.grasp_row[ei]:
-                aim[j] = (self.grasp[ei] - e.qpos[t, :2]) / self.q_std[:2]
+                aim[j] = (self.grasp[ei] - self.q_mean[:2]) / self.q_std[:2]
                 aim_valid[j] = True
         return {"qpos": qpos, "images": images, "action": action, "is_pad": is_pad, "aim": aim,
                 "aim_valid": aim_valid}

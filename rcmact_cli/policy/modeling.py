@@ -264,9 +264,11 @@ class ACTModel(nn.Module):
             self.keypoint_proj = nn.Linear(2, d)
             self.keypoint_embed = nn.Embedding(cfg.keypoints + 1, d)  # which keypoint; last = pooled token
         if cfg.aim_aux > 0:
-            # the tip-to-grasp-point offset from keypoint 0 minus keypoint 1 of every camera (a
-            # difference: a shift of the whole scene in the frames leaves it unchanged), and its token
-            self.aim_head = nn.Linear(2 * n_cameras, 2)
+            # Keypoint 0 of every camera -> the tip's x, y; keypoint 1 -> the grasp point's; one linear
+            # map from the stereo image coordinates for both (one camera geometry), a bias each. Their
+            # difference, the aim, enters the encoder as a token.
+            self.aim_map = nn.Linear(2 * n_cameras, 2, bias=False)
+            self.aim_bias = nn.Parameter(torch.zeros(2, 2))  # rows: tip, grasp point
             self.aim_proj = nn.Linear(2, d)
             self.aim_pos = nn.Embedding(1, d)
         self.camera_embed = nn.Embedding(n_cameras, d)
@@ -338,12 +340,22 @@ class ACTModel(nn.Module):
             tokens = torch.cat([tokens, pooled], dim=1)  # (B*N, K+1, D)
         t, d = tokens.shape[1], tokens.shape[2]
         pos = self.keypoint_embed.weight[None, :t] + self.camera_embed.weight[:, None, :]  # (N, T, D)
+        # keypoints in units of the frame's width from its corner (cell centres of the stride-4 map)
+        h_mid, w_mid = mid.shape[-2:]
+        span = torch.tensor([(w_mid - 1) * x.shape[-1] / w_mid, (h_mid - 1) * x.shape[-2] / h_mid],
+                            device=kp_img.device) / x.shape[-1]
+        kp_frame = (kp_img + 1.0) / 2.0 * span  # (B*N, K, 2)
         return (tokens.reshape(b, n * t, d), pos.reshape(1, n * t, d),  # (B, N*T, D), (1, N*T, D)
-                kp_img.reshape(b, n, -1, 2))  # (B, N, K, 2)
+                kp_frame.reshape(b, n, -1, 2))  # (B, N, K, 2)
 
-    def aim(self, kp: torch.Tensor) -> torch.Tensor:
-        """The tip-to-grasp-point offset (B, 2), in state-normalised units, from keypoints (B, N, K, 2)."""
-        return self.aim_head((kp[:, :, 0] - kp[:, :, 1]).flatten(1))  # (B, 2*N) -> (B, 2)
+    def aim(self, kp: torch.Tensor, shift: torch.Tensor | None = None) -> torch.Tensor:
+        """The tip's and the grasp point's x, y (B, 2, 2), state-normalised, from keypoints 0 and 1
+        (B, N, K, 2) in frame widths; `shift` (B, N, 2), in pixels, is the training augmentation's
+        move of the frames' content, undone here so that the labels stay exact."""
+        if shift is not None:
+            kp = kp - (shift / self.cfg.image_width)[:, :, None, :]
+        pts = kp[:, :, :2].transpose(1, 2).flatten(2)  # (B, 2, 2N): keypoints 0 and 1, every camera
+        return self.aim_map(pts) + self.aim_bias  # (B, 2, 2)
 
     def encode_latent(self, qpos: torch.Tensor, actions: torch.Tensor,
                       is_pad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -360,9 +372,11 @@ class ACTModel(nn.Module):
         return stats.chunk(2, dim=1)  # (B, L), (B, L)
 
     def forward(self, qpos: torch.Tensor, images: torch.Tensor, actions: torch.Tensor | None = None,
-                is_pad: torch.Tensor | None = None, return_aim: bool = False) -> tuple[torch.Tensor | None, ...]:
+                is_pad: torch.Tensor | None = None, return_aim: bool = False,
+                shift: torch.Tensor | None = None) -> tuple[torch.Tensor | None, ...]:
         """Predict the chunk (B, K, A); with `actions` (training) also return mu, logvar of z; with
-        `return_aim` (and aim_aux > 0) also the aim estimate (B, 2) that the auxiliary loss trains."""
+        `return_aim` also the tip and grasp point estimates (B, 2, 2) the auxiliary loss trains
+        (None with aim_aux = 0); `shift` (B, N, 2) is the frames' augmentation shift in pixels."""
         b = qpos.shape[0]  # qpos (B, A_state), images (B, N, H, W, 3), actions (B, K, A)
         if self.mask_state:
             qpos = qpos * self.state_keep  # (B, A_state), the entries left out (gripper, roll, x-y) zeroed
@@ -377,9 +391,10 @@ class ACTModel(nn.Module):
         img, img_pos, kp = self.image_tokens(images)
         aim = None
         if self.cfg.aim_aux > 0:
-            aim = self.aim(kp)  # (B, 2)
-            # The token reads the estimate without training it: only the auxiliary loss shapes the aim.
-            img = torch.cat([self.aim_proj(aim.detach())[:, None], img], dim=1)  # (B, 1 + N*T, D)
+            aim = self.aim(kp, shift)  # (B, 2, 2): tip, grasp point
+            # The token reads the offset without training it: only the auxiliary loss shapes the aim.
+            offset = (aim[:, 1] - aim[:, 0]).detach()  # (B, 2), unchanged by the shift
+            img = torch.cat([self.aim_proj(offset)[:, None], img], dim=1)  # (B, 1 + N*T, D)
             img_pos = torch.cat([self.aim_pos.weight[None], img_pos], dim=1)
         x = torch.cat([self.latent_proj(z)[:, None], self.state_proj(qpos)[:, None], img], dim=1)  # (B, S, D)
         pos = torch.cat([self.token_pos.weight[None], img_pos], dim=1)  # (1, S, D)

@@ -155,10 +155,12 @@ def batch_indices(step: int, n: int, batch: int, seed: int) -> np.ndarray:
     return perm[j * batch:(j + 1) * batch]
 
 
-def aim_loss(aim: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """Mean squared aim error (B, 2) over the valid rows; 0 when none is valid."""
+def aim_loss(aim: torch.Tensor, tip: torch.Tensor, grasp: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Mean squared error of the tip estimate aim[:, 0] (B, 2) against the state's x, y on every
+    row plus that of the grasp point estimate aim[:, 1] over the rows where `valid` (B,) holds."""
     v = valid.to(aim.dtype)[:, None]  # (B, 1)
-    return (((aim - target) ** 2) * v).sum() / (2 * v.sum()).clamp(min=1.0)
+    tip_err = ((aim[:, 0] - tip) ** 2).mean()
+    return tip_err + (((aim[:, 1] - grasp) ** 2) * v).sum() / (2 * v.sum()).clamp(min=1.0)
 
 
 def to_tensors(b: dict[str, np.ndarray], device: torch.device) -> dict[str, torch.Tensor]:
@@ -278,20 +280,21 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
         idx = idx[rank::world][:local]
         batch = train_ds.batch(idx)
         if cfg.image_shift:  # seeded by (seed, step, rank): resume stays exact
-            batch["images"] = D.shift_images(batch["images"], cfg.image_shift,
-                                             np.random.default_rng([config.seed, step, rank, 7]),
-                                             cfg.image_shift_independent)
+            batch["images"], batch["shift"] = D.shift_images(batch["images"], cfg.image_shift,
+                                                             np.random.default_rng([config.seed, step, rank, 7]),
+                                                             cfg.image_shift_independent, return_shift=True)
         b = to_tensors(batch, device)
         t1 = time.perf_counter()
         q_in = b["qpos"]
         if cfg.state_noise > 0:  # drawn after the step's seed: resume stays exact
             q_in = q_in + cfg.state_noise * torch.randn_like(q_in)  # (B, S)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
-            pred, mu, logvar, aim = net(q_in, b["images"], b["action"], b["is_pad"], return_aim=True)  # (B, K, A)
+            pred, mu, logvar, aim = net(q_in, b["images"], b["action"], b["is_pad"], return_aim=True,
+                                        shift=b.get("shift"))  # (B, K, A), (B, 2, 2) or None
         losses = act_loss(pred.float(), b["action"], b["is_pad"], mu.float(), logvar.float(), cfg.loss,
                           cfg.kl_weight)
-        if aim is not None:  # the auxiliary aim loss over the rows before each episode's grasp
-            losses["aim"] = aim_loss(aim.float(), b["aim"], b["aim_valid"])
+        if aim is not None:  # the auxiliary aim loss: the tip on every row, the grasp point before it
+            losses["aim"] = aim_loss(aim.float(), b["qpos"][:, :2], b["aim"], b["aim_valid"])
             losses["loss"] = losses["loss"] + cfg.aim_aux * losses["aim"]
         opt.zero_grad(set_to_none=True)
         losses["loss"].backward()
