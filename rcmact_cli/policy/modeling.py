@@ -308,7 +308,7 @@ class ACTModel(nn.Module):
 
     def image_tokens(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """Backbone features of every camera as tokens, with their positions, and the keypoints'
-        image coordinates (B, N, K, 2) (None with grid tokens)."""
+        places (B, N, K, 2) in pixels from the frame's centre (None with grid tokens)."""
         b, n, h_img, w_img, _ = images.shape  # (B, N, H, W, 3) uint8 or float in 0..255
         x = images.reshape(b * n, h_img, w_img, 3).permute(0, 3, 1, 2).float() / 255.0  # (B*N, 3, H, W)
         x = (x - self.image_mean) / self.image_std
@@ -340,21 +340,23 @@ class ACTModel(nn.Module):
             tokens = torch.cat([tokens, pooled], dim=1)  # (B*N, K+1, D)
         t, d = tokens.shape[1], tokens.shape[2]
         pos = self.keypoint_embed.weight[None, :t] + self.camera_embed.weight[:, None, :]  # (N, T, D)
-        # keypoints in units of the frame's width from its corner (cell centres of the stride-4 map)
+        # keypoints in pixels of the frame from its centre (the map's [-1, 1] spans its cell centres)
         h_mid, w_mid = mid.shape[-2:]
-        span = torch.tensor([(w_mid - 1) * x.shape[-1] / w_mid, (h_mid - 1) * x.shape[-2] / h_mid],
-                            device=kp_img.device) / x.shape[-1]
-        kp_frame = (kp_img + 1.0) / 2.0 * span  # (B*N, K, 2)
+        half = torch.tensor([(w_mid - 1) * x.shape[-1] / w_mid, (h_mid - 1) * x.shape[-2] / h_mid],
+                            device=kp_img.device) / 2.0
+        kp_frame = kp_img * half  # (B*N, K, 2)
         return (tokens.reshape(b, n * t, d), pos.reshape(1, n * t, d),  # (B, N*T, D), (1, N*T, D)
                 kp_frame.reshape(b, n, -1, 2))  # (B, N, K, 2)
 
     def aim(self, kp: torch.Tensor, shift: torch.Tensor | None = None) -> torch.Tensor:
         """The tip's and the grasp point's x, y (B, 2, 2), state-normalised, from keypoints 0 and 1
-        (B, N, K, 2) in frame widths; `shift` (B, N, 2), in pixels, is the training augmentation's
-        move of the frames' content, undone here so that the labels stay exact."""
+        (B, N, K, 2) in pixels from the frame's centre; `shift` (B, N, 2), in pixels, is the training
+        augmentation's move of the frames' content, undone here so that the labels stay exact."""
         if shift is not None:
-            kp = kp - (shift / self.cfg.image_width)[:, :, None, :]
-        pts = kp[:, :, :2].transpose(1, 2).flatten(2)  # (B, 2, 2N): keypoints 0 and 1, every camera
+            kp = kp - shift[:, :, None, :]
+        # In tens of pixels, the map's weights are O(1) (a pixel is ~0.1 mm, the state std ~1-2 mm):
+        # with frame widths as the unit they had to grow to ~5, which AdamW at 3e-4 takes ~10^4 steps.
+        pts = kp[:, :, :2].transpose(1, 2).flatten(2) / 10.0  # (B, 2, 2N): keypoints 0 and 1, every camera
         return self.aim_map(pts) + self.aim_bias  # (B, 2, 2)
 
     def encode_latent(self, qpos: torch.Tensor, actions: torch.Tensor,
