@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import sys
 from typing import Any, Iterable, Iterator, Sequence
 
@@ -14,8 +15,20 @@ from rich.table import Table
 
 from rcmact_cli.core.config import ProgressFn, to_jsonable
 
-console = Console(stderr=False, highlight=False)
-err_console = Console(stderr=True, highlight=False)
+# Piped or logged output (not a terminal, no COLUMNS) gets a wide page instead of rich's 80
+# columns, which squeezes the report's tables until numbers break across lines or are cut.
+LOG_WIDTH = 200
+
+
+def _width(stream: Any) -> int | None:
+    """None (rich detects the terminal, or reads COLUMNS) unless `stream` is a pipe or file."""
+    if os.environ.get("COLUMNS") or getattr(stream, "isatty", lambda: False)():
+        return None
+    return LOG_WIDTH
+
+
+console = Console(stderr=False, highlight=False, width=_width(sys.stdout))
+err_console = Console(stderr=True, highlight=False, width=_width(sys.stderr))
 
 
 def error(msg: str) -> None:

@@ -253,3 +253,32 @@ def test_cli(runs, tmp_path):
     r = runner.invoke(app, ["report", str(runs["offline_only"]), str(runs["deploy_only"])])
     assert r.exit_code == 2 and "no evaluation in common" in r.output
     assert len(r.output.strip().splitlines()) == 1
+
+
+def test_piped_output_gets_a_page_wide_enough_for_table_i(monkeypatch):
+    """Logged or piped output is not squeezed to rich's 80 columns, where Table I's numbers
+    break across lines; a terminal or COLUMNS keeps rich's own width."""
+    from rich.console import Console
+
+    from rcmact_cli import console as C
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    monkeypatch.delenv("COLUMNS", raising=False)
+    assert C._width(io.StringIO()) == C.LOG_WIDTH
+    assert C._width(Tty()) is None
+    monkeypatch.setenv("COLUMNS", "100")
+    assert C._width(io.StringIO()) is None
+    header = ["Method", "run", "grasp", "reach", "full-task", "MSE", "grasp dev mm", "dev xy mm",
+              "dev z mm", "latency frames", "completion s", "IQR s"]
+    row = ["RCM-ACT", "rcm-act", "9/20", "9/20", "9/20", 0.081, 0.658, 0.328, 0.558, 12.4, 18.0, 1.7]
+    out = io.StringIO()
+    Console(file=out, width=C.LOG_WIDTH).print(C.table("Table I", header, [row]))
+    text = out.getvalue()
+    for v in ("0.658", "0.328", "0.558", "12.400", "latency frames", "completion s"):
+        assert v in text
+    squeezed = io.StringIO()
+    Console(file=squeezed, width=80).print(C.table("Table I", header, [row]))
+    assert "0.658" not in squeezed.getvalue()  # what the wide page prevents
