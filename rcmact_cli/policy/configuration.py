@@ -50,11 +50,11 @@ class PolicyConfig:
                                        "are kept).")
     pooled_token: bool = doc(True, "With keypoints, add one token per camera of the mean-pooled final map (a "
                                    "summary of the whole view); False leaves the keypoints alone.")
-    aim_aux: float = doc(0.0, "Weight of an auxiliary 'aim' loss (0 = off): keypoints 0 and 1 of each camera, "
-                              "through one linear map of their stereo difference, must give the offset from the "
-                              "tip to the episode's grasp point (the tip's place at the demo's first closure, "
-                              "normalised by the state std) on every row before it; the estimate enters the "
-                              "encoder as one more token. The labels come from the demos' own kinematics.")
+    aim_aux: float = doc(0.0, "Weight of an auxiliary 'aim' loss (0 = off): one linear map of keypoint 0's stereo "
+                              "coordinates must give the tip's x, y (every row), and the same map of keypoint 1 "
+                              "the episode's grasp point (the commanded x, y at the demo's first closure, on the "
+                              "rows before it), both state-normalised; their difference enters the encoder as one "
+                              "more token. The labels come from the demos' own kinematics.")
     # --- transformer
     dim_model: int = doc(128, "Transformer width.")
     n_heads: int = doc(4, "Attention heads.")

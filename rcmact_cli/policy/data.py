@@ -236,7 +236,8 @@ def compute_stats(episodes: Sequence[Episode], max_frames: int = 2000, chunk: in
 
 
 def shift_images(images: np.ndarray, max_px: int, rng: np.random.Generator,
-                 independent: bool = False, return_shift: bool = False):
+                 independent: bool = False,
+                 return_shift: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Translate each sample's frames (B, N, H, W, 3) by integers in [-max_px, max_px], replicating
     the edge. Shared (default): every camera of a sample moves alike, as the views of near-parallel
     microscope cameras do when the scene moves sideways, so stereo disparity (depth) is kept and

@@ -322,8 +322,9 @@ class ACTModel(nn.Module):
         pos = self._pos_cache[(h, w)][None] + self.camera_embed.weight[:, None, :]  # (N, h*w, D)
         return tokens, pos.reshape(1, n * h * w, d), None  # (B, N*h*w, D), (1, N*h*w, D)
 
-    def keypoint_tokens(self, x: torch.Tensor, b: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """K keypoint tokens (content = projected (x, y)) and one pooled token per camera."""
+    def keypoint_tokens(self, x: torch.Tensor, b: int, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """K keypoint tokens (content = projected (x, y)) and, with pooled_token, one pooled token per
+        camera; their positions; the keypoints in pixels from the frame's centre (B, N, K, 2)."""
         if self.cfg.pooled_token:
             final, mid = self.backbone.forward_with_mid(x)  # (B*N, C, h, w), (B*N, C_mid, H/4, W/4)
         else:
