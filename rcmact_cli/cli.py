@@ -218,6 +218,7 @@ def simulate_demos(
     dart_noise: float = typer.Option(0.0, "--dart-noise", help=fh(SIM_DC, "dart_noise_mm")),
     dart_roll: float = typer.Option(0.0, "--dart-roll", help=fh(SIM_DC, "dart_roll_deg")),
     roll_follow: bool = typer.Option(False, "--roll-follow/--roll-fixed", help=fh(SIM_DC, "roll_follow")),
+    rim_follow: bool = typer.Option(False, "--rim-follow/--rim-fixed", help=fh(SIM_DC, "rim_follow")),
     grasp_spread: float = typer.Option(20.0, "--grasp-spread", help=fh(SIM_DC, "grasp_spread_deg")),
     json_out: bool = JSON_OPT,
 ) -> None:
@@ -227,7 +228,8 @@ def simulate_demos(
              image_width=w, image_height=h, encoding=encoding, jpeg_quality=jpeg_quality,
              camera_hz=camera_hz, rcm_translation_mm=rcm_translation,
              rcm_rotation_deg=rcm_rotation, drift=drift, dart_noise_mm=dart_noise,
-             dart_roll_deg=dart_roll, roll_follow=roll_follow, grasp_spread_deg=grasp_spread)
+             dart_roll_deg=dart_roll, roll_follow=roll_follow, rim_follow=rim_follow,
+             grasp_spread_deg=grasp_spread)
     with progress_bar(not json_out) as bar:
         res = simulate_stage.run(cfg, bar)
     if json_out:

@@ -273,6 +273,14 @@ def test_cli_simulate_demos(tmp_path):
         rec = F.read_provenance(f)["config"]
     assert rec["dart_noise_mm"] == 0.2 and rec["roll_follow"] is True  # the options are on record
     assert rec["grasp_spread_deg"] == 5.0
+    rim = CliRunner().invoke(app, ["simulate", "demos", "--episodes", "1", "--seed", "1", "--out", str(tmp_path / "rim"),
+                                   "--image-size", "32x24", "--camera-hz", "10", "--dart-noise", "0.2",
+                                   "--rim-follow", "--json"])
+    assert rim.exit_code == 0 and json.loads(rim.stdout)["episodes"][0]["success"], rim.output
+    with h5py.File(tmp_path / "rim" / "ep_000.h5") as f:
+        assert F.read_provenance(f)["config"]["rim_follow"] is True
+    both = CliRunner().invoke(app, ["simulate", "demos", "--rim-follow", "--roll-follow", "--out", str(tmp_path / "y")])
+    assert both.exit_code == 2 and "--roll-follow" in both.output and not (tmp_path / "y").exists()
     bad = CliRunner().invoke(app, ["simulate", "demos", "--episodes", "0", "--out", str(out)])
     assert bad.exit_code == 2 and "--episodes" in bad.output
     bad = CliRunner().invoke(app, ["simulate", "demos", "--grasp-spread", "95", "--out", str(tmp_path / "x")])
@@ -425,3 +433,83 @@ def test_roll_follow_demo_succeeds_and_is_unchanged_without_dart(env):
     closing = int(np.argmax(recs[0.3, True][:, 4] > 0))
     assert np.all(d[closing - 5:] == 0)  # ... and is the plan's again at and after the closure
     assert np.allclose(recs[0.3, True][:, [0, 1, 2, 4]], recs[0.3, False][:, [0, 1, 2, 4]])
+
+
+def test_rim_follow_moves_the_grasp_to_where_the_push_put_the_tip(env):
+    """A push along the rim before the DART fade becomes the grasp point; the executed path is kept."""
+    from rcmact_cli.sim.expert import ExpertConfig, follow_rim, grasp_plan, rim_grasp
+
+    env.reset(np.random.default_rng(11))
+    plan = grasp_plan(env, np.random.default_rng(0), ExpertConfig(roll_noise_deg=0.0))
+    G, bc, r, dt = plan["grasp_point"], env.ring_pose("black")[0], env.g.black.centre_radius, env.dt_ctrl
+    n, c0 = 200, 150
+    traj = np.tile(np.r_[G, plan["theta"], 0.0], (n, 1))
+    traj[c0:, 4] = 1.0  # closes at row c0
+    traj[c0 + 20:, :2] += [2.0, 1.0]  # then carries the ring away
+    i_f = c0 - int(round(1.0 / dt))
+    dphi = np.radians(15.0)
+    P = bc + r * np.array([np.cos(plan["phi"] + dphi), np.sin(plan["phi"] + dphi), 0.0])
+    off = np.zeros((n, 3))
+    off[:c0, :2] = P[:2] - G[:2]  # the push: 15 deg along the rim, held, faded only by DART's gate below
+    t_left = (c0 - np.arange(c0)) * dt
+    off[:c0] *= np.clip((t_left - 0.3) / 0.7, 0.0, 1.0)[:, None]
+    new, off2, s = follow_rim(env, traj, off, plan, bc, dt)
+    assert np.degrees(s) == pytest.approx(15.0, abs=1e-6)
+    G2, th2 = rim_grasp(env, bc, plan["phi"] + dphi, G[2])
+    assert np.allclose(new[c0, :2], G2[:2])  # the grasp there, with the roll radial there (jaws: period pi)
+    assert (new[c0, 3] - th2 + np.pi / 2) % np.pi - np.pi / 2 == pytest.approx(0.0, abs=1e-9)
+    assert np.allclose(new[-1, :2] - traj[-1, :2], G2[:2] - G[:2])  # the carry and drop move with it
+    ex_old, ex_new = traj[:, :3] + off, new[:, :3] + off2
+    assert np.allclose(ex_new[:i_f + 1], ex_old[:i_f + 1])  # the executed path is what DART made it ...
+    assert np.allclose(off2[c0 - 5:c0], 0.0, atol=1e-12)  # ... and meets the new grasp point without a push left
+    assert np.abs(np.diff(ex_new[:c0 + 1, :2], axis=0)).max() < 0.05  # no jump anywhere on the way
+    # no push: nothing changes; a push over the ring's centre: no azimuth to follow
+    same, off3, s0 = follow_rim(env, traj, np.zeros((n, 3)), plan, bc, dt)
+    assert s0 == 0.0 and np.array_equal(same, traj) and not off3.any()
+    centre = np.zeros((n, 3))
+    centre[:c0, :2] = bc[:2] - G[:2]
+    assert follow_rim(env, traj, centre, plan, bc, dt)[2] == 0.0
+    # a push far along the rim is held at the bound from the nominal point
+    P = bc + r * np.array([np.cos(plan["phi"] + 2.0), np.sin(plan["phi"] + 2.0), 0.0])
+    far = np.zeros((n, 3))
+    far[:c0, :2] = P[:2] - G[:2]
+    _, _, s_far = follow_rim(env, traj, far, plan, bc, dt, max_deg=45.0)
+    nominal = np.arctan2(bc[1] - env.port[1], bc[0] - env.port[0]) + np.pi / 2
+    total = np.degrees((plan["phi"] + s_far - nominal + np.pi) % (2 * np.pi) - np.pi)
+    assert total == pytest.approx(45.0, abs=1e-6)
+
+
+def test_rim_follow_demos_succeed_grasp_on_the_rim_and_change_nothing_without_dart(env):
+    from rcmact_cli.sim.expert import ExpertConfig
+    from rcmact_cli.sim.recorder import Recorder
+
+    recs, moved = {}, []
+    for noise, follow in ((0.0, False), (0.0, True), (0.3, True)):
+        rec = Recorder()
+        res = run_expert_episode(env, [7, 0], ExpertConfig(dart_noise_mm=noise, rim_follow=follow),
+                                 recorder=rec, render=False)
+        assert res["outcome"].success, (noise, follow, res["outcome"])
+        recs[noise, follow] = np.asarray(rec.command_q)
+    assert np.array_equal(recs[0.0, False], recs[0.0, True])  # on plan: nothing to follow
+    r = env.g.black.centre_radius
+    for i in range(1, 6):  # DART episodes: the expert grasps on the rim wherever it was pushed
+        rec = Recorder()
+        res = run_expert_episode(env, [7, i], ExpertConfig(dart_noise_mm=0.3, rim_follow=True),
+                                 recorder=rec, render=False)
+        assert res["outcome"].success, (i, res["outcome"])
+        q = np.asarray(rec.command_q)
+        c = int(np.argmax(q[:, 4] > 0))
+        G = (q[c, :3] - env.d0) @ env.R0  # the commanded grasp point, C0
+        plan = res["plan"]  # the plan before following: the ring's centre is r inward of its grasp point
+        bc = plan["grasp_point"] - r * np.array([np.cos(plan["phi"]), np.sin(plan["phi"]), 0.0])
+        assert np.linalg.norm(G[:2] - bc[:2]) == pytest.approx(r, abs=0.02)  # on the wire's centreline
+        moved.append(res["plan"]["rim_follow_deg"])
+    assert max(abs(m) for m in moved) > 3.0  # the pushes along the rim were taken up
+
+
+def test_rim_follow_and_roll_follow_do_not_combine(tmp_path):
+    from rcmact_cli.core.errors import ConfigError
+    from rcmact_cli.stages.simulate import DemosConfig
+
+    with pytest.raises(ConfigError, match="--rim-follow: cannot be combined with --roll-follow"):
+        DemosConfig(out=tmp_path, rim_follow=True, roll_follow=True)

@@ -47,6 +47,11 @@ class ExpertConfig:
                                    "one that closes radially at the tip's own azimuth around the ring, so "
                                    "with DART the demos show roll as a function of where the tip is. It "
                                    "equals the planned roll wherever the tip is on plan.")
+    rim_follow: bool = doc(False, "Grasp where DART's push has put the tip along the rim (as a surgeon takes "
+                                  "any rim point the jaws can close on radially): near the grasp the intended "
+                                  "tip turns about the ring to the executed tip's azimuth and the roll turns "
+                                  "with it; only the push across the rim and in depth is corrected, and the "
+                                  "drop point moves with the grasp point. Needs DART noise to change anything.")
     dart_tau_s: float = doc(0.5, "Correlation time of the DART offset (s; an Ornstein-Uhlenbeck process).")
 
 
@@ -116,6 +121,67 @@ def follow_roll(env, traj_c0: np.ndarray, offsets_c0: np.ndarray, plan: dict[str
         near = np.clip((np.linalg.norm(p) / rim - 0.5) / 0.25, 0.0, 1.0)
         out[i] = w[i] * near * np.clip(dth, -np.radians(max_deg), np.radians(max_deg))
     return out
+
+
+def follow_rim(env, traj_c0: np.ndarray, offsets_c0: np.ndarray, plan: dict[str, Any],
+               centre: np.ndarray, dt: float, ramp_mm: float = 1.0,
+               max_deg: float = 45.0) -> tuple[np.ndarray, np.ndarray, float]:
+    """Grasp where the DART push has put the tip along the rim: (traj, offsets, s), the target
+    trajectory (n, 5) and executed offsets (n, 3), both C0, rewritten, and the grasp point's
+    final move along the rim s (rad).
+
+    While the planned tip nears the grasp point (weight 1 over it, 0 at `ramp_mm` away in x-y),
+    the intended tip is turned about the ring's `centre` to the executed tip's azimuth, and the
+    roll with it, to the one that closes the jaws radially there; the executed path stays what
+    it was, so the offset left is the push across the rim and in depth, which the expert still
+    corrects. The turn is held from 1 s before the closure (where DART starts to fade), and
+    everything after, grasp, carry and drop, moves with the grasp point, so the ring is still
+    set down centred in the orange one. The grasp point stays within +-`max_deg` of the
+    nominal one (the rim point radial across the shaft). With no offset nothing changes.
+    """
+    traj, off = traj_c0.copy(), offsets_c0.copy()
+    closed = np.flatnonzero(traj[:, 4] > 0)
+    if len(closed) == 0:
+        return traj, off, 0.0
+    c0 = int(closed[0])
+    i_f = max(0, c0 - int(round(1.0 / dt)))  # the DART gate starts to fall here
+    G, phi = plan["grasp_point"], float(plan["phi"])
+    psi = np.arctan2(centre[1] - env.port[1], centre[0] - env.port[0])
+    dphi0 = (phi - psi - np.pi / 2 + np.pi) % (2 * np.pi) - np.pi  # the plan's own spread
+    lo, hi = -np.radians(max_deg) - dphi0, np.radians(max_deg) - dphi0
+    rim = env.g.black.centre_radius
+    _, th_plan = rim_grasp(env, centre, phi, G[2])
+
+    def turn(s: float) -> tuple[np.ndarray, float]:
+        """(2x2 rotation, roll change) for a move of s along the rim."""
+        _, th = rim_grasp(env, centre, phi + s, G[2])
+        return (np.array([[np.cos(s), -np.sin(s)], [np.sin(s), np.cos(s)]]),
+                (th - th_plan + np.pi / 2) % np.pi - np.pi / 2)
+
+    s = np.zeros(c0)
+    for i in range(i_f + 1):
+        w = np.clip(1.0 - np.linalg.norm(traj_c0[i, :2] - G[:2]) / ramp_mm, 0.0, 1.0)
+        p = G[:2] + offsets_c0[i, :2] - centre[:2]  # the push from the ring's centre (tremor is not followed)
+        near = np.clip((np.linalg.norm(p) / rim - 0.5) / 0.25, 0.0, 1.0)  # azimuth means nothing near the centre
+        if w * near > 0:
+            a = (np.arctan2(p[1], p[0]) - phi + np.pi) % (2 * np.pi) - np.pi
+            s[i] = w * near * np.clip(a, lo, hi)
+    s_f = float(s[i_f])
+    for i in range(i_f):
+        if s[i] != 0:
+            Rz, dth = turn(s[i])
+            new = centre[:2] + Rz @ (traj_c0[i, :2] - centre[:2])
+            off[i, :2] -= new - traj_c0[i, :2]  # executed tip unchanged
+            traj[i, :2], traj[i, 3] = new, traj_c0[i, 3] + dth
+    Rz, dth = turn(s_f)
+    dG = centre[:2] + Rz @ (G[:2] - centre[:2]) - G[:2]
+    traj[i_f:, :2] += dG
+    traj[i_f:, 3] += dth
+    # DART's own gate over the fade (dart_offsets): the push along the rim, now part of the plan,
+    # leaves the offset as the gate takes the rest of it away, so the executed tip is continuous.
+    for i in range(i_f, c0):
+        off[i, :2] -= dG * np.clip(((c0 - i) * dt - 0.3) / 0.7, 0.0, 1.0)
+    return traj, off, s_f
 
 
 def plan_task(env, rng: np.random.Generator, cfg: ExpertConfig) -> tuple[np.ndarray, dict[str, Any]]:
@@ -210,6 +276,16 @@ def run_expert_episode(env, seed, cfg: ExpertConfig | None = None, recorder=None
     if cfg.roll_follow:  # the intended roll itself follows the executed tip (task part; the hold is after the grasp)
         n = len(traj_c0)
         traj[:n, 3] += follow_roll(env, traj_c0, offsets[:n] @ env.R0, plan, env.ring_pose("black")[0])
+    if cfg.rim_follow:  # the plan itself moves along the rim to where the push put the tip
+        c0 = traj.copy()
+        c0[:, :3] = (traj[:, :3] - env.d0) @ env.R0
+        off_c0 = offsets @ env.R0
+        new, new_off, s_f = follow_rim(env, c0, off_c0, plan, env.ring_pose("black")[0], env.dt_ctrl)
+        # the changes only, back in the robot frame: rows left alone stay bit for bit as they were
+        traj[:, :3] += (new[:, :3] - c0[:, :3]) @ env.R0.T
+        traj[:, 3] += new[:, 3] - c0[:, 3]
+        offsets = offsets + (new_off - off_c0) @ env.R0.T
+        plan.update(rim_follow_deg=float(np.degrees(s_f)))
     if recorder is not None:
         recorder.start(env, fids)
     for target, off, droll in zip(traj, offsets, roll):

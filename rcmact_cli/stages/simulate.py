@@ -46,6 +46,9 @@ class DemosConfig:
     roll_follow: bool = doc(False, "The expert turns the jaws to the rim point under the executed tip while "
                                    "approaching the grasp (roll as a function of where the tip is; "
                                    "matters with DART noise).")
+    rim_follow: bool = doc(False, "The expert grasps where DART's push has put the tip along the rim, with the "
+                                  "roll that closes radially there, and corrects only the push across the rim "
+                                  "and in depth (matters with DART noise).")
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -69,6 +72,9 @@ class DemosConfig:
             raise ConfigError("dart_roll_deg", self.dart_roll_deg, "must be in 0..45 deg")
         if not 0 <= self.grasp_spread_deg <= 90:
             raise ConfigError("grasp_spread_deg", self.grasp_spread_deg, "must be in 0..90 deg")
+        if self.rim_follow and self.roll_follow:
+            raise ConfigError("rim_follow", self.rim_follow, "cannot be combined with --roll-follow "
+                              "(rim following turns the roll itself)")
         if self.rcm_translation_mm < 0 or self.rcm_rotation_deg < 0:
             raise ConfigError("rcm_translation_mm", (self.rcm_translation_mm, self.rcm_rotation_deg),
                               "offsets must be >= 0")
@@ -105,7 +111,8 @@ def simulate_episode(cfg: DemosConfig, index: int, env=None) -> dict[str, Any]:
     res = run_expert_episode(env, [cfg.seed, index], ExpertConfig(dart_noise_mm=cfg.dart_noise_mm,
                                                                   dart_roll_deg=cfg.dart_roll_deg,
                                                                   grasp_spread_deg=cfg.grasp_spread_deg,
-                                                                  roll_follow=cfg.roll_follow),
+                                                                  roll_follow=cfg.roll_follow,
+                                                                  rim_follow=cfg.rim_follow),
                              recorder=rec, drift=cfg.drift)
     out = res["outcome"]
     path = cfg.out / f"ep_{index:03d}.h5"
