@@ -131,8 +131,9 @@ def follow_rim(env, traj_c0: np.ndarray, offsets_c0: np.ndarray, plan: dict[str,
     final move along the rim s (rad).
 
     While the planned tip nears the grasp point (weight 1 over it, 0 at `ramp_mm` away in x-y),
-    the intended tip is turned about the ring's `centre` to the executed tip's azimuth, and the
-    roll with it, to the one that closes the jaws radially there; the executed path stays what
+    the intended tip is turned about the ring's `centre` to the azimuth of the grasp point plus
+    the executed offset (tremor is not followed), and the roll with it, to the one that closes
+    the jaws radially there; the executed path stays what
     it was, so the offset left is the push across the rim and in depth, which the expert still
     corrects. The turn is held from 1 s before the closure (where DART starts to fade), and
     everything after, grasp, carry and drop, moves with the grasp point, so the ring is still
@@ -158,7 +159,7 @@ def follow_rim(env, traj_c0: np.ndarray, offsets_c0: np.ndarray, plan: dict[str,
         return (np.array([[np.cos(s), -np.sin(s)], [np.sin(s), np.cos(s)]]),
                 (th - th_plan + np.pi / 2) % np.pi - np.pi / 2)
 
-    s = np.zeros(c0)
+    s = np.zeros(c0 + 1)
     for i in range(i_f + 1):
         w = np.clip(1.0 - np.linalg.norm(traj_c0[i, :2] - G[:2]) / ramp_mm, 0.0, 1.0)
         p = G[:2] + offsets_c0[i, :2] - centre[:2]  # the push from the ring's centre (tremor is not followed)
