@@ -24,11 +24,7 @@ import h5py  # noqa: E402
 import numpy as np  # noqa: E402
 
 from rcmact_cli.sim.env import EnvConfig, EyeSimEnv  # noqa: E402
-from rcmact_cli.sim.expert import rim_grasp  # noqa: E402
-
-
-def wrap_pi(x: float) -> float:
-    return (x + np.pi) % (2 * np.pi) - np.pi
+from rcmact_cli.sim.expert import rim_grasp, wrap_angle as wrap_pi  # noqa: E402
 
 
 def trial(env: EyeSimEnv, path: str) -> dict | None:

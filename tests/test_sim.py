@@ -416,17 +416,20 @@ def test_roll_follow_turns_the_jaws_radial_at_the_executed_tip(env):
     assert np.degrees(np.abs(corr).max()) <= 30.0 + 1e-9
 
 
-def test_roll_follow_demo_succeeds_and_is_unchanged_without_dart(env):
+def _expert_commands(env, seed, **cfg) -> tuple[dict, np.ndarray]:
+    """A physics-only expert episode that must succeed: its result and recorded commands."""
     from rcmact_cli.sim.expert import ExpertConfig
     from rcmact_cli.sim.recorder import Recorder
 
-    recs = {}
-    for noise, follow in ((0.0, False), (0.0, True), (0.3, False), (0.3, True)):
-        rec = Recorder()
-        res = run_expert_episode(env, [7, 0], ExpertConfig(dart_noise_mm=noise, roll_follow=follow),
-                                 recorder=rec, render=False)
-        assert res["outcome"].success, (noise, follow, res["outcome"])
-        recs[noise, follow] = np.asarray(rec.command_q)
+    rec = Recorder()
+    res = run_expert_episode(env, seed, ExpertConfig(**cfg), recorder=rec, render=False)
+    assert res["outcome"].success, (seed, cfg, res["outcome"])
+    return res, np.asarray(rec.command_q)
+
+
+def test_roll_follow_demo_succeeds_and_is_unchanged_without_dart(env):
+    recs = {(noise, follow): _expert_commands(env, [7, 0], dart_noise_mm=noise, roll_follow=follow)[1]
+            for noise, follow in ((0.0, False), (0.0, True), (0.3, False), (0.3, True))}
     assert np.array_equal(recs[0.0, False], recs[0.0, True])  # on plan: nothing to follow
     d = np.degrees(recs[0.3, True][:, 3] - recs[0.3, False][:, 3])
     assert np.abs(d).max() > 3.0  # the intended roll follows the DART-pushed tip ...
@@ -480,24 +483,13 @@ def test_rim_follow_moves_the_grasp_to_where_the_push_put_the_tip(env):
 
 
 def test_rim_follow_demos_succeed_grasp_on_the_rim_and_change_nothing_without_dart(env):
-    from rcmact_cli.sim.expert import ExpertConfig
-    from rcmact_cli.sim.recorder import Recorder
-
-    recs, moved = {}, []
-    for noise, follow in ((0.0, False), (0.0, True), (0.3, True)):
-        rec = Recorder()
-        res = run_expert_episode(env, [7, 0], ExpertConfig(dart_noise_mm=noise, rim_follow=follow),
-                                 recorder=rec, render=False)
-        assert res["outcome"].success, (noise, follow, res["outcome"])
-        recs[noise, follow] = np.asarray(rec.command_q)
+    recs = {(noise, follow): _expert_commands(env, [7, 0], dart_noise_mm=noise, rim_follow=follow)[1]
+            for noise, follow in ((0.0, False), (0.0, True), (0.3, True))}
     assert np.array_equal(recs[0.0, False], recs[0.0, True])  # on plan: nothing to follow
+    moved = []
     r = env.g.black.centre_radius
     for i in range(1, 6):  # DART episodes: the expert grasps on the rim wherever it was pushed
-        rec = Recorder()
-        res = run_expert_episode(env, [7, i], ExpertConfig(dart_noise_mm=0.3, rim_follow=True),
-                                 recorder=rec, render=False)
-        assert res["outcome"].success, (i, res["outcome"])
-        q = np.asarray(rec.command_q)
+        res, q = _expert_commands(env, [7, i], dart_noise_mm=0.3, rim_follow=True)
         c = int(np.argmax(q[:, 4] > 0))
         G = (q[c, :3] - env.d0) @ env.R0  # the commanded grasp point, C0
         plan = res["plan"]  # the plan before following: the ring's centre is r inward of its grasp point

@@ -49,7 +49,7 @@ class ExpertConfig:
                                    "equals the planned roll wherever the tip is on plan.")
     rim_follow: bool = doc(False, "Grasp where DART's push has put the tip along the rim (as a surgeon takes "
                                   "any rim point the jaws can close on radially): near the grasp the intended "
-                                  "tip turns about the ring to the executed tip's azimuth and the roll turns "
+                                  "tip turns about the ring to the pushed grasp point's azimuth and the roll turns "
                                   "with it; only the push across the rim and in depth is corrected, and the "
                                   "drop point moves with the grasp point. Needs DART noise to change anything.")
     dart_tau_s: float = doc(0.5, "Correlation time of the DART offset (s; an Ornstein-Uhlenbeck process).")
@@ -65,6 +65,27 @@ def min_jerk_path(points: Sequence[np.ndarray], durations: Sequence[float], dt: 
         s = 10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5  # (n,)
         out.append(a + (b - a) * s[:, None])
     return np.concatenate(out) if out else np.zeros((0, len(points[0])))
+
+
+def wrap_angle(x: float) -> float:
+    """x (rad) wrapped to [-pi, pi)."""
+    return (x + np.pi) % (2 * np.pi) - np.pi
+
+
+def jaw_angle(x: float) -> float:
+    """A roll difference (rad) wrapped to [-pi/2, pi/2): the jaws close along +-c, period pi."""
+    return (x + np.pi / 2) % np.pi - np.pi / 2
+
+
+def rim_azimuth_weight(p: np.ndarray, rim: float) -> float:
+    """1 where p (x-y from the ring's centre) is at least 3/4 of the rim radius out, 0 inside
+    half of it: near the centre an azimuth means nothing."""
+    return float(np.clip((np.linalg.norm(p) / rim - 0.5) / 0.25, 0.0, 1.0))
+
+
+def dart_fade(t_close, t):
+    """DART's gate before a closure at t_close (s): 1 until 1 s before, 0 from 0.3 s before."""
+    return np.clip((t_close - 0.3 - t) / 0.7, 0.0, 1.0)
 
 
 def grasp_plan(env, rng: np.random.Generator, cfg: ExpertConfig) -> dict[str, Any]:
@@ -117,8 +138,8 @@ def follow_roll(env, traj_c0: np.ndarray, offsets_c0: np.ndarray, plan: dict[str
     for i in np.flatnonzero(w > 0):
         p = G[:2] + offsets_c0[i, :2] - bc[:2]  # the offset only: tremor is not followed
         _, th = rim_grasp(env, bc, float(np.arctan2(p[1], p[0])), G[2])
-        dth = (th - th_plan + np.pi / 2) % np.pi - np.pi / 2  # jaws: period pi
-        near = np.clip((np.linalg.norm(p) / rim - 0.5) / 0.25, 0.0, 1.0)
+        dth = jaw_angle(th - th_plan)
+        near = rim_azimuth_weight(p, rim)
         out[i] = w[i] * near * np.clip(dth, -np.radians(max_deg), np.radians(max_deg))
     return out
 
@@ -148,7 +169,7 @@ def follow_rim(env, traj_c0: np.ndarray, offsets_c0: np.ndarray, plan: dict[str,
     i_f = max(0, c0 - int(round(1.0 / dt)))  # the DART gate starts to fall here
     G, phi = plan["grasp_point"], float(plan["phi"])
     psi = np.arctan2(centre[1] - env.port[1], centre[0] - env.port[0])
-    dphi0 = (phi - psi - np.pi / 2 + np.pi) % (2 * np.pi) - np.pi  # the plan's own spread
+    dphi0 = wrap_angle(phi - psi - np.pi / 2)  # the plan's own spread
     lo, hi = -np.radians(max_deg) - dphi0, np.radians(max_deg) - dphi0
     rim = env.g.black.centre_radius
     _, th_plan = rim_grasp(env, centre, phi, G[2])
@@ -156,16 +177,15 @@ def follow_rim(env, traj_c0: np.ndarray, offsets_c0: np.ndarray, plan: dict[str,
     def turn(s: float) -> tuple[np.ndarray, float]:
         """(2x2 rotation, roll change) for a move of s along the rim."""
         _, th = rim_grasp(env, centre, phi + s, G[2])
-        return (np.array([[np.cos(s), -np.sin(s)], [np.sin(s), np.cos(s)]]),
-                (th - th_plan + np.pi / 2) % np.pi - np.pi / 2)
+        return np.array([[np.cos(s), -np.sin(s)], [np.sin(s), np.cos(s)]]), jaw_angle(th - th_plan)
 
     s = np.zeros(c0 + 1)
     for i in range(i_f + 1):
         w = np.clip(1.0 - np.linalg.norm(traj_c0[i, :2] - G[:2]) / ramp_mm, 0.0, 1.0)
         p = G[:2] + offsets_c0[i, :2] - centre[:2]  # the push from the ring's centre (tremor is not followed)
-        near = np.clip((np.linalg.norm(p) / rim - 0.5) / 0.25, 0.0, 1.0)  # azimuth means nothing near the centre
+        near = rim_azimuth_weight(p, rim)
         if w * near > 0:
-            a = (np.arctan2(p[1], p[0]) - phi + np.pi) % (2 * np.pi) - np.pi
+            a = wrap_angle(np.arctan2(p[1], p[0]) - phi)
             s[i] = w * near * np.clip(a, lo, hi)
     s_f = float(s[i_f])
     for i in range(i_f):
@@ -181,7 +201,7 @@ def follow_rim(env, traj_c0: np.ndarray, offsets_c0: np.ndarray, plan: dict[str,
     # DART's own gate over the fade (dart_offsets): the push along the rim, now part of the plan,
     # leaves the offset as the gate takes the rest of it away, so the executed tip is continuous.
     for i in range(i_f, c0):
-        off[i, :2] -= dG * np.clip(((c0 - i) * dt - 0.3) / 0.7, 0.0, 1.0)
+        off[i, :2] -= dG * dart_fade(c0 * dt, i * dt)
     return traj, off, s_f
 
 
@@ -242,7 +262,7 @@ def dart_offsets(traj: np.ndarray, dt: float, cfg: ExpertConfig, rng: np.random.
     gate = (traj[:, 4] <= 0).astype(float)
     closing = np.flatnonzero(np.diff((traj[:, 4] > 0).astype(int)) == 1) + 1  # rows where closing starts
     for c in closing:
-        gate = np.minimum(gate, np.where(t < t[c], np.clip((t[c] - 0.3 - t) / 0.7, 0.0, 1.0), 1.0))
+        gate = np.minimum(gate, np.where(t < t[c], dart_fade(t[c], t), 1.0))
     return eps * gate[:, None]
 
 
@@ -278,13 +298,13 @@ def run_expert_episode(env, seed, cfg: ExpertConfig | None = None, recorder=None
         n = len(traj_c0)
         traj[:n, 3] += follow_roll(env, traj_c0, offsets[:n] @ env.R0, plan, env.ring_pose("black")[0])
     if cfg.rim_follow:  # the plan itself moves along the rim to where the push put the tip
-        c0 = traj.copy()
-        c0[:, :3] = (traj[:, :3] - env.d0) @ env.R0
+        q_c0 = traj.copy()
+        q_c0[:, :3] = (traj[:, :3] - env.d0) @ env.R0
         off_c0 = offsets @ env.R0
-        new, new_off, s_f = follow_rim(env, c0, off_c0, plan, env.ring_pose("black")[0], env.dt_ctrl)
+        new, new_off, s_f = follow_rim(env, q_c0, off_c0, plan, env.ring_pose("black")[0], env.dt_ctrl)
         # the changes only, back in the robot frame: rows left alone stay bit for bit as they were
-        traj[:, :3] += (new[:, :3] - c0[:, :3]) @ env.R0.T
-        traj[:, 3] += new[:, 3] - c0[:, 3]
+        traj[:, :3] += (new[:, :3] - q_c0[:, :3]) @ env.R0.T
+        traj[:, 3] += new[:, 3] - q_c0[:, 3]
         offsets = offsets + (new_off - off_c0) @ env.R0.T
         plan.update(rim_follow_deg=float(np.degrees(s_f)))
     if recorder is not None:
