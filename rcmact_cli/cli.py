@@ -255,7 +255,7 @@ def train(
     episodes: Path = typer.Argument(Path("calibrated"), help=fh(TC, "episodes")),
     out: Path = typer.Option(..., "--out", "-o", help=fh(TC, "out")),
     preset: str = typer.Option("cpu", "--preset", help=fh(TC, "preset")),
-    chunk: Optional[int] = typer.Option(None, "--chunk", help=fh(PC, "chunk") + " [preset: 90]"),
+    chunk: Optional[int] = typer.Option(None, "--chunk", help=fh(PC, "chunk") + " (preset: 90)"),
     steps: Optional[int] = typer.Option(None, "--steps", help=fh(TC, "steps")),
     epochs: Optional[int] = typer.Option(None, "--epochs", help=fh(TC, "epochs")),
     split: Optional[str] = typer.Option(None, "--split", help=fh(TC, "split")),

@@ -39,3 +39,20 @@ def test_help_lists_every_stage():
         assert cmd in r.output
     r = runner.invoke(app, ["sync", "--help"])
     assert "--no-resample" in r.output and "--rate" in r.output
+
+
+def test_no_option_help_holds_text_that_rich_markup_would_swallow():
+    """`--help` renders through rich, which drops any [word ...] segment as a markup tag."""
+    import re
+
+    import typer.main
+
+    def commands(cmd, path=()):
+        yield path, cmd
+        for name, sub in getattr(cmd, "commands", {}).items():
+            yield from commands(sub, path + (name,))
+
+    swallowed = [(" ".join(path), p.name, p.help) for path, cmd in commands(typer.main.get_command(app))
+                 for p in cmd.params if re.search(r"\[[^\]]*\]", getattr(p, "help", None) or "")]
+    assert len(list(commands(typer.main.get_command(app)))) > 10
+    assert not swallowed, swallowed

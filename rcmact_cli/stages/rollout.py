@@ -66,7 +66,7 @@ class RolloutConfig:
     run: Path = doc(help="Training run directory (holds config.json and checkpoints/).")
     out: Path = doc(Path("rollouts"), help="Output directory for trial files and rollouts.json.")
     trials: int = doc(20, help="Closed-loop trials (paper: 20).")
-    seed: int = doc(1000, help="Seed of the first trial's scene; trial i uses [seed, i].")
+    seed: int = doc(1000, help="Seed of the first trial's scene; trial i uses the seed pair (seed, i).")
     workers: int = doc(1, help="Trials run in parallel processes.")
     drift: bool = doc(False, help="Mid-episode RCM drift (stress trials).")
     time_limit_s: float = doc(25.0, help="Trial time limit after calibration (s).")
