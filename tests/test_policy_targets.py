@@ -244,3 +244,85 @@ def test_training_with_the_aim_learns_it_and_the_cli_stores_it(tmp_path):
     aims = [json.loads(line)["aim"] for line in (tmp_path / "ok" / "metrics.jsonl").read_text().splitlines()
             if "aim" in line]
     assert len(aims) >= 20 and np.mean(aims[-3:]) < 0.75 * np.mean(aims[:3]), aims  # tip + grasp point
+
+
+def _project(geometry, cam: str, p: np.ndarray, w: int, h: int) -> np.ndarray:
+    """Pixel (x right, y down; cv2 pixel-centre coordinates) of C0 point p in a rig camera."""
+    pos, axes = geometry.camera_pose(cam)
+    x, y = axes[:3], axes[3:]
+    d = p - pos
+    depth = d @ np.cross(y, x)  # along the viewing direction
+    k = geometry.intrinsics(w, h)
+    return np.array([k[0, 2] + k[0, 0] * (d @ x) / depth - 0.5, k[1, 2] - k[1, 1] * (d @ y) / depth - 0.5])
+
+
+def test_rotated_frames_show_the_rig_scene_turned_about_the_c0_z_axis():
+    from rcmact_cli.sim.scene import PhantomGeometry
+    g, w, h = PhantomGeometry(), 96, 72  # the recipe's frame size
+    rng = np.random.default_rng(3)
+    for _ in range(6):
+        p = np.array([rng.uniform(-3, 3), rng.uniform(-2, 2), rng.uniform(0, 2)])
+        deg = rng.uniform(-20, 20)
+        r = np.radians(deg)
+        turned = np.array([np.cos(r) * p[0] - np.sin(r) * p[1], np.sin(r) * p[0] + np.cos(r) * p[1], p[2]])
+        img = np.zeros((1, 2, h, w, 3), np.uint8)
+        for c, cam in enumerate(g.cameras):  # a bright 3x3 spot where each camera sees p
+            u, v = np.round(_project(g, cam, p, w, h)).astype(int)
+            img[0, c, v - 1:v + 2, u - 1:u + 2] = 255
+        out = D.rotate_frames(img, np.array([deg]))
+        for c, cam in enumerate(g.cameras):
+            ys, xs = np.nonzero(out[0, c, :, :, 0] > 128)
+            seen = np.array([xs.mean(), ys.mean()])
+            # within a pixel of where the camera sees the turned point (rounding of the spot: 0.5 px)
+            assert np.abs(seen - _project(g, cam, turned, w, h)).max() < 1.0
+            assert np.abs(seen - _project(g, cam, p, w, h)).max() > 1.0 or abs(deg) < 2
+    same = D.rotate_frames(img, np.zeros(1))
+    assert np.array_equal(same, img)  # no turn, the very pixels
+
+
+def test_rotate_turns_state_targets_and_aim_alike_and_keeps_the_rest(tmp_path):
+    paths = sorted(make_episodes(tmp_path / "eps", n=2, rows=30).glob("*.h5"))
+    eps = [D.load_episode(D.read_episode_info(p), TINY.image_size, tmp_path / "cache") for p in paths]
+    k = 8
+    stats = D.compute_stats(eps, chunk=k, action_mode="relative-xy")
+    ds = D.ChunkDataset(eps, k, stats, action_mode="relative-xy")
+    idx = [0, 5, 23, 30, 50]  # 23 and 50 run past their episode's end: padded entries
+    batch = ds.batch(idx)
+    before = {key: v.copy() for key, v in batch.items()}
+    deg = ds.rotate(batch, 30.0, np.random.default_rng(1))
+    assert deg.shape == (5,) and np.all(np.abs(deg) <= 30) and np.ptp(deg) > 1
+    qm, qs = np.asarray(stats["qpos_mean"]), np.asarray(stats["qpos_std"])
+    am, ast = np.asarray(stats["action_mean"]), np.asarray(stats["action_std"])
+    q0, q1 = before["qpos"] * qs + qm, batch["qpos"] * qs + qm
+    a0 = D.from_targets(before["action"] * ast + am, q0, "relative-xy")  # absolute, C0
+    a1 = D.from_targets(batch["action"] * ast + am, q1, "relative-xy")
+    r = np.radians(deg)
+    rot = np.stack([np.stack([np.cos(r), -np.sin(r)], -1), np.stack([np.sin(r), np.cos(r)], -1)], -2)  # (B,2,2)
+    assert np.allclose(q1[:, :2], np.einsum("bij,bj->bi", rot, q0[:, :2]), atol=1e-4)
+    valid = ~before["is_pad"]
+    # every commanded point turned about the C0 origin, as the state was: the offsets stay label-exact
+    assert np.allclose(a1[..., :2][valid], np.einsum("bij,bkj->bki", rot, a0[..., :2])[valid], atol=1e-4)
+    assert np.array_equal(batch["action"][before["is_pad"]], before["action"][before["is_pad"]])
+    for key in ("is_pad", "aim_valid"):
+        assert np.array_equal(batch[key], before[key])
+    assert np.array_equal(batch["qpos"][:, 2:], before["qpos"][:, 2:])  # height, roll, gripper
+    assert np.array_equal(batch["action"][..., 2:], before["action"][..., 2:])
+    assert not np.array_equal(batch["images"], before["images"])
+    g0, g1 = before["aim"] * qs[:2] + qm[:2], batch["aim"] * qs[:2] + qm[:2]
+    v = before["aim_valid"]
+    assert v.any() and np.allclose(g1[v], np.einsum("bij,bj->bi", rot, g0)[v], atol=1e-4)
+
+
+def test_image_rotate_changes_training_is_recorded_and_bad_values_are_refused(tmp_path):
+    for bad in (-1.0, 181.0):
+        with pytest.raises(ConfigError, match="image-rotate"):
+            dataclasses.replace(TINY, image_rotate=bad)
+    eps = make_episodes(tmp_path / "eps", n=3)
+    weights = [tiny_weights(eps, tmp_path / f"run{deg}", image_rotate=deg) for deg in (0.0, 15.0)]
+    assert any(not torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "cli"), "--chunk", "8", "--steps", "2",
+                                 "--image-rotate", "15", "--val-fraction", "0", "--json"])
+    assert r.exit_code == 0, r.output
+    assert load_checkpoint(tmp_path / "cli" / "checkpoints" / "last.pt")["policy_config"]["image_rotate"] == 15.0
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "bad"), "--image-rotate", "200"])
+    assert r.exit_code != 0 and "--image-rotate" in r.output and not (tmp_path / "bad" / "checkpoints").exists()

@@ -100,6 +100,11 @@ class PolicyConfig:
     image_shift: int = doc(0, "Training augmentation: shift each sample's frames by up to this many pixels "
                               "(edge-replicated; all cameras alike, keeping stereo disparity); 0 = off.")
     image_shift_independent: bool = doc(False, "Shift each camera on its own instead (spoils disparity).")
+    image_rotate: float = doc(0.0, "Training augmentation: turn each sample's scene about the C0 z axis by a "
+                                   "uniform angle in +-this many degrees: every camera's frame about its centre, "
+                                   "the state's x, y and the in-plane targets alike (label-exact where the "
+                                   "microscope looks down the C0 z axis at the origin, as the simulated rig's "
+                                   "does); 0 = off.")
 
     def __post_init__(self) -> None:
         positive = ("chunk", "image_width", "image_height", "backbone_width", "dim_model", "n_heads",
@@ -153,6 +158,8 @@ class PolicyConfig:
         if not isinstance(self.image_shift, int) or self.image_shift < 0 or \
                 2 * self.image_shift >= min(self.image_width, self.image_height):
             raise ConfigError("image_shift", self.image_shift, "must be an integer >= 0 and under half the image side")
+        if not 0.0 <= self.image_rotate <= 180.0:
+            raise ConfigError("image_rotate", self.image_rotate, "must be in [0, 180] degrees")
         if self.warmup_steps < 0:
             raise ConfigError("warmup_steps", self.warmup_steps, "must be >= 0")
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
+import cv2
 import numpy as np
 
 from rcmact_cli.core import formats as F
@@ -259,6 +260,30 @@ def shift_images(images: np.ndarray, max_px: int, rng: np.random.Generator,
     return out
 
 
+def rotate_frames(images: np.ndarray, degrees: np.ndarray) -> np.ndarray:
+    """Turn each sample's frames (B, N, H, W, 3) about the frame centre by its angle (B,) in degrees,
+    counter-clockwise as seen (image y down), bilinear, edge replicated. All cameras of a sample turn
+    alike: for microscope cameras looking down the C0 z axis at the origin this is the scene turned
+    about that axis by the same angle (C0 x towards y; the cameras' image x is C0 x, image up C0 y)."""
+    b, n, h, w, _ = images.shape
+    out = np.empty_like(images)
+    centre = ((w - 1) / 2.0, (h - 1) / 2.0)  # cv2's pixel-centre coordinates of the principal point
+    for i in range(b):
+        m = cv2.getRotationMatrix2D(centre, float(degrees[i]), 1.0)
+        for c in range(n):
+            out[i, c] = cv2.warpAffine(images[i, c], m, (w, h), flags=cv2.INTER_LINEAR,
+                                       borderMode=cv2.BORDER_REPLICATE)
+    return out
+
+
+def turn_xy(xy: np.ndarray, radians: np.ndarray) -> np.ndarray:
+    """Points or offsets (B, ..., 2) turned about the origin by per-sample angles (B,)."""
+    c = np.cos(radians).reshape(-1, *([1] * (xy.ndim - 2)))
+    s = np.sin(radians).reshape(c.shape)
+    x, y = xy[..., 0], xy[..., 1]
+    return np.stack([c * x - s * y, s * x + c * y], axis=-1)
+
+
 class ChunkDataset:
     """Every (episode, task row) pair as a sample; `batch(indices)` gathers normalised arrays."""
 
@@ -304,3 +329,20 @@ class ChunkDataset:
                 aim_valid[j] = True
         return {"qpos": qpos, "images": images, "action": action, "is_pad": is_pad, "aim": aim,
                 "aim_valid": aim_valid}
+
+    def rotate(self, batch: dict[str, np.ndarray], max_deg: float, rng: np.random.Generator) -> np.ndarray:
+        """Augment a batch in place: each sample's scene turned about the C0 z axis by a uniform angle in
+        [-max_deg, max_deg]. Frames turn about their centres (`rotate_frames`); the state's x, y, the
+        in-plane targets (points about the origin, offsets as vectors: the same map) and the aim label
+        turn alike; height, roll and gripper stay, as under a rigid turn of the rig with its robot.
+        Returns the angles (B,) in degrees."""
+        deg = rng.uniform(-max_deg, max_deg, size=len(batch["qpos"]))
+        rad = np.radians(deg)
+        qm, qs, am, ast = self.q_mean[:2], self.q_std[:2], self.a_mean[:2], self.a_std[:2]
+        batch["images"] = rotate_frames(batch["images"], deg)
+        batch["qpos"][:, :2] = (turn_xy(batch["qpos"][:, :2] * qs + qm, rad) - qm) / qs
+        aim = (turn_xy(batch["aim"] * qs + qm, rad) - qm) / qs
+        batch["aim"][:] = np.where(batch["aim_valid"][:, None], aim, batch["aim"])
+        act = (turn_xy(batch["action"][..., :2] * ast + am, rad) - am) / ast
+        batch["action"][..., :2] = np.where(batch["is_pad"][..., None], batch["action"][..., :2], act)
+        return deg

@@ -279,6 +279,8 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
         idx = batch_indices(step, len(train_ds), cfg.batch_size, config.seed)
         idx = idx[rank::world][:local]
         batch = train_ds.batch(idx)
+        if cfg.image_rotate:  # before the shift; seeded by (seed, step, rank) as well
+            train_ds.rotate(batch, cfg.image_rotate, np.random.default_rng([config.seed, step, rank, 11]))
         if cfg.image_shift:  # seeded by (seed, step, rank): resume stays exact
             batch["images"], batch["shift"] = D.shift_images(batch["images"], cfg.image_shift,
                                                              np.random.default_rng([config.seed, step, rank, 7]),
