@@ -269,3 +269,21 @@ def test_update_ema_by_hand():
     with pytest.raises(InputError, match="must be in") as e:
         dataclasses.replace(TINY, ema_decay=1.0)
     assert e.value.field == "--ema-decay"
+
+
+def test_resume_stays_exact_with_rotation_and_shift(eps, tmp_path):
+    aug = dataclasses.replace(TINY, image_rotate=20.0, image_shift=2, action_mode="relative-xy")
+    T.run(cfg(eps, tmp_path / "a", policy=aug))
+
+    class Stop(Exception):
+        pass
+
+    def stop_at_7(task, done, total, **_):
+        if task == "train" and done == 7:
+            raise Stop
+
+    with pytest.raises(Stop):
+        T.run(cfg(eps, tmp_path / "c", policy=aug), progress=stop_at_7)
+    T.run(cfg(eps, tmp_path / "c", policy=aug, resume=True))
+    wa, wc = weights(tmp_path / "a/checkpoints/last.pt"), weights(tmp_path / "c/checkpoints/last.pt")
+    assert all(torch.equal(wa[k], wc[k]) for k in wa), "resumed run differs from the uninterrupted one"
