@@ -5,7 +5,10 @@
 For every trial file (rollouts or raw expert demos, both carry /truth) at the first row the
 gripper command exceeds 0.5: the tip (`truth/tip`) against the black ring's nominal grasp
 point (the rim point whose radial direction is across the shaft, sim/expert.py), split along
-the approach (the line from the first recorded tip position to that point) and across it.
+the approach (the line from the first recorded tip position to that point) and across it, in
+C0 x and y, and radially and along the rim (tangential, positive counter-clockwise) at that
+point. The expert's own demos give the baseline to compare with: even its landings are not
+centred on the nominal point (docs/results.md, session 9).
 With --trials, per trial: the outcome, the yaw at the first grasp (simulator verdict), the
 landing azimuth and the commanded roll against the nominal ones (deg), the tip's distance
 from the ring centre (mm).
@@ -45,8 +48,10 @@ def trial(env: EyeSimEnv, path: str) -> dict | None:
     phi = np.arctan2(tip[1] - bc[1], tip[0] - bc[0])
     _, th_nom = rim_grasp(env, bc, nominal, tip[2])
     jaw = lambda x: float(np.degrees((x + np.pi / 2) % np.pi - np.pi / 2))  # noqa: E731 (jaws: period pi)
+    radial = np.array([np.cos(nominal), np.sin(nominal)])
     return {"file": os.path.basename(path), "cause": outcome["cause"], "along_mm": float(e @ u),
-            "across_mm": float(e @ np.array([-u[1], u[0]])),
+            "across_mm": float(e @ np.array([-u[1], u[0]])), "x_mm": float(e[0]), "y_mm": float(e[1]),
+            "radial_mm": float(e @ radial), "tangential_mm": float(e @ np.array([-radial[1], radial[0]])),
             "yaw_deg": closes[0].get("yaw_deg") if closes else None,
             "azimuth_vs_nominal_deg": float(np.degrees(wrap_pi(phi - nominal))),
             "roll_vs_nominal_deg": jaw(roll_cmd - th_nom),
@@ -64,9 +69,11 @@ def main() -> None:
         if not rows:
             print(f"{d}: no trial closed the gripper")
             continue
-        a = np.array([[r["along_mm"], r["across_mm"]] for r in rows])
-        print(f"{d}: {len(rows)} closures; along the approach {a[:, 0].mean():+.3f} mm (sd {a[:, 0].std():.3f}), "
-              f"across {a[:, 1].mean():+.3f} mm (sd {a[:, 1].std():.3f})")
+        keys = (("along the approach", "along_mm"), ("across", "across_mm"), ("C0 x", "x_mm"), ("y", "y_mm"),
+                ("radial", "radial_mm"), ("tangential", "tangential_mm"))
+        a = np.array([[r[k] for _, k in keys] for r in rows])
+        parts = ", ".join(f"{name} {m:+.3f} (sd {sd:.3f})" for (name, _), m, sd in zip(keys, a.mean(0), a.std(0)))
+        print(f"{d}: {len(rows)} closures; mm: {parts}")
         if args.trials:
             for r in rows:
                 yaw = "-" if r["yaw_deg"] is None else f"{r['yaw_deg']:.1f}"
