@@ -36,6 +36,21 @@ def weights(path):
     return load_checkpoint(path)["model"]
 
 
+class Stop(Exception):
+    """Raised by `interrupted_run` to kill a training mid-way."""
+
+
+def interrupted_run(config, at: int) -> None:
+    """Run a training and kill it when its progress reaches step `at` (the steps after the
+    last checkpoint before it are lost), as a crash would."""
+    def stop(task, done, total, **_):
+        if task == "train" and done == at:
+            raise Stop
+
+    with pytest.raises(Stop):
+        T.run(config, progress=stop)
+
+
 def test_train_writes_run_and_learns(eps, tmp_path):
     res = T.run(cfg(eps, tmp_path / "run", steps=60, eval_every=30, checkpoint_every=30,
                     policy=dataclasses.replace(TINY, lr=2e-3)))
@@ -70,15 +85,7 @@ def test_same_seed_same_weights_and_stop_resume_is_exact(eps, tmp_path):
     wa, wb = weights(tmp_path / "a/checkpoints/last.pt"), weights(tmp_path / "b/checkpoints/last.pt")
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
-    class Stop(Exception):
-        pass
-
-    def stop_at_7(task, done, total, **_):
-        if task == "train" and done == 7:  # after the step-6 checkpoint: steps 7.. are lost
-            raise Stop
-
-    with pytest.raises(Stop):
-        T.run(cfg(eps, tmp_path / "c"), progress=stop_at_7)
+    interrupted_run(cfg(eps, tmp_path / "c"), at=7)  # after the step-6 checkpoint: steps 7.. are lost
     assert load_checkpoint(tmp_path / "c/checkpoints/last.pt")["step"] == 6
     res = T.run(cfg(eps, tmp_path / "c", resume=True))
     assert res.resumed_from == 6
@@ -243,15 +250,7 @@ def test_ema_weights_are_deployed_and_resume_stays_exact(eps, tmp_path):
     pol = Policy.load(tmp_path / "a/checkpoints/last.pt")
     assert all(torch.equal(v, avg[k]) for k, v in pol.model.state_dict().items())
 
-    class Stop(Exception):
-        pass
-
-    def stop_at_8(task, done, total, **_):
-        if task == "train" and done == 8:
-            raise Stop
-
-    with pytest.raises(Stop):
-        T.run(cfg(eps, tmp_path / "c", policy=ema_cfg), progress=stop_at_8)
+    interrupted_run(cfg(eps, tmp_path / "c", policy=ema_cfg), at=8)
     T.run(cfg(eps, tmp_path / "c", policy=ema_cfg, resume=True))
     resumed = load_checkpoint(tmp_path / "c/checkpoints/last.pt")
     for key in ("model", "train_model"):
@@ -275,15 +274,7 @@ def test_resume_stays_exact_with_rotation_and_shift(eps, tmp_path):
     aug = dataclasses.replace(TINY, image_rotate=20.0, image_shift=2, action_mode="relative-xy")
     T.run(cfg(eps, tmp_path / "a", policy=aug))
 
-    class Stop(Exception):
-        pass
-
-    def stop_at_7(task, done, total, **_):
-        if task == "train" and done == 7:
-            raise Stop
-
-    with pytest.raises(Stop):
-        T.run(cfg(eps, tmp_path / "c", policy=aug), progress=stop_at_7)
+    interrupted_run(cfg(eps, tmp_path / "c", policy=aug), at=7)
     T.run(cfg(eps, tmp_path / "c", policy=aug, resume=True))
     wa, wc = weights(tmp_path / "a/checkpoints/last.pt"), weights(tmp_path / "c/checkpoints/last.pt")
     assert all(torch.equal(wa[k], wc[k]) for k in wa), "resumed run differs from the uninterrupted one"
