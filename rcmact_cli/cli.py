@@ -282,6 +282,8 @@ def train(
     image_rotate: Optional[float] = typer.Option(None, "--image-rotate", metavar="DEG", help=fh(PC, "image_rotate")),
     shift_independent: Optional[bool] = typer.Option(None, "--shift-independent/--shift-shared",
                                                      help=fh(PC, "image_shift_independent")),
+    shift_scene: Optional[float] = typer.Option(None, "--shift-scene", metavar="MM_PER_PX",
+                                                help=fh(PC, "shift_scene")),
     gripper_input: Optional[bool] = typer.Option(None, "--gripper-input/--no-gripper-input",
                                                  help=fh(PC, "gripper_input")),
     roll_input: Optional[bool] = typer.Option(None, "--roll-input/--no-roll-input", help=fh(PC, "roll_input")),
@@ -303,7 +305,7 @@ def train(
                            image_shift=image_shift, gripper_input=gripper_input, roll_input=roll_input,
                            xy_input=xy_input, precision=precision, image_shift_independent=shift_independent,
                            ema_decay=ema, keypoint_frame=keypoint_frame, pooled_token=pooled_token,
-                           aim_aux=aim_aux, image_rotate=image_rotate)
+                           aim_aux=aim_aux, image_rotate=image_rotate, shift_scene=shift_scene)
     cfg = TC(episodes=episodes, out=out, policy=policy, preset=preset, steps=steps, epochs=epochs, split=split,
              val_fraction=val_fraction, seed=seed, split_seed=split_seed, resume=resume, device=device, eval_every=eval_every,
              checkpoint_every=checkpoint_every, threads=threads, cache_dir=cache_dir)

@@ -326,3 +326,80 @@ def test_image_rotate_changes_training_is_recorded_and_bad_values_are_refused(tm
     assert load_checkpoint(tmp_path / "cli" / "checkpoints" / "last.pt")["policy_config"]["image_rotate"] == 15.0
     r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "bad"), "--image-rotate", "200"])
     assert r.exit_code != 0 and "--image-rotate" in r.output and not (tmp_path / "bad" / "checkpoints").exists()
+
+
+def test_scene_shift_frames_show_the_rig_scene_moved_in_c0(tmp_path):
+    from rcmact_cli.sim.scene import PhantomGeometry
+    g, w, h = PhantomGeometry(), 96, 72
+    mm_per_px = 0.126  # the simulated rig at 96 x 72, as docs/policy.md gives it
+    eps = [D.load_episode(D.read_episode_info(p), TINY.image_size, tmp_path / "cache")
+           for p in sorted(make_episodes(tmp_path / "eps", n=1, rows=12).glob("*.h5"))]
+    ds = D.ChunkDataset(eps, 4, D.compute_stats(eps, chunk=4, action_mode="relative-xy"), action_mode="relative-xy")
+    rng = np.random.default_rng(5)
+    moved = 0
+    for i in range(8):
+        p = np.array([rng.uniform(-3, 3), rng.uniform(-2, 2), rng.uniform(0, 2.5)])
+        img = np.zeros((1, 2, h, w, 3), np.uint8)
+        for c, cam in enumerate(g.cameras):  # a bright 3x3 spot where each camera sees p
+            u, v = np.round(_project(g, cam, p, w, h)).astype(int)
+            img[0, c, v - 1:v + 2, u - 1:u + 2] = 255
+        out, shift = D.shift_images(img, 6, np.random.default_rng(i), return_shift=True)
+        t = ds.move_scene(ds.batch([0]), shift, mm_per_px)[0]
+        for c, cam in enumerate(g.cameras):
+            ys, xs = np.nonzero(out[0, c, :, :, 0] > 128)
+            seen = np.array([xs.mean(), ys.mean()])
+            # within a pixel of where the camera sees the moved point (rounding of the spot: 0.5 px)
+            assert np.abs(seen - _project(g, cam, p + np.array([*t, 0.0]), w, h)).max() < 1.0
+            if np.abs(shift[0, c]).max() >= 2:  # and not where it saw the point unmoved
+                moved += 1
+                assert np.abs(seen - _project(g, cam, p, w, h)).max() > 1.0
+    assert moved >= 6  # the check above bit
+
+
+def test_move_scene_moves_state_aim_and_absolute_targets_and_keeps_offsets(tmp_path):
+    paths = sorted(make_episodes(tmp_path / "eps", n=2, rows=30).glob("*.h5"))
+    eps = [D.load_episode(D.read_episode_info(p), TINY.image_size, tmp_path / "cache") for p in paths]
+    idx = [0, 5, 23, 30, 50]  # 23 and 50 run past their episode's end: padded entries
+    shift = np.repeat(np.array([[3, -2], [0, 0], [-1, 4], [2, 2], [-3, -3]], np.float32)[:, None], 2, axis=1)
+    t_expected = np.stack([shift[:, 0, 0], -shift[:, 0, 1]], -1) * 0.1
+    for mode in ("relative-xy", "absolute"):
+        stats = D.compute_stats(eps, chunk=8, action_mode=mode)
+        ds = D.ChunkDataset(eps, 8, stats, action_mode=mode)
+        batch = ds.batch(idx)
+        before = {key: v.copy() for key, v in batch.items()}
+        t = ds.move_scene(batch, shift, 0.1)
+        assert np.allclose(t, t_expected)
+        qm, qs = np.asarray(stats["qpos_mean"]), np.asarray(stats["qpos_std"])
+        am, ast = np.asarray(stats["action_mean"]), np.asarray(stats["action_std"])
+        q0, q1 = before["qpos"] * qs + qm, batch["qpos"] * qs + qm
+        assert np.allclose(q1[:, :2] - q0[:, :2], t, atol=1e-4)
+        assert np.array_equal(batch["qpos"][:, 2:], before["qpos"][:, 2:])  # height, roll, gripper
+        a0 = D.from_targets(before["action"] * ast + am, q0, mode)
+        a1 = D.from_targets(batch["action"] * ast + am, q1, mode)
+        valid = ~before["is_pad"]
+        # every commanded point moved with the tip: offsets unchanged, absolute points moved by t
+        assert np.allclose((a1 - a0)[..., :2][valid], np.broadcast_to(t[:, None], a0[..., :2].shape)[valid], atol=1e-4)
+        assert np.allclose(a1[..., 2:], a0[..., 2:], atol=1e-5)
+        assert np.array_equal(batch["action"][before["is_pad"]], before["action"][before["is_pad"]])
+        if mode == "relative-xy":
+            assert np.array_equal(batch["action"], before["action"])
+        v = before["aim_valid"]
+        g0, g1 = before["aim"] * qs[:2] + qm[:2], batch["aim"] * qs[:2] + qm[:2]
+        assert v.any() and np.allclose(g1[v] - g0[v], t[v], atol=1e-4)
+        assert np.array_equal(batch["aim"][~v], before["aim"][~v])
+
+
+def test_shift_scene_changes_training_is_recorded_and_bad_values_are_refused(tmp_path):
+    for bad in ({"shift_scene": -0.1, "image_shift": 2}, {"shift_scene": 0.126, "image_shift": 0},
+                {"shift_scene": 0.126, "image_shift": 2, "image_shift_independent": True}):
+        with pytest.raises(ConfigError, match="shift-scene"):
+            dataclasses.replace(TINY, **bad)
+    eps = make_episodes(tmp_path / "eps", n=3)
+    weights = [tiny_weights(eps, tmp_path / f"run{s}", image_shift=2, shift_scene=s) for s in (0.0, 0.126)]
+    assert any(not torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "cli"), "--chunk", "8", "--steps", "2",
+                                 "--image-shift", "2", "--shift-scene", "0.126", "--val-fraction", "0", "--json"])
+    assert r.exit_code == 0, r.output
+    assert load_checkpoint(tmp_path / "cli" / "checkpoints" / "last.pt")["policy_config"]["shift_scene"] == 0.126
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "bad"), "--shift-scene", "0.126"])
+    assert r.exit_code != 0 and "--shift-scene" in r.output and not (tmp_path / "bad" / "checkpoints").exists()

@@ -270,8 +270,8 @@ def test_update_ema_by_hand():
     assert e.value.field == "--ema-decay"
 
 
-def test_resume_stays_exact_with_rotation_and_shift(eps, tmp_path):
-    aug = dataclasses.replace(TINY, image_rotate=20.0, image_shift=2, action_mode="relative-xy")
+def test_resume_stays_exact_with_rotation_and_scene_shift(eps, tmp_path):
+    aug = dataclasses.replace(TINY, image_rotate=20.0, image_shift=2, shift_scene=0.126, action_mode="relative-xy")
     T.run(cfg(eps, tmp_path / "a", policy=aug))
 
     interrupted_run(cfg(eps, tmp_path / "c", policy=aug), at=7)

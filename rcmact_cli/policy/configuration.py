@@ -100,6 +100,12 @@ class PolicyConfig:
     image_shift: int = doc(0, "Training augmentation: shift each sample's frames by up to this many pixels "
                               "(edge-replicated; all cameras alike, keeping stereo disparity); 0 = off.")
     image_shift_independent: bool = doc(False, "Shift each camera on its own instead (spoils disparity).")
+    shift_scene: float = doc(0.0, "With image_shift: the frames' scale at the floor in mm per pixel (the simulated "
+                                  "rig at 96x72: 0.126). > 0 makes the shift a move of the task scene in C0 "
+                                  "under a fixed microscope: the state's x, y, absolute in-plane targets and "
+                                  "the aim label move with the frames (image x = C0 x, image down = C0 -y), so "
+                                  "where the frames put the ring stays consistent with the calibrated state; "
+                                  "0 = the frames move alone, as if the microscope had moved.")
     image_rotate: float = doc(0.0, "Training augmentation: turn each sample's scene about the C0 z axis by a "
                                    "uniform angle in +-this many degrees: every camera's frame about its centre, "
                                    "the state's x, y and the in-plane targets alike (label-exact where the "
@@ -158,6 +164,11 @@ class PolicyConfig:
         if not isinstance(self.image_shift, int) or self.image_shift < 0 or \
                 2 * self.image_shift >= min(self.image_width, self.image_height):
             raise ConfigError("image_shift", self.image_shift, "must be an integer >= 0 and under half the image side")
+        if self.shift_scene < 0:
+            raise ConfigError("shift_scene", self.shift_scene, "must be >= 0 mm per pixel")
+        if self.shift_scene > 0 and (self.image_shift == 0 or self.image_shift_independent):
+            raise ConfigError("shift_scene", self.shift_scene,
+                              "needs a shared image_shift > 0 (the scene moves alike in every camera)")
         if not 0.0 <= self.image_rotate <= 180.0:
             raise ConfigError("image_rotate", self.image_rotate, "must be in [0, 180] degrees")
         if self.warmup_steps < 0:

@@ -330,6 +330,21 @@ class ChunkDataset:
         return {"qpos": qpos, "images": images, "action": action, "is_pad": is_pad, "aim": aim,
                 "aim_valid": aim_valid}
 
+    def move_scene(self, batch: dict[str, np.ndarray], shift_px: np.ndarray, mm_per_px: float) -> np.ndarray:
+        """Augment a batch in place to match frames shifted by `shift_px` (B, N, 2) (pixels, +x right,
+        +y down; every camera alike, as `shift_images` draws them): the task scene moved in C0 under
+        a fixed microscope by t = (dx, -dy) * mm_per_px (image x = C0 x, image up = C0 y). The state's
+        x, y and the aim label move by t, absolute in-plane targets too; offsets from the tip
+        ('relative', 'relative-xy') and height, roll and gripper stay. Returns t (B, 2) in mm."""
+        t = np.stack([shift_px[:, 0, 0], -shift_px[:, 0, 1]], axis=-1) * mm_per_px  # (B, 2)
+        qs, ast = self.q_std[:2], self.a_std[:2]
+        batch["qpos"][:, :2] += (t / qs).astype(np.float32)
+        batch["aim"][:] = np.where(batch["aim_valid"][:, None], batch["aim"] + t / qs, batch["aim"])
+        if self.action_mode == "absolute":
+            act = batch["action"][..., :2] + (t / ast)[:, None, :]
+            batch["action"][..., :2] = np.where(batch["is_pad"][..., None], batch["action"][..., :2], act)
+        return t
+
     def rotate(self, batch: dict[str, np.ndarray], max_deg: float, rng: np.random.Generator) -> np.ndarray:
         """Augment a batch in place: each sample's scene turned about the C0 z axis by a uniform angle in
         [-max_deg, max_deg]. Frames turn about their centres (`rotate_frames`); the state's x, y, the

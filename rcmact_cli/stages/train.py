@@ -285,6 +285,8 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
             batch["images"], batch["shift"] = D.shift_images(batch["images"], cfg.image_shift,
                                                              np.random.default_rng([config.seed, step, rank, 7]),
                                                              cfg.image_shift_independent, return_shift=True)
+            if cfg.shift_scene:  # the scene moved in C0: its labels move with the frames, none to undo
+                train_ds.move_scene(batch, batch.pop("shift"), cfg.shift_scene)
         b = to_tensors(batch, device)
         t1 = time.perf_counter()
         q_in = b["qpos"]
