@@ -256,6 +256,21 @@ def _project(geometry, cam: str, p: np.ndarray, w: int, h: int) -> np.ndarray:
     return np.array([k[0, 2] + k[0, 0] * (d @ x) / depth - 0.5, k[1, 2] - k[1, 1] * (d @ y) / depth - 0.5])
 
 
+def spot_frames(geometry, p: np.ndarray, w: int, h: int) -> np.ndarray:
+    """One sample's frames (1, N, H, W, 3): a bright 3x3 spot where each rig camera sees C0 point p."""
+    img = np.zeros((1, len(geometry.cameras), h, w, 3), np.uint8)
+    for c, cam in enumerate(geometry.cameras):
+        u, v = np.round(_project(geometry, cam, p, w, h)).astype(int)
+        img[0, c, v - 1:v + 2, u - 1:u + 2] = 255
+    return img
+
+
+def spot_centre(frames: np.ndarray, c: int) -> np.ndarray:
+    """Centroid (x, y) in pixels of the bright spot in camera c of sample 0."""
+    ys, xs = np.nonzero(frames[0, c, :, :, 0] > 128)
+    return np.array([xs.mean(), ys.mean()])
+
+
 def test_rotated_frames_show_the_rig_scene_turned_about_the_c0_z_axis():
     from rcmact_cli.sim.scene import PhantomGeometry
     g, w, h = PhantomGeometry(), 96, 72  # the recipe's frame size
@@ -265,14 +280,10 @@ def test_rotated_frames_show_the_rig_scene_turned_about_the_c0_z_axis():
         deg = rng.uniform(-20, 20)
         r = np.radians(deg)
         turned = np.array([np.cos(r) * p[0] - np.sin(r) * p[1], np.sin(r) * p[0] + np.cos(r) * p[1], p[2]])
-        img = np.zeros((1, 2, h, w, 3), np.uint8)
-        for c, cam in enumerate(g.cameras):  # a bright 3x3 spot where each camera sees p
-            u, v = np.round(_project(g, cam, p, w, h)).astype(int)
-            img[0, c, v - 1:v + 2, u - 1:u + 2] = 255
+        img = spot_frames(g, p, w, h)
         out = D.rotate_frames(img, np.array([deg]))
         for c, cam in enumerate(g.cameras):
-            ys, xs = np.nonzero(out[0, c, :, :, 0] > 128)
-            seen = np.array([xs.mean(), ys.mean()])
+            seen = spot_centre(out, c)
             # within a pixel of where the camera sees the turned point (rounding of the spot: 0.5 px)
             assert np.abs(seen - _project(g, cam, turned, w, h)).max() < 1.0
             assert np.abs(seen - _project(g, cam, p, w, h)).max() > 1.0 or abs(deg) < 2
@@ -339,15 +350,11 @@ def test_scene_shift_frames_show_the_rig_scene_moved_in_c0(tmp_path):
     moved = 0
     for i in range(8):
         p = np.array([rng.uniform(-3, 3), rng.uniform(-2, 2), rng.uniform(0, 2.5)])
-        img = np.zeros((1, 2, h, w, 3), np.uint8)
-        for c, cam in enumerate(g.cameras):  # a bright 3x3 spot where each camera sees p
-            u, v = np.round(_project(g, cam, p, w, h)).astype(int)
-            img[0, c, v - 1:v + 2, u - 1:u + 2] = 255
+        img = spot_frames(g, p, w, h)
         out, shift = D.shift_images(img, 6, np.random.default_rng(i), return_shift=True)
         t = ds.move_scene(ds.batch([0]), shift, mm_per_px)[0]
         for c, cam in enumerate(g.cameras):
-            ys, xs = np.nonzero(out[0, c, :, :, 0] > 128)
-            seen = np.array([xs.mean(), ys.mean()])
+            seen = spot_centre(out, c)
             # within a pixel of where the camera sees the moved point (rounding of the spot: 0.5 px)
             assert np.abs(seen - _project(g, cam, p + np.array([*t, 0.0]), w, h)).max() < 1.0
             if np.abs(shift[0, c]).max() >= 2:  # and not where it saw the point unmoved
