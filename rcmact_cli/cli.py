@@ -96,6 +96,15 @@ def parse_size(text: Optional[str]) -> Optional[tuple[int, int]]:
     return w, h
 
 
+def parse_number(name: str, text: Optional[str]) -> Optional[float]:
+    if text is None:
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise ConfigError(name, text, "expected a number") from None
+
+
 # ==== ingest / sync / calibrate ======================================================
 # (data stages)
 from rcmact_cli.stages import calibrate as calibrate_stage  # noqa: E402
@@ -282,8 +291,9 @@ def train(
     image_rotate: Optional[float] = typer.Option(None, "--image-rotate", metavar="DEG", help=fh(PC, "image_rotate")),
     shift_independent: Optional[bool] = typer.Option(None, "--shift-independent/--shift-shared",
                                                      help=fh(PC, "image_shift_independent")),
-    shift_scene: Optional[float] = typer.Option(None, "--shift-scene", metavar="MM_PER_PX",
-                                                help=fh(PC, "shift_scene")),
+    shift_scene: Optional[str] = typer.Option(None, "--shift-scene", metavar="MM_PER_PX|auto",
+                                              help=fh(PC, "shift_scene") + " 'auto': " +
+                                              fh(TC, "shift_scene_auto")),
     gripper_input: Optional[bool] = typer.Option(None, "--gripper-input/--no-gripper-input",
                                                  help=fh(PC, "gripper_input")),
     roll_input: Optional[bool] = typer.Option(None, "--roll-input/--no-roll-input", help=fh(PC, "roll_input")),
@@ -298,6 +308,7 @@ def train(
 ) -> None:
     """Train the RCM-ACT policy (calibrated inputs) or the ACT baseline (synced inputs)."""
     size = parse_size(image_size)
+    scene_auto = shift_scene is not None and shift_scene.strip().lower() == "auto"
     policy = policy_preset(preset, chunk=chunk, loss=loss, batch_size=batch_size, lr=lr, kl_weight=kl_weight,
                            image_width=size[0] if size else None, image_height=size[1] if size else None,
                            dim_model=dim_model, n_decoder_layers=n_decoder_layers, dropout=dropout,
@@ -305,10 +316,12 @@ def train(
                            image_shift=image_shift, gripper_input=gripper_input, roll_input=roll_input,
                            xy_input=xy_input, precision=precision, image_shift_independent=shift_independent,
                            ema_decay=ema, keypoint_frame=keypoint_frame, pooled_token=pooled_token,
-                           aim_aux=aim_aux, image_rotate=image_rotate, shift_scene=shift_scene)
+                           aim_aux=aim_aux, image_rotate=image_rotate,
+                           shift_scene=None if scene_auto else parse_number("shift_scene", shift_scene))
     cfg = TC(episodes=episodes, out=out, policy=policy, preset=preset, steps=steps, epochs=epochs, split=split,
              val_fraction=val_fraction, seed=seed, split_seed=split_seed, resume=resume, device=device, eval_every=eval_every,
-             checkpoint_every=checkpoint_every, threads=threads, cache_dir=cache_dir)
+             checkpoint_every=checkpoint_every, threads=threads, cache_dir=cache_dir,
+             shift_scene_auto=scene_auto)
     extra = "loss {task.fields[loss]:.4f}  lr {task.fields[lr]:.1e}  {task.fields[sps]:.0f} samples/s"
     show = not json_out and int(os.environ.get("RANK", "0")) == 0
     with progress_bar(show, extra=extra) as bar:

@@ -45,6 +45,9 @@ CORRUPTIONS = {
     "frame_count": (lambda f: _replace(f, "camera/left/t_ns", f["camera/left/t_ns"][:-3]),
                     "/camera/left/frames:"),
     "format": (lambda f: f.attrs.__setitem__("format", "other"), "format: format is 'other'"),
+    "camera_K": (lambda f: f["camera/left"].attrs.__setitem__("K", np.eye(2)), "/camera/left@K: float64 (2, 2)"),
+    "camera_P": (lambda f: f["camera/right"].attrs.__setitem__("P", np.full((3, 4), np.nan)),
+                 "/camera/right@P: float64 (3, 4), expected finite (3, 4)"),
 }
 
 

@@ -99,6 +99,10 @@ def test_sync_resizes_frames(tmp_path, raw_dir):
     with h5py.File(tmp_path / "calibrated" / "ep001.h5") as f:
         assert f["observations/images/right"].shape[1:] == (12, 16, 3)
         assert list(f.attrs["image_size"]) == [16, 12]
+        with h5py.File(raw_dir / "ep001.h5") as raw:  # the camera model follows the frames: 32x24 -> 16x12
+            for key in ("K", "P"):
+                src, dst = raw["camera/right"].attrs[key], f["observations/images/right"].attrs[key]
+                assert np.allclose(dst[:2], src[:2] / 2) and np.allclose(dst[2], src[2])
 
 
 def test_calibrate_recovers_transform_and_remaps(tmp_path):

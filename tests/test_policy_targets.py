@@ -410,3 +410,52 @@ def test_shift_scene_changes_training_is_recorded_and_bad_values_are_refused(tmp
     assert load_checkpoint(tmp_path / "cli" / "checkpoints" / "last.pt")["policy_config"]["shift_scene"] == 0.126
     r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "bad"), "--shift-scene", "0.126"])
     assert r.exit_code != 0 and "--shift-scene" in r.output and not (tmp_path / "bad" / "checkpoints").exists()
+
+
+def _set_camera_matrix(eps, P) -> None:
+    """Give every camera of every episode in `eps` the camera matrix P (attr of its frames)."""
+    import h5py
+
+    from rcmact_cli.core import formats as F
+    for path in sorted(eps.glob("*.h5")):
+        with h5py.File(path, "r+") as f:
+            for cam in ("left", "right"):
+                if P is None:
+                    del f[F.image_key(cam)].attrs[F.A_P]
+                else:
+                    f[F.image_key(cam)].attrs[F.A_P] = P
+
+
+def test_shift_scene_auto_reads_the_floor_scale_from_the_camera_matrices(tmp_path):
+    from rcmact_cli.core.errors import InputError
+
+    eps = make_episodes(tmp_path / "eps", n=3)  # 32x24 frames
+    overhead = np.array([[4.0, 0, 0, 16], [0, -4.0, 0, 12], [0, 0, 0, 1]])  # 4 px per mm, image down = -y
+    _set_camera_matrix(eps, overhead)
+    aug = dataclasses.replace(TINY, image_shift=2)  # trains at 32x24: 0.25 mm per px
+    T.run(T.TrainConfig(episodes=eps, out=tmp_path / "auto", policy=aug, steps=3, val_fraction=0,
+                        shift_scene_auto=True))
+    auto = load_checkpoint(tmp_path / "auto" / "checkpoints" / "last.pt")
+    assert auto["policy_config"]["shift_scene"] == pytest.approx(0.25)
+    given = tiny_weights(eps, tmp_path / "given", image_shift=2, shift_scene=0.25)
+    assert all(torch.equal(auto["model"][k], given[k]) for k in given)  # the same training as the number
+
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "cli"), "--chunk", "8", "--steps", "1",
+                                 "--image-shift", "2", "--shift-scene", "auto", "--val-fraction", "0", "--json"])
+    assert r.exit_code == 0, r.output  # the cpu preset trains at 96x72: 0.25 * 32 / 96
+    assert load_checkpoint(tmp_path / "cli" / "checkpoints" / "last.pt")["policy_config"]["shift_scene"] == \
+        pytest.approx(0.25 / 3, abs=1e-6)
+
+    with pytest.raises(ConfigError, match="number or auto"):
+        T.TrainConfig(episodes=eps, out=tmp_path / "x", policy=dataclasses.replace(aug, shift_scene=0.2),
+                      shift_scene_auto=True)
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "x"), "--image-shift", "2",
+                                 "--shift-scene", "big"])
+    assert r.exit_code != 0 and "expected a number" in r.output
+    for P, why in ((np.array([[4.0, 0, 0, 16], [0, 4.0, 0, 12], [0, 0, 0, 1]]), "image axes"),  # image down = +y
+                   (None, "no camera matrix")):
+        _set_camera_matrix(eps, P)
+        with pytest.raises(InputError, match=why):
+            T.run(T.TrainConfig(episodes=eps, out=tmp_path / f"bad{why[:2]}", policy=aug, steps=1, val_fraction=0,
+                                shift_scene_auto=True))
+        assert not (tmp_path / f"bad{why[:2]}" / "checkpoints").exists()

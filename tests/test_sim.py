@@ -234,6 +234,40 @@ def test_simulated_files_are_valid_raw(demo_files):
     assert sorted(ph["fiducials"]) == [1, 2, 3]
 
 
+def test_camera_matrices_place_the_ring_where_it_is_rendered_and_reach_training(demo_files, tmp_path):
+    """P (attr of each raw camera) projects the true black ring onto its dark blob in the rendered
+    frame; sync and calibrate carry P in the pixels they write, and training reads the floor scale
+    the rig has (0.126 mm per px at 96x72, from 128x96 frames of 0.0947)."""
+    from rcmact_cli.core.images import frames_encoding, read_frame
+    from rcmact_cli.policy.data import scan_episodes, scene_mm_per_px
+    from rcmact_cli.stages import calibrate, ingest, sync
+
+    tmp, res = demo_files
+    for row in res.episodes:
+        with F.open_h5(row["path"], [F.RAW_FORMAT]) as f:
+            ring = f[f"{F.TRUTH}/rings/black/pos"][0]
+            for cam in ("left", "right"):
+                ds = f[F.camera_key(cam, F.FRAMES)]
+                img = read_frame(ds, 0, frames_encoding(ds)).astype(float).mean(-1)
+                h = ds.parent.attrs[F.A_P] @ np.r_[ring, 1.0]
+                ys, xs = np.nonzero(img < 40)  # the black ring: nothing else in the scene is that dark
+                assert len(xs) > 3
+                # within a pixel (0.38 mm at 32x24; 0.2 px at 128x96, measured)
+                assert np.hypot(xs.mean() + 0.5 - h[0] / h[2], ys.mean() + 0.5 - h[1] / h[2]) < 1.0
+    ingest.run(ingest.IngestConfig(inputs=(res.out,), out=tmp_path / "ing", strict=True))
+    sync.run(sync.SyncConfig(episodes=tmp_path / "ing", out=tmp_path / "syn", image_size=(64, 48),
+                             resample=False))  # the 10-Hz test cameras
+    calibrate.run(calibrate.CalibrateConfig(episodes=tmp_path / "syn", out=tmp_path / "cal"))
+    infos = scan_episodes(F.list_h5(tmp_path / "cal")[:1])  # unresampled: their rates differ
+    with F.open_h5(infos[0].path) as f, F.open_h5(res.episodes[0]["path"]) as raw:
+        P_raw = raw[f"{F.CAMERA}/left"].attrs[F.A_P]
+        P_cal = f[F.image_key("left")].attrs[F.A_P]
+        assert np.allclose(P_cal[:2], P_raw[:2] * 2) and np.allclose(P_cal[2], P_raw[2])  # 32x24 -> 64x48
+        assert np.allclose(f[F.image_key("left")].attrs[F.A_K][:2], raw[f"{F.CAMERA}/left"].attrs[F.A_K][:2] * 2)
+    assert scene_mm_per_px(infos, (96, 72)) == pytest.approx(0.1263, abs=2e-4)
+    assert scene_mm_per_px(infos, (128, 96)) == pytest.approx(0.0947, abs=2e-4)
+
+
 def test_ingest_strict_accepts_simulated_files(demo_files):
     from rcmact_cli.cli import app
 

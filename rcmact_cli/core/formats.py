@@ -47,6 +47,7 @@ A_CONFIG = "config"  # resolved stage config, JSON
 A_INPUTS = "inputs"  # JSON list of {"path", "sha256"}
 A_ENCODING = "encoding"  # on an encoded frames dataset: "jpeg" | "png"
 A_K = "K"  # on a camera group: 3x3 intrinsics
+A_P = "P"  # on a camera group (raw) or an image dataset (synced): 3x4 C0 mm -> pixels
 
 # --- raw / ingested episode layout ---------------------------------------------------
 PROPRIO = "proprio"

@@ -165,3 +165,28 @@ def distance_mismatch(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     n = len(x)
     return np.array([abs(np.linalg.norm(x[i] - x[j]) - np.linalg.norm(y[i] - y[j]))
                      for i in range(n) for j in range(i + 1, n)])
+
+
+def scale_projection(P: np.ndarray, src_wh: tuple[int, int], dst_wh: tuple[int, int]) -> np.ndarray:
+    """A 3x4 (or 3x3) camera matrix in pixel-edge coordinates (origin at the image's top-left
+    corner) for frames resized from src_wh to dst_wh (W, H): its u and v rows scale."""
+    P = np.array(P, dtype=np.float64)
+    P[0] *= dst_wh[0] / src_wh[0]
+    P[1] *= dst_wh[1] / src_wh[1]
+    return P
+
+
+def floor_mm_per_px(P: np.ndarray, wh: tuple[int, int]) -> np.ndarray:
+    """The 2x2 map M from an image shift (du, dv) px to the move (dx, dy) mm in the plane z = 0
+    that the shift shows, at the floor point seen at the image centre: the inverse of the
+    projection's Jacobian there. P is 3x4, C0 mm to pixel-edge coordinates (u right, v down)."""
+    P = np.asarray(P, dtype=np.float64)
+    H = P[:, [0, 1, 3]]  # the plane z = 0: [x, y, 1] -> pixels (homogeneous)
+    c = np.linalg.solve(H, [wh[0] / 2, wh[1] / 2, 1.0])
+    if abs(c[2]) < 1e-12:
+        raise GeometryError("the camera does not see the plane z = 0 at its image centre")
+    x, y = c[0] / c[2], c[1] / c[2]
+    h = H @ [x, y, 1.0]
+    # d(u, v)/d(x, y) of u = h0/h2, v = h1/h2
+    J = (H[:2, :2] * h[2] - np.outer(h[:2], H[2, :2])) / h[2] ** 2
+    return np.linalg.inv(J)

@@ -162,9 +162,12 @@ def validate_raw(f: h5py.File, path: str | Path) -> RawInfo:
         check_stamps(t, path, key)
         encs[cam], sizes[cam] = _check_frames(f, cam, path, len(t))
         kk = f"{F.CAMERA}/{cam}"
-        if F.A_K in f[kk].attrs and np.shape(f[kk].attrs[F.A_K]) != (3, 3):
-            raise InputError(f"shape {np.shape(f[kk].attrs[F.A_K])}, expected (3, 3)",
-                             path, f"/{kk}@K")
+        for attr, shape in ((F.A_K, (3, 3)), (F.A_P, (3, 4))):
+            if attr in f[kk].attrs:
+                m = np.asarray(f[kk].attrs[attr])
+                if m.shape != shape or not np.issubdtype(m.dtype, np.number) or not np.isfinite(m).all():
+                    raise InputError(f"{m.dtype} {m.shape}, expected finite {shape} numbers",
+                                     path, f"/{kk}@{attr}")
         streams[cam] = stream_stats(t)
 
     ids = _need(f, F.FID_IDS, path)

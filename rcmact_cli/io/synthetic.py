@@ -22,6 +22,11 @@ REFERENCE_FIDUCIALS = {1: np.array([-6.0, -4.0, 3.0]), 2: np.array([6.5, -3.0, 2
                        3: np.array([0.5, 7.0, 3.5])}
 
 
+# [R | t] of a camera 50 mm above the C0 floor looking straight down, image x = C0 x, image
+# down = C0 -y (the simulated microscope's axes): P = K @ OVERHEAD_CAMERA.
+OVERHEAD_CAMERA = np.array([[1.0, 0, 0, 0], [0, -1.0, 0, 0], [0, 0, -1.0, 50.0]])
+
+
 @dataclass(frozen=True)
 class SyntheticSpec:
     duration_s: float = 4.0
@@ -97,8 +102,9 @@ def write_synthetic_episode(path: str | Path, rng: np.random.Generator, episode:
             tc = _stamps(rng, t0 + int(5e6 * (i + 1)), spec.camera_hz, spec.duration_s,
                          spec.jitter_ms, spec.drop_prob)
             g = f.create_group(f"{F.CAMERA}/{cam}")
-            g.attrs[F.A_K] = np.array([[100.0, 0, spec.width / 2], [0, 100.0, spec.height / 2],
-                                       [0, 0, 1]])
+            K = np.array([[100.0, 0, spec.width / 2], [0, 100.0, spec.height / 2], [0, 0, 1]])
+            g.attrs[F.A_K] = K
+            g.attrs[F.A_P] = K @ OVERHEAD_CAMERA
             g[F.T_NS] = tc
             frames = [make_frame((t - t0) / 1e9, spec.width, spec.height, 2 * i) for t in tc]
             if spec.encoding is None:

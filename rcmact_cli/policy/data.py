@@ -19,7 +19,8 @@ import cv2
 import numpy as np
 
 from rcmact_cli.core import formats as F
-from rcmact_cli.core.errors import InputError
+from rcmact_cli.core import geometry as G
+from rcmact_cli.core.errors import GeometryError, InputError
 from rcmact_cli.core.images import resize
 
 STD_MIN = 1e-2  # std clip of the original ACT (act.md section 1): near-constant axes stay finite
@@ -107,6 +108,38 @@ def scan_episodes(paths: Sequence[Path]) -> list[EpisodeInfo]:
         dup = sorted({i for i in ids if ids.count(i) > 1})
         raise InputError(f"duplicate episode_id {dup[0]!r}", infos[ids.index(dup[0])].path, F.A_EPISODE_ID)
     return infos
+
+
+def scene_mm_per_px(infos: Sequence[EpisodeInfo], size: tuple[int, int], tolerance: float = 0.02) -> float:
+    """The floor scale (mm per pixel at `size` (W, H)) that `move_scene` needs, read from every
+    episode's camera matrices P (`/observations/images/<cam>` attr, C0 mm to pixels of the
+    stored frames) at the floor point each camera sees at its image centre. Refuses, naming
+    the file, a camera without P, one whose image axes are not image x = C0 x and image down =
+    C0 -y (the scene shift's convention), and scales that differ by more than `tolerance`."""
+    scales = []
+    for e in infos:
+        with F.open_h5(e.path) as f:
+            for cam in e.cameras:
+                key = F.image_key(cam)
+                if F.A_P not in f[key].attrs:
+                    raise InputError("no camera matrix P to read the scene scale from; give "
+                                     "--shift-scene MM_PER_PX", e.path, f"{key}@{F.A_P}")
+                P = G.scale_projection(f[key].attrs[F.A_P], (e.frame_hw[1], e.frame_hw[0]), size)
+                try:
+                    M = G.floor_mm_per_px(P, size)
+                except GeometryError as err:
+                    raise InputError(str(err), e.path, f"{key}@{F.A_P}") from None
+                s = (M[0, 0] - M[1, 1]) / 2
+                if not s > 0 or np.abs(M - np.diag([s, -s])).max() > tolerance * s:
+                    raise InputError(f"image axes are not C0 x and -y (mm per px {np.round(M, 4).tolist()}); "
+                                     "the scene shift needs a microscope with image x = C0 x, image down = "
+                                     "C0 -y", e.path, f"{key}@{F.A_P}")
+                scales.append(s)
+    lo, hi = min(scales), max(scales)
+    if hi - lo > tolerance * lo:
+        raise InputError(f"the cameras' floor scales differ ({lo:.4g} to {hi:.4g} mm per px); give "
+                         "--shift-scene MM_PER_PX", infos[0].path, F.A_P)
+    return float(np.mean(scales))
 
 
 def method_name(infos: Sequence[EpisodeInfo]) -> str:

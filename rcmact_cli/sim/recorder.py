@@ -95,6 +95,7 @@ class Recorder:
             for cam, frames in self.frames.items():
                 grp = f.create_group(f"{F.CAMERA}/{cam}")
                 grp.attrs[F.A_K] = K
+                grp.attrs[F.A_P] = g.projection(cam, env.config.image_width, env.config.image_height)
                 _ds(f, F.camera_key(cam, F.T_NS), np.asarray([t for t, _ in frames], np.int64))
                 if self.encoding == "jpeg":
                     ds = grp.create_dataset(F.FRAMES, shape=(len(frames),),

@@ -121,6 +121,14 @@ class PhantomGeometry:
         f = (height / 2) / np.tan(np.radians(self.camera_fovy_deg) / 2)
         return np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
 
+    def projection(self, name: str, width: int, height: int) -> np.ndarray:
+        """3x4 camera matrix P of a camera: C0 points (mm, homogeneous) to pixel-edge coordinates
+        (u right, v down, origin at the top-left corner, as K), the way MuJoCo renders them."""
+        pos, axes = self.camera_pose(name)
+        x, y = axes[:3], axes[3:]
+        rows = np.stack([x, -y, np.cross(y, x)])  # image right, image down, viewing direction
+        return self.intrinsics(width, height) @ np.hstack([rows, -(rows @ pos)[:, None]])
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 

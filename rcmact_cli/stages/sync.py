@@ -25,6 +25,7 @@ import h5py
 import numpy as np
 
 from rcmact_cli.core import formats as F
+from rcmact_cli.core import geometry as G
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
 from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.core.images import frames_encoding, read_frame, resize
@@ -178,9 +179,13 @@ def _write_frames(src: h5py.Dataset, dst_group: h5py.Group, cam: str, idx: np.nd
     first = read_frame(src, int(idx[0]), enc)
     if first is None:
         raise InputError(f"frame {int(idx[0])} cannot be decoded", path, src.name)
+    src_wh = first.shape[1], first.shape[0]
     first = resize(first, size)
     h, w = first.shape[:2]
     ds = F.new_frames_dataset(dst_group, cam, len(idx), h, w)
+    for attr in (F.A_K, F.A_P):  # the camera model, in the pixels of the frames written
+        if attr in src.parent.attrs:
+            ds.attrs[attr] = G.scale_projection(src.parent.attrs[attr], src_wh, (w, h))
     block = max(1, BLOCK_BYTES // first.nbytes)
     last_j, last_img = -1, None
     for s in range(0, len(idx), block):

@@ -66,6 +66,9 @@ class TrainConfig:
     val_samples: int = doc(512, help="Validation samples per evaluation (evenly spaced over the val episodes).")
     cache_dir: Optional[Path] = doc(None, help="Frame cache directory (default RUN/cache).")
     threads: Optional[int] = doc(None, help="torch CPU threads per process (default: all cores / processes).")
+    shift_scene_auto: bool = doc(False, help="Set the policy's shift_scene from the episodes' camera matrices "
+                                             "(attr P of each camera's frames; docs/formats.md): the floor's mm "
+                                             "per pixel at the policy's image size, recorded in the run.")
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -82,6 +85,8 @@ class TrainConfig:
             raise ConfigError("device", self.device, "must be auto, cpu or cuda")
         if self.split is not None:
             parse_split(self.split)
+        if self.shift_scene_auto and self.policy.shift_scene:
+            raise ConfigError("shift_scene", self.policy.shift_scene, "give a number or auto, not both")
 
     @property
     def effective_split_seed(self) -> int:
@@ -204,6 +209,8 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
     # --- inputs, split, checks before anything is written
     infos = D.scan_episodes(F.list_h5(config.episodes))
     by_id = {e.episode_id: e for e in infos}
+    if config.shift_scene_auto:
+        cfg = dataclasses.replace(cfg, shift_scene=round(D.scene_mm_per_px(infos, cfg.image_size), 6))
     train_ids, val_ids, test_ids = split_episodes(list(by_id), config.fold, config.val_fraction,
                                                    config.effective_split_seed)
     longest = max(e.task_rows for e in infos)
