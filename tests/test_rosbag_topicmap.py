@@ -96,6 +96,11 @@ def test_bad_toml(tmp_path: Path):
      "given twice"),
     ('type = "sensor_msgs/CompressedImage"', 'type = "sensor_msgs/CompressedImage"\nK = [[1.0, 0.0]]',
      "camera.right.K", "3x3"),
+    ('type = "sensor_msgs/CompressedImage"', 'type = "sensor_msgs/CompressedImage"\nP = [[1.0, 0.0, 0.0]]',
+     "camera.right.P", "3x4"),
+    ('type = "sensor_msgs/CompressedImage"',
+     'type = "sensor_msgs/CompressedImage"\nP = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]',
+     "camera.right.P[0]", "4 numbers"),
     ('[camera.right]\ntopic = "/r"\ntype = "sensor_msgs/CompressedImage"\n', '', "camera.right",
      "required"),
     ('ids = [1, 2, 3]', 'ids = [1, 2]', "fiducials.ids", "2 ids for 3 points"),
@@ -199,3 +204,5 @@ def test_example_map_converts_a_bag(tmp_path: Path):
         np.testing.assert_array_equal(f["fiducials/ids"][()], [1, 2, 3])
         assert f["camera/right"].attrs["K"][0, 0] == 1400.0
         assert f["camera/left"].attrs["K"][0, 0] == 300.0
+        np.testing.assert_allclose(f["camera/right"].attrs["P"][1], [0.0, -1400.0, -540.0, 54000.0])
+        assert "P" not in f["camera/left"].attrs

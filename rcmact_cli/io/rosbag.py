@@ -26,7 +26,7 @@ import numpy as np
 from rcmact_cli.core.config import ProgressFn, progress_or_default, to_jsonable
 from rcmact_cli.core.errors import InputError
 from rcmact_cli.core.formats import (
-    A_ENCODING, A_EPISODE_ID, A_K, A_LENGTH_UNIT, A_MOTION_SCALE, A_SOURCE, CAMERA, COMMAND,
+    A_ENCODING, A_EPISODE_ID, A_K, A_LENGTH_UNIT, A_MOTION_SCALE, A_P, A_SOURCE, CAMERA, COMMAND,
     FID_IDS, FID_P, FID_T, FRAMES, LENGTH_UNIT, PHANTOM_REF, PROPRIO, Q, Q_DIM, RAW_FORMAT, T_NS,
     Provenance, create_h5, input_record,
 )
@@ -523,6 +523,8 @@ def _convert(reader: Any, conns: dict[str, list[Any]], tm: TopicMap, bag: Path, 
     for name, cm in tm.cameras.items():
         if cm.K is not None:
             f[f"{CAMERA}/{name}"].attrs[A_K] = np.asarray(cm.K, dtype=np.float64)  # (3, 3)
+        if cm.P is not None:
+            f[f"{CAMERA}/{name}"].attrs[A_P] = np.asarray(cm.P, dtype=np.float64)  # (3, 4)
 
     first_t = None
     for name, sr in streams.items():

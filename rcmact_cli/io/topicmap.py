@@ -82,6 +82,7 @@ class CameraMap:
     type: str  # Image (rgb8 | bgr8 | mono8 | rgba8 | bgra8) or CompressedImage (jpeg | png)
     K: tuple[tuple[float, ...], ...] | None = None  # 3x3 intrinsics, given in the map
     info_topic: str | None = None  # CameraInfo topic; K is taken from its first message
+    P: tuple[tuple[float, ...], ...] | None = None  # 3x4 camera matrix, C0 mm to pixels, given in the map
 
 
 @dataclass(frozen=True)
@@ -210,20 +211,20 @@ def _joint(v: Any, t: _Table, k: str) -> str | int:
     return v
 
 
-def _vec3(v: Any, t: _Table, k: str) -> tuple[float, float, float]:
-    if (not isinstance(v, list) or len(v) != 3
+def _vec(v: Any, t: _Table, k: str, n: int = 3) -> tuple[float, ...]:
+    if (not isinstance(v, list) or len(v) != n
             or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
-        raise t.err(k, "expected an array of 3 numbers")
+        raise t.err(k, f"expected an array of {n} numbers")
     out = tuple(float(x) for x in v)
     if not all(math.isfinite(x) for x in out):
-        raise t.err(k, "expected 3 finite numbers")
-    return out  # type: ignore[return-value]
+        raise t.err(k, f"expected {n} finite numbers")
+    return out
 
 
 def _points(v: Any, t: _Table, k: str) -> tuple[tuple[float, float, float], ...]:
     if not isinstance(v, list) or not v:
         raise t.err(k, "expected a non-empty array of [x, y, z] arrays")
-    return tuple(_vec3(p, t, f"{k}[{i}]") for i, p in enumerate(v))
+    return tuple(_vec(p, t, f"{k}[{i}]") for i, p in enumerate(v))
 
 
 def _scalar_source(data: Any, where: str, path: Path, stream_type: str) -> ScalarSource:
@@ -242,7 +243,7 @@ def _scalar_source(data: Any, where: str, path: Path, stream_type: str) -> Scala
                              f"{field!r}")
     axis = t.data.pop("axis", None)
     if axis is not None:
-        axis = _vec3(axis, t, "axis")
+        axis = _vec(axis, t, "axis")
         n = math.sqrt(sum(a * a for a in axis))
         if n < 1e-9:
             raise t.err("axis", "axis must not be zero")
@@ -321,7 +322,7 @@ def _stream(data: Any, where: str, path: Path) -> StreamMap:
 
 
 def _camera(data: Any, where: str, path: Path) -> CameraMap:
-    t = _Table(data, where, path, ("topic", "type", "K", "info_topic"))
+    t = _Table(data, where, path, ("topic", "type", "K", "P", "info_topic"))
     topic = t.topic("topic")
     mtype = t.msgtype("type", CAMERA_TYPES)
     k_raw = t.pop("K", list)
@@ -329,11 +330,17 @@ def _camera(data: Any, where: str, path: Path) -> CameraMap:
     if k_raw is not None:
         if len(k_raw) != 3:
             raise t.err("K", "expected a 3x3 array [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
-        K = tuple(_vec3(r, t, f"K[{i}]") for i, r in enumerate(k_raw))
+        K = tuple(_vec(r, t, f"K[{i}]") for i, r in enumerate(k_raw))
+    p_raw = t.pop("P", list)
+    P = None
+    if p_raw is not None:
+        if len(p_raw) != 3:
+            raise t.err("P", "expected a 3x4 array: C0 mm to pixels, from the microscope's calibration")
+        P = tuple(_vec(r, t, f"P[{i}]", 4) for i, r in enumerate(p_raw))
     info = t.topic("info_topic", required=False)
     if K is not None and info is not None:
         raise t.err("info_topic", "give K or info_topic, not both")
-    cam = CameraMap(topic=topic, type=mtype, K=K, info_topic=info)
+    cam = CameraMap(topic=topic, type=mtype, K=K, info_topic=info, P=P)
     t.done()
     return cam
 
