@@ -3,8 +3,9 @@
 # trained on each of the five splits, the one with the lowest held-out grasp deviation
 # selected (the paper's model selection), 20 closed-loop trials.
 # The recipe (DART noise in the demos, relative-xy targets, shared image shift read as a move of
-# the scene, its scale from the simulated cameras: --shift-scene auto) is the one docs/results.md
-# arrived at; the paper's plain ACT targets are `--action-mode absolute`.
+# the scene at 0.126 mm per px) is the one docs/results.md arrived at. On other cameras use
+# `--shift-scene auto`, which reads the scale from the recordings' camera matrices (0.1263 for
+# the simulated ones; docs/policy.md); the paper's plain ACT targets are `--action-mode absolute`.
 # Usage: bash docs/reproduce.sh [WORKDIR] (default: repro/). `rcmact demo --preset full` runs the
 # same chain up to the first report (without the binary-gripper deployment).
 # EPISODES=100 bash docs/reproduce.sh DIR simulates 100 demonstrations instead of the paper's 30
@@ -31,7 +32,7 @@ THREADS=${THREADS:-$(( $(nproc) / JOBS > 0 ? $(nproc) / JOBS : 1 ))}
 stamp "train folds 1-${FOLDS:-5} ($JOBS at a time)"
 mkdir -p runs
 seq 1 "${FOLDS:-5}" | xargs -P "$JOBS" -I{} sh -c "$RCMACT train calibrated --out runs/fold{} \
-    --chunk 90 --split {}/5 --steps 3500 --action-mode relative-xy --image-shift 3 --shift-scene auto \
+    --chunk 90 --split {}/5 --steps 3500 --action-mode relative-xy --image-shift 3 --shift-scene 0.126 \
     --threads $THREADS ${TRAIN_ARGS:-} > runs/fold{}.train.log 2>&1 || { tail -3 runs/fold{}.train.log; exit 255; }"
 stamp evaluate
 for K in $(seq 1 "${FOLDS:-5}"); do $RCMACT evaluate runs/fold$K --episodes calibrated; done

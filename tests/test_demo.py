@@ -6,7 +6,6 @@ import json
 import shutil
 from pathlib import Path
 
-import pytest
 from typer.testing import CliRunner
 
 from rcmact_cli.cli import app
@@ -74,7 +73,7 @@ def test_full_preset_trains_five_folds_and_deploys_the_selected_one(tmp_path):
         assert (out / "runs" / f"fold{k}" / "eval" / "offline.json").is_file()
     assert len({tuple(c["test_episodes"]) for c in sel["candidates"]}) == 5
     conf = json.loads((out / "runs" / "fold1" / "config.json").read_text())["policy"]
-    assert conf["shift_scene"] == pytest.approx(0.1263, abs=2e-4)  # the simulated cameras at 96x72
+    assert conf["shift_scene"] == 0.126 and conf["image_shift"] == 3  # the recipe of docs/results.md
     link = out / "runs" / "rcm-act"
     assert link.is_symlink() and link.resolve() == Path(sel["selected"]).resolve()
     assert sel["candidates"][0]["run"] == sel["selected"]

@@ -6,10 +6,10 @@
         the quick preset shows the chain, not the paper's numbers.
   full: first simulates 30 expert demonstrations (DART noise 0.3 mm; `episodes` overrides the
         count), then trains RCM-ACT (cpu preset, chunk 90, relative-xy targets, 3-px shared
-        image shift read as a move of the scene at the cameras' scale, 3500 steps) on each of the five splits 1/5 .. 5/5, evaluates each on its
-        held-out fold, deploys the one with the lowest held-out grasp deviation (the paper's
-        model selection, `rcmact select`; runs/rcm-act links to it) and runs 20 closed-loop
-        trials with the binary gripper and ACT ensembling over 15 chunks: the reproduction
+        image shift read as a move of the scene at 0.126 mm/px, 3500 steps) on each of the
+        five splits 1/5 .. 5/5, evaluates each on its held-out fold, deploys the one with the
+        lowest held-out grasp deviation (the paper's model selection, `rcmact select`;
+        runs/rcm-act links to it) and runs 20 closed-loop trials with the binary gripper and ACT ensembling over 15 chunks: the reproduction
         recorded in docs/results.md (docs/reproduce.sh runs it two trainings at a time, plus
         the paper-runtime deployment and a second set of fresh scenes).
 
@@ -45,9 +45,9 @@ class Preset:
     dart_noise_mm: float = 0.0  # of the simulated demonstrations
     action_mode: str = "relative-xy"
     image_shift: int = 3
-    # The shift read as a move of the scene in C0 (policy.shift_scene), its scale from the simulated
-    # cameras' matrices (train --shift-scene auto); the quick preset's sample_data predate them.
-    shift_scene_auto: bool = False
+    # The shift read as a move of the scene in C0 (policy.shift_scene, mm per px): the value the
+    # measured runs used (train --shift-scene auto reads 0.1263 from the simulated cameras).
+    shift_scene: float = 0.0
     # The deployment runtime (rollout.RolloutConfig); None keeps the paper's (continuous gripper,
     # exp weighting, m 0.8, N 3).
     runtime: Optional[dict[str, Any]] = None
@@ -66,7 +66,7 @@ PRESETS = {
     "quick": Preset(simulate_episodes=0, train_steps=150, chunk=90, split=None, trials=2,
                     time_limit_s=12.0),
     "full": Preset(simulate_episodes=30, train_steps=3500, chunk=90, split="1/5", trials=20,
-                   time_limit_s=25.0, dart_noise_mm=0.3, runtime=BINARY_ACT15, folds=5, shift_scene_auto=True),
+                   time_limit_s=25.0, dart_noise_mm=0.3, runtime=BINARY_ACT15, folds=5, shift_scene=0.126),
 }
 
 
@@ -139,13 +139,12 @@ def run(cfg: DemoConfig, progress: Optional[ProgressFn] = None) -> DemoResult:
     done("calibrate")
     run_dir = out / "runs" / "rcm-act"
     policy = dataclasses.replace(POLICY_PRESETS["cpu"], chunk=p.chunk, action_mode=p.action_mode,
-                                 image_shift=p.image_shift)
+                                 image_shift=p.image_shift, shift_scene=p.shift_scene)
     folds = ([(run_dir, p.split)] if p.folds == 1 else
              [(out / "runs" / f"fold{k}", f"{k}/5") for k in range(1, p.folds + 1)])
     for fold_dir, split in folds:
         train.run(train.TrainConfig(episodes=out / "calibrated", out=fold_dir, policy=policy,
                                     steps=cfg.steps or p.train_steps, split=split, seed=cfg.seed,
-                                    shift_scene_auto=p.shift_scene_auto,
                                     eval_every=min(500, max(50, (cfg.steps or p.train_steps or 6000) // 10))),
                   progress)
     done("train")
