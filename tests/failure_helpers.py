@@ -7,6 +7,8 @@ failure has one cause the classifier must find in the recorded data:
               the wire is not between the jaws
   yaw         the roll is off by `yaw_deg` at the grasp: the ring is caught but slips once lifted
   success     the expert's plan unchanged
+  reclose     the expert's plan, then the jaws close again in the air above the placed ring
+  hold        the expert's plan without the release: the ring is still held at the end
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ def scripted_targets(env: EyeSimEnv, rng: np.random.Generator, mode: str, **kw) 
         G[:2] = bc[:2] + kw.get("offset", 0.5) * across
     elif mode == "yaw":
         th += np.radians(kw.get("yaw_deg", 15.0))
-    elif mode != "success":
+    elif mode not in ("success", "reclose", "hold"):
         raise ValueError(mode)
     start = np.concatenate([env.to_c0(env.ctrl.cmd[:3]), env.ctrl.cmd[3:5]])
     zh, zr = 2.5, G[2] + 0.3
@@ -51,6 +53,12 @@ def scripted_targets(env: EyeSimEnv, rng: np.random.Generator, mode: str, **kw) 
            q(G[:2], G[2], 1), q(G[:2], zh, 1), q(T, zh, 1), q(T, zr, 1), q(T, zr, 0), q(T, zr, 0),
            q(T, zh, 0)]
     durations = [2.0, 1.5, 0.3, 0.6, 0.3, 1.2, 2.0, 1.2, 0.3, 0.5, 0.8]
+    if mode == "reclose":
+        wps += [q(T, zh, 1), q(T, zh, 1)]
+        durations += [0.3, 0.5]
+    elif mode == "hold":
+        for w in wps[9:]:
+            w[4] = 1.0
     return min_jerk_path(wps, durations, env.dt_ctrl)
 
 

@@ -59,6 +59,21 @@ def test_every_scripted_cause_gets_its_label(result):
                              "post_grasp_drop": 1, "other": 1}
 
 
+def test_success_is_judged_by_the_ring_not_by_the_gripper_at_the_end(tmp_path):
+    """Jaws closed again on nothing after the ring was placed: still a success (the simulator's
+    rule: released and resting inside, not held); the ring never released: a failure."""
+    env = EyeSimEnv(SMALL)
+    rows = [write_scripted_rollout(env, tmp_path / f"trial_{i:03d}.h5", 14, mode, render=False)
+            for i, mode in enumerate(("reclose", "hold"))]
+    assert [r["outcome"]["success"] for r in rows] == [True, False]
+    write_rollouts_index(tmp_path, rows, phantom_of(tmp_path / "trial_000.h5"))
+    res = run(FailureConfig(rollouts=tmp_path, out=tmp_path / "failures.json"))
+    reclose, hold = by_trial(res, 0), by_trial(res, 1)
+    assert reclose["label"] == FCS.SUCCESS and not reclose["evidence"]["gripper_open_at_end"], reclose["summary"]
+    assert len(reclose["evidence"]["closures"]) == 2
+    assert hold["label"] == FCS.OTHER and hold["summary"] == "still holding the ring at the end"
+
+
 def test_evidence_numbers_match_the_script(result, rollouts):
     slip = by_trial(result, 0)["evidence"]["closures"][-1]
     # The script closes 0.75 mm above the expert's grasp point, which lies grasp_clearance above

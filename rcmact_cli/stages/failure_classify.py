@@ -266,7 +266,14 @@ def classify_trial(cfg: FailureConfig, g, trial: dict[str, Any]) -> dict[str, An
                           "closest_tip_to_ring_mm": float(np.linalg.norm(
                               tips - tr["rings/black/pos"][ti], axis=1).min())}
     held = [c for c in closures if c["lifted"]]
-    if held and pl["inside"] and pl["resting"] and not closed[-1]:
+    # Still holding at the end: the jaws shut to the end on the ring, as the last closure either
+    # lifted it or closed with the wire between the pads. Jaws closed again on nothing after the
+    # release hold nothing (the simulator's rule is the ring's state, not the gripper's).
+    last = closures[-1] if closures else None
+    holding = bool(closed[-1] and last is not None and (
+        last["lifted"] or (not last["jaws_outside_annulus"] and abs(last["e_s_mm"]) <= g.pad_length / 2)))
+    ev["holding_at_end"] = holding
+    if held and pl["inside"] and pl["resting"] and not holding:
         return {"label": SUCCESS, "evidence": ev,
                 "summary": f"ring placed {pl['centre_distance_mm']:.2f} mm from the orange centre"}
     if not closures:
@@ -283,7 +290,7 @@ def classify_trial(cfg: FailureConfig, g, trial: dict[str, Any]) -> dict[str, An
             return {"label": OTHER, "evidence": ev, "summary": (
                 f"ring lost after a {c['lift_mm']:.2f} mm lift with the grip only "
                 f"{c['grip_yaw_deg']:.1f} deg off")}
-        if closed[-1]:
+        if holding:
             what = "still holding the ring at the end"
         elif not pl["inside"]:
             what = (f"released the ring {pl['centre_distance_mm']:.2f} mm from the orange centre "
