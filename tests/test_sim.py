@@ -172,6 +172,15 @@ def test_check_closure_pure_rules():
     assert high.cause == "above_rim"
     hole = check_closure(g, ring, np.array([0, 0, 0.15]), I, np.array([0, 0, 0.15]), tipR, 0.46, rules)
     assert hole.cause == "missed_wire"
+    # Closing 2.5 mm outside the rim with the shaft tilted 20 deg: the wire is off the pads along
+    # the shaft, but the jaws were nowhere over it, so this is not a closure above the rim.
+    a = np.radians(20.0)
+    tilted = np.array([[np.cos(a), 0, np.sin(a)], [0, -1.0, 0], [np.sin(a), 0, -np.cos(a)]])
+    beside = check_closure(g, ring, np.array([0, 0, 0.15]), I, P + [2.5, 0, 0.3], tilted, 0.46, rules)
+    assert abs(beside.e_s) > g.pad_length / 2 and beside.cause == "off_ring"
+    # ...while the same tilted shaft 0.3 mm over the wire still closes above the rim.
+    over = check_closure(g, ring, np.array([0, 0, 0.15]), I, P + [0, 0, 0.3], tilted, 0.46, rules)
+    assert over.cause == "above_rim"
 
 
 # --- recorded files -------------------------------------------------------------------

@@ -8,7 +8,9 @@ lies between them, and the result depends on nothing but poses:
 
   e = P - tip, P the wire centreline point nearest the tip, in the tip frame (c closing
   axis, w pad-width axis, s shaft axis):
-  1. |e_s| <= pad_length / 2         else "above_rim" / "below_rim" (pads close on air)
+  1. |e_s| <= pad_length / 2         else "above_rim" / "below_rim" (pads close on air) when
+                                      the tip is over the wire (in the ring plane within
+                                      h_open + r_wire of its centreline), "off_ring" when not
   2. |e_w| <= pad_width / 2 + r_wire else "missed_wire"
   3. |e_c| <= h_open - r_wire        else "clipped_rim" (a pad lands on the wire) when
                                       |e_c| <= h_open + r_wire, "missed_wire" beyond
@@ -46,7 +48,8 @@ class GraspCheck:
 
     grasped: bool
     secure: bool
-    cause: str  # "ok", "insecure", "above_rim", "below_rim", "missed_wire", "clipped_rim", "tilted"
+    cause: str  # "ok", "insecure", "above_rim", "below_rim", "off_ring", "missed_wire", "clipped_rim",
+    #             "tilted"
     e_c: float
     e_s: float
     e_w: float
@@ -81,9 +84,16 @@ def check_closure(g: PhantomGeometry, ring: RingSpec, ring_pos: np.ndarray, ring
     c_p = c - (c @ n) * n
     yaw = float(np.degrees(np.arccos(min(1.0, abs(c_p @ radial) / max(np.linalg.norm(c_p), 1e-12)))))
     r_w = ring.wire_diameter / 2
+    rel = tip - ring_pos
+    off_wire = abs(float(np.linalg.norm(rel - (rel @ n) * n)) - ring.centre_radius)  # in the ring plane
     cause = "ok"
     if abs(e_s) > g.pad_length / 2:
-        cause = "above_rim" if e @ n < 0 else "below_rim"
+        # Above or below the rim only over the wire: a closure millimetres beside the ring
+        # also has the wire off the pads along a tilted shaft, but it closed on nothing near it.
+        if off_wire > h_open + r_w:
+            cause = "off_ring"
+        else:
+            cause = "above_rim" if e @ n < 0 else "below_rim"
     elif abs(e_w) > g.pad_width / 2 + r_w:
         cause = "missed_wire"
     elif abs(e_c) > h_open - r_w:
