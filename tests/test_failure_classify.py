@@ -207,3 +207,10 @@ def test_cli(rollouts, tmp_path):
     r = runner.invoke(app, ["failure-classify", str(tmp_path / "missing")])
     assert r.exit_code == 2 and "rollout directory not found" in r.output
     assert len(r.output.strip().splitlines()) == 1
+
+
+def test_the_closure_starts_where_the_jaws_last_opened():
+    # Pauses (repeated readings) are not openings; a fall of the reading is.
+    assert FCS.reading_at_last_opening(np.array([0.0, 0.0, 0.2, 0.2, 0.5, 0.5, 0.8])) == 0.0
+    assert FCS.reading_at_last_opening(np.array([0.0, 0.6, 0.5, 0.5, 0.8])) == 0.5
+    assert FCS.reading_at_last_opening(np.array([0.3, 0.3, 0.9])) == 0.3

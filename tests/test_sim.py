@@ -88,9 +88,12 @@ def test_controller_enforces_speed_limit(env):
 
 
 # --- grasp rules: each one on the real model, with the jaws closing at a chosen pose -------
-def _close_at(env: EyeSimEnv, offset_c0: np.ndarray, roll_extra_deg: float = 0.0) -> EyeSimEnv:
+def _close_at(env: EyeSimEnv, offset_c0: np.ndarray, roll_extra_deg: float = 0.0,
+              grip_steps: int = 0) -> EyeSimEnv:
     """Reset with the black ring at a known place, bring the jaws to the expert's grasp pose
-    (+ offset, + roll error), close them, lift 1.5 mm; returns the env for inspection."""
+    (+ offset, + roll error), close them, lift 1.5 mm; returns the env for inspection.
+    grip_steps > 0 closes the way a 15 Hz runtime does: that many gripper targets, each held
+    for 4 control periods, so the jaws pause between them."""
     from rcmact_cli.sim.expert import ExpertConfig, grasp_plan
 
     rings = {"black": (np.array([1.0, 1.5]), 0.0), "orange": (np.array([-1.5, -0.8]), 0.0)}
@@ -105,6 +108,8 @@ def _close_at(env: EyeSimEnv, offset_c0: np.ndarray, roll_extra_deg: float = 0.0
 
     go(G + [0, 0, 2.0], 0.0, 90)
     go(G, 0.0, 90)
+    for grip in np.linspace(0, 1, grip_steps + 1)[1:]:
+        go(G, grip, 4)
     go(G, 1.0, 30)
     go(G + [0, 0, 1.5], 1.0, 90)
     return env
@@ -139,6 +144,23 @@ def test_grasp_straddling_wrong_place_misses(env):
     assert _closure(env)["cause"] == "missed_wire" and env.grasp is None
     _close_at(env, 0.4 * radial)  # a pad lands on the wire
     assert _closure(env)["cause"] == "clipped_rim" and env.grasp is None
+
+
+def test_grasp_closing_in_paused_steps_starts_from_the_open_jaws(env):
+    # The wire 0.12 mm off the jaws' centre along the closing axis fits between the open pads
+    # (0.31 mm). Closed in ten held steps, as the 15 Hz runtime closes a continuous gripper:
+    # the pauses are not openings, so the closure still starts from the open jaws and the
+    # ring is caught (restarting at every pause made a pad land on the wire).
+    from rcmact_cli.sim.expert import ExpertConfig, grasp_plan
+
+    _close_at(env, np.zeros(3))
+    bc = np.array([1.0, 1.5, 0.0])
+    G = grasp_plan(env, np.random.default_rng(1), ExpertConfig(grasp_spread_deg=0))["grasp_point"]
+    radial = (G - bc) * [1, 1, 0]
+    radial /= np.linalg.norm(radial)
+    _close_at(env, 0.12 * radial, grip_steps=10)
+    ev = _closure(env)
+    assert abs(ev["e_c"]) > 0.1 and ev["cause"] == "ok" and env.grasp is not None
 
 
 def test_grasp_orientation_off_by_more_than_10_deg_drops_after_lift(env):

@@ -177,8 +177,19 @@ def _tip_frame(g, R0, d0, R_t, d_t, p_robot, theta):
     return rcm_fk(o, Rr, pitch, yaw, depth, theta)
 
 
+def reading_at_last_opening(grip: np.ndarray) -> float:
+    """Gripper reading where the jaws last opened before a closure (grip: readings up to it).
+
+    The jaws close from there: a pause is not an opening, so the closure's gap is the one
+    after the last sample whose reading fell (the simulator's rule, sim/env.py), or the
+    first reading when the jaws never opened in the window.
+    """
+    fell = np.flatnonzero(np.diff(grip) < 0)
+    return float(grip[fell[-1] + 1] if len(fell) else grip[0])
+
+
 def closure_evidence(cfg: FailureConfig, g, trial: dict[str, Any], k: int, tips: np.ndarray,
-                     ti: np.ndarray, g_close: float, g_open_min: float, opened_at: int) -> dict[str, Any]:
+                     ti: np.ndarray, g_close: float, g_open: float, opened_at: int) -> dict[str, Any]:
     """Every figure the modes are judged on, for the closure at proprio sample k."""
     from rcmact_cli.sim.grasp import nearest_rim_point, quat_to_mat
 
@@ -197,7 +208,7 @@ def closure_evidence(cfg: FailureConfig, g, trial: dict[str, Any], k: int, tips:
     P, radial, _ = nearest_rim_point(ring, pos, Rring, tip)
     e = P - tip
     e_c, e_w, e_s = float(e @ c), float(e @ w), float(e @ s)
-    h_open = g.jaw_opening / 2 * (1.0 - g_open_min)
+    h_open = g.jaw_opening / 2 * (1.0 - g_open)
     between = abs(e_c) <= h_open - r_w and abs(e_w) <= g.pad_width / 2 + r_w
     c_p = c - (c @ n) * n
     yaw = float(np.degrees(np.arccos(min(1.0, abs(c_p @ radial) / max(np.linalg.norm(c_p), 1e-12)))))
@@ -254,8 +265,8 @@ def classify_trial(cfg: FailureConfig, g, trial: dict[str, Any]) -> dict[str, An
         prev = starts[n_ - 1] if n_ else 0
         opens = np.flatnonzero(~closed[k:])
         opened_at = k + int(opens[0]) if len(opens) else len(q)
-        g_min = float(q[prev:k + 1, 4].min())
-        closures.append(closure_evidence(cfg, g, trial, k, tips, ti, g_close, g_min, opened_at))
+        closures.append(closure_evidence(cfg, g, trial, k, tips, ti, g_close,
+                                         reading_at_last_opening(q[prev:k + 1, 4]), opened_at))
     bp, bq, op = tr["rings/black/pos"][-1], tr["rings/black/quat"][-1], tr["rings/orange/pos"][-1]
     pl = placement(g, bp, bq, op)
     d0 = np.asarray(tr["d0"], float)
