@@ -131,15 +131,20 @@ def test_grasp_closing_above_rim_grasps_nothing(env):
     assert env.ring_pose("black")[0][2] < 0.2
 
 
-def test_grasp_straddling_wrong_place_misses(env):
-    # Jaws centred 0.8 mm radially outside the rim: the wire is not between the pads.
-    _close_at(env, np.zeros(3))
-    bc = np.array([1.0, 1.5, 0.0])
+def _grasp_radial(env):
+    """Unit radial direction (C0, in-plane) of the ring at _close_at's nominal grasp point."""
     from rcmact_cli.sim.expert import ExpertConfig, grasp_plan
 
+    _close_at(env, np.zeros(3))
+    bc = np.array([1.0, 1.5, 0.0])
     G = grasp_plan(env, np.random.default_rng(1), ExpertConfig(grasp_spread_deg=0))["grasp_point"]
     radial = (G - bc) * [1, 1, 0]
-    radial /= np.linalg.norm(radial)
+    return radial / np.linalg.norm(radial)
+
+
+def test_grasp_straddling_wrong_place_misses(env):
+    # Jaws centred 0.8 mm radially outside the rim: the wire is not between the pads.
+    radial = _grasp_radial(env)
     _close_at(env, 0.8 * radial)
     assert _closure(env)["cause"] == "missed_wire" and env.grasp is None
     _close_at(env, 0.4 * radial)  # a pad lands on the wire
@@ -151,14 +156,7 @@ def test_grasp_closing_in_paused_steps_starts_from_the_open_jaws(env):
     # (0.31 mm). Closed in ten held steps, as the 15 Hz runtime closes a continuous gripper:
     # the pauses are not openings, so the closure still starts from the open jaws and the
     # ring is caught (restarting at every pause made a pad land on the wire).
-    from rcmact_cli.sim.expert import ExpertConfig, grasp_plan
-
-    _close_at(env, np.zeros(3))
-    bc = np.array([1.0, 1.5, 0.0])
-    G = grasp_plan(env, np.random.default_rng(1), ExpertConfig(grasp_spread_deg=0))["grasp_point"]
-    radial = (G - bc) * [1, 1, 0]
-    radial /= np.linalg.norm(radial)
-    _close_at(env, 0.12 * radial, grip_steps=10)
+    _close_at(env, 0.12 * _grasp_radial(env), grip_steps=10)
     ev = _closure(env)
     assert abs(ev["e_c"]) > 0.1 and ev["cause"] == "ok" and env.grasp is not None
 
