@@ -18,8 +18,9 @@ lies between them, and the result depends on nothing but poses:
   5. yaw = angle, in the ring plane, between c and the rim's local radial direction.
      yaw > max_yaw_deg: the pads hold the wire only at its edge, so the grasp holds on
      the floor but the ring slips out once lifted by slip_lift_mm ("slipped").
-h_open is the half gap the jaws had when they last opened (a pause is not an opening). Success and outcome
-functions at the end work on poses alone, so evaluation reuses them on recorded /truth.
+h_open is the half gap the jaws had when they last opened (a pause is not an opening).
+Success and outcome functions at the end work on poses alone, so evaluation reuses them on
+recorded /truth.
 """
 
 from __future__ import annotations
