@@ -39,12 +39,9 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     env = EyeSimEnv(SMALL)
     t0 = time.perf_counter()
-    rows = []
-    for drift in (False, True):
-        for mode in MODES:
-            for seed in args.seeds:
-                path = out / f"trial_{len(rows):03d}.h5"
-                rows.append(write_scripted_rollout(env, path, seed, mode, drift=drift, render=False))
+    scripts = [(mode, seed, drift) for drift in (False, True) for mode in MODES for seed in args.seeds]
+    rows = [write_scripted_rollout(env, out / f"trial_{k:03d}.h5", seed, mode, drift=drift, render=False)
+            for k, (mode, seed, drift) in enumerate(scripts)]
     write_rollouts_index(out, rows, phantom_of(out / "trial_000.h5"))
     res = FCS.run(FCS.FailureConfig(rollouts=out))
     wall = time.perf_counter() - t0
@@ -57,11 +54,10 @@ def main() -> None:
         print(f"| {FCS.SHORT[lab]} | " + " | ".join(str(v) for v in line) + " |")
     n_agree = sum(t["agree"] for t in res.trials)
     print(f"agreement {n_agree}/{len(res.trials)} ({conf['agreement']:.0%})")
-    for t, r in zip(res.trials, rows):
+    for t in res.trials:
         if not t["agree"]:
-            k = t["trial"]
-            mode, drift = MODES[(k % (len(MODES) * len(args.seeds))) // len(args.seeds)], k >= len(rows) // 2
-            print(f"  trial {k} ({mode}, seed {t['seed'][0]}, drift {drift}): true {t['true_cause']} -> "
+            mode, seed, drift = scripts[t["trial"]]
+            print(f"  trial {t['trial']} ({mode}, seed {seed}, drift {drift}): true {t['true_cause']} -> "
                   f"{t['label']}: {t['summary']}")
 
 

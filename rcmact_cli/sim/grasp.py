@@ -85,8 +85,7 @@ def check_closure(g: PhantomGeometry, ring: RingSpec, ring_pos: np.ndarray, ring
     c_p = c - (c @ n) * n
     yaw = float(np.degrees(np.arccos(min(1.0, abs(c_p @ radial) / max(np.linalg.norm(c_p), 1e-12)))))
     r_w = ring.wire_diameter / 2
-    rel = tip - ring_pos
-    off_wire = abs(float(np.linalg.norm(rel - (rel @ n) * n)) - ring.centre_radius)  # in the ring plane
+    off_wire = float(np.linalg.norm(e - (e @ n) * n))  # tip to the wire centreline, in the ring plane
     cause = "ok"
     if abs(e_s) > g.pad_length / 2:
         # Above or below the rim only over the wire: a closure millimetres beside the ring

@@ -9,8 +9,8 @@
         image shift read as a move of the scene at 0.126 mm/px, 3500 steps) on each of the
         five splits 1/5 .. 5/5, evaluates each on its held-out fold, deploys the one with the
         lowest held-out grasp deviation (the paper's model selection, `rcmact select`;
-        runs/rcm-act links to it) and runs 20 closed-loop trials with the binary gripper and ACT ensembling over 15 chunks: the reproduction
-        recorded in docs/results.md (docs/reproduce.sh runs it two trainings at a time, plus
+        runs/rcm-act links to it) and runs 20 closed-loop trials with the binary gripper and
+        ACT ensembling over 15 chunks: the reproduction recorded in docs/results.md (docs/reproduce.sh runs it two trainings at a time, plus
         the paper-runtime deployment and a second set of fresh scenes).
 
 Both presets train with the recipe docs/results.md arrived at (in-plane offsets as targets,

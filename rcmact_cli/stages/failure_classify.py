@@ -189,7 +189,7 @@ def reading_at_last_opening(grip: np.ndarray) -> float:
 
 
 def closure_evidence(cfg: FailureConfig, g, trial: dict[str, Any], k: int, tips: np.ndarray,
-                     ti: np.ndarray, g_close: float, g_open: float, opened_at: int) -> dict[str, Any]:
+                     ti: np.ndarray, g_open: float, opened_at: int) -> dict[str, Any]:
     """Every figure the modes are judged on, for the closure at proprio sample k."""
     from rcmact_cli.sim.grasp import nearest_rim_point, quat_to_mat
 
@@ -265,7 +265,7 @@ def classify_trial(cfg: FailureConfig, g, trial: dict[str, Any]) -> dict[str, An
         prev = starts[n_ - 1] if n_ else 0
         opens = np.flatnonzero(~closed[k:])
         opened_at = k + int(opens[0]) if len(opens) else len(q)
-        closures.append(closure_evidence(cfg, g, trial, k, tips, ti, g_close,
+        closures.append(closure_evidence(cfg, g, trial, k, tips, ti,
                                          reading_at_last_opening(q[prev:k + 1, 4]), opened_at))
     bp, bq, op = tr["rings/black/pos"][-1], tr["rings/black/quat"][-1], tr["rings/orange/pos"][-1]
     pl = placement(g, bp, bq, op)
