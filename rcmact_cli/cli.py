@@ -18,8 +18,21 @@ import typer
 
 from rcmact_cli import __version__
 from rcmact_cli.console import console, error, print_json, progress_bar, table, warn
-from rcmact_cli.core.config import field_help as fh
+from rcmact_cli.core.config import field_help as fh, load_overrides, replace_given
 from rcmact_cli.core.errors import ConfigError, RcmactError
+from rcmact_cli.policy.configuration import PolicyConfig as PC
+from rcmact_cli.stages import calibrate as calibrate_stage
+from rcmact_cli.stages import demo as demo_stage
+from rcmact_cli.stages import evaluate as evaluate_stage
+from rcmact_cli.stages import failure_classify as failure_stage
+from rcmact_cli.stages import ingest as ingest_stage
+from rcmact_cli.stages import report as report_stage
+from rcmact_cli.stages import rollout as rollout_stage
+from rcmact_cli.stages import select as select_stage
+from rcmact_cli.stages import simulate as simulate_stage
+from rcmact_cli.stages import sync as sync_stage
+from rcmact_cli.stages import train as train_stage
+from rcmact_cli.stages.train import TrainConfig as TC
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="RCM-ACT: imitation learning with dynamic RCM calibration, "
@@ -29,6 +42,8 @@ simulate_app = typer.Typer(no_args_is_help=True, help="Simulate the eye-phantom 
 app.add_typer(simulate_app, name="simulate")
 
 JSON_OPT = typer.Option(False, "--json", help="Print the result as JSON (for scripts).")
+CONFIG_HELP = ("A TOML file of overrides applied over the preset (keys: the stage's config fields, "
+               "docs/formats.md); options given on the command line apply over it.")
 
 
 def command(fn: Callable) -> Callable:
@@ -107,9 +122,6 @@ def parse_number(name: str, text: Optional[str]) -> Optional[float]:
 
 # ==== ingest / sync / calibrate ======================================================
 # (data stages)
-from rcmact_cli.stages import calibrate as calibrate_stage  # noqa: E402
-from rcmact_cli.stages import ingest as ingest_stage  # noqa: E402
-from rcmact_cli.stages import sync as sync_stage  # noqa: E402
 
 IC, SC, CC = ingest_stage.IngestConfig, sync_stage.SyncConfig, calibrate_stage.CalibrateConfig
 
@@ -203,7 +215,6 @@ def print_calibration(res) -> None:
 
 # ==== simulate =======================================================================
 # (simulator commands)
-from rcmact_cli.stages import simulate as simulate_stage  # noqa: E402
 
 SIM_DC = simulate_stage.DemosConfig
 
@@ -211,34 +222,35 @@ SIM_DC = simulate_stage.DemosConfig
 @simulate_app.command("demos")
 @command
 def simulate_demos(
-    episodes: int = typer.Option(30, "--episodes", "-n", help=fh(SIM_DC, "episodes")),
-    seed: int = typer.Option(0, "--seed", help=fh(SIM_DC, "seed")),
-    out: Path = typer.Option(Path("raw"), "--out", "-o", help=fh(SIM_DC, "out")),
-    workers: int = typer.Option(1, "--workers", "-j", help=fh(SIM_DC, "workers")),
-    image_size: Optional[str] = typer.Option("128x96", "--image-size", metavar="WxH",
-                                             help="Rendered image size, width x height (px)."),
-    encoding: str = typer.Option("jpeg", "--encoding", help=fh(SIM_DC, "encoding")),
-    jpeg_quality: int = typer.Option(90, "--jpeg-quality", help=fh(SIM_DC, "jpeg_quality")),
-    camera_hz: float = typer.Option(30.0, "--camera-hz", help=fh(SIM_DC, "camera_hz")),
-    rcm_translation: float = typer.Option(1.0, "--rcm-translation", help=fh(SIM_DC, "rcm_translation_mm")),
-    rcm_rotation: float = typer.Option(3.0, "--rcm-rotation", help=fh(SIM_DC, "rcm_rotation_deg")),
-    drift: bool = typer.Option(False, "--drift/--no-drift", help=fh(SIM_DC, "drift")),
-    first_index: int = typer.Option(0, "--first-index", help=fh(SIM_DC, "first_index")),
-    dart_noise: float = typer.Option(0.0, "--dart-noise", help=fh(SIM_DC, "dart_noise_mm")),
-    dart_roll: float = typer.Option(0.0, "--dart-roll", help=fh(SIM_DC, "dart_roll_deg")),
-    roll_follow: bool = typer.Option(False, "--roll-follow/--roll-fixed", help=fh(SIM_DC, "roll_follow")),
-    rim_follow: bool = typer.Option(False, "--rim-follow/--rim-fixed", help=fh(SIM_DC, "rim_follow")),
-    grasp_spread: float = typer.Option(20.0, "--grasp-spread", help=fh(SIM_DC, "grasp_spread_deg")),
+    episodes: Optional[int] = typer.Option(None, "--episodes", "-n", help=fh(SIM_DC, "episodes", True)),
+    seed: Optional[int] = typer.Option(None, "--seed", help=fh(SIM_DC, "seed", True)),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help=fh(SIM_DC, "out", True)),
+    workers: Optional[int] = typer.Option(None, "--workers", "-j", help=fh(SIM_DC, "workers", True)),
+    first_index: Optional[int] = typer.Option(None, "--first-index", help=fh(SIM_DC, "first_index", True)),
+    image_size: Optional[str] = typer.Option(None, "--image-size", metavar="WxH",
+                                             help="Rendered image size, width x height (px). Default: 128x96."),
+    encoding: Optional[str] = typer.Option(None, "--encoding", help=fh(SIM_DC, "encoding", True)),
+    jpeg_quality: Optional[int] = typer.Option(None, "--jpeg-quality", help=fh(SIM_DC, "jpeg_quality", True)),
+    camera_hz: Optional[float] = typer.Option(None, "--camera-hz", help=fh(SIM_DC, "camera_hz", True)),
+    rcm_translation: Optional[float] = typer.Option(None, "--rcm-translation", help=fh(SIM_DC, "rcm_translation_mm", True)),
+    rcm_rotation: Optional[float] = typer.Option(None, "--rcm-rotation", help=fh(SIM_DC, "rcm_rotation_deg", True)),
+    drift: Optional[bool] = typer.Option(None, "--drift/--no-drift", help=fh(SIM_DC, "drift", True)),
+    dart_noise: Optional[float] = typer.Option(None, "--dart-noise", help=fh(SIM_DC, "dart_noise_mm", True)),
+    dart_roll: Optional[float] = typer.Option(None, "--dart-roll", help=fh(SIM_DC, "dart_roll_deg", True)),
+    roll_follow: Optional[bool] = typer.Option(None, "--roll-follow/--roll-fixed", help=fh(SIM_DC, "roll_follow", True)),
+    rim_follow: Optional[bool] = typer.Option(None, "--rim-follow/--rim-fixed", help=fh(SIM_DC, "rim_follow", True)),
+    grasp_spread: Optional[float] = typer.Option(None, "--grasp-spread", help=fh(SIM_DC, "grasp_spread_deg", True)),
+    config_file: Optional[Path] = typer.Option(None, "--config", metavar="FILE.toml", help=CONFIG_HELP),
     json_out: bool = JSON_OPT,
 ) -> None:
     """Record scripted-expert demonstrations on the simulated eye phantom (raw format + phantom.json)."""
-    w, h = parse_size(image_size)
-    cfg = SIM_DC(out=out, episodes=episodes, seed=seed, first_index=first_index, workers=workers,
-             image_width=w, image_height=h, encoding=encoding, jpeg_quality=jpeg_quality,
-             camera_hz=camera_hz, rcm_translation_mm=rcm_translation,
-             rcm_rotation_deg=rcm_rotation, drift=drift, dart_noise_mm=dart_noise,
-             dart_roll_deg=dart_roll, roll_follow=roll_follow, rim_follow=rim_follow,
-             grasp_spread_deg=grasp_spread)
+    size = parse_size(image_size)
+    cfg = replace_given(load_overrides(SIM_DC(), config_file), out=out, episodes=episodes, seed=seed,
+                        first_index=first_index, workers=workers, image_width=size and size[0],
+                        image_height=size and size[1], encoding=encoding, jpeg_quality=jpeg_quality,
+                        camera_hz=camera_hz, rcm_translation_mm=rcm_translation, rcm_rotation_deg=rcm_rotation,
+                        drift=drift, dart_noise_mm=dart_noise, dart_roll_deg=dart_roll, roll_follow=roll_follow,
+                        rim_follow=rim_follow, grasp_spread_deg=grasp_spread)
     with progress_bar(not json_out) as bar:
         res = simulate_stage.run(cfg, bar)
     if json_out:
@@ -253,9 +265,6 @@ def simulate_demos(
 
 # ==== train ==========================================================================
 # (policy commands)
-from rcmact_cli.policy.configuration import PolicyConfig as PC, preset as policy_preset  # noqa: E402
-from rcmact_cli.stages import train as train_stage  # noqa: E402
-from rcmact_cli.stages.train import TrainConfig as TC  # noqa: E402
 
 
 @app.command()
@@ -263,70 +272,31 @@ from rcmact_cli.stages.train import TrainConfig as TC  # noqa: E402
 def train(
     episodes: Path = typer.Argument(Path("calibrated"), help=fh(TC, "episodes")),
     out: Path = typer.Option(..., "--out", "-o", help=fh(TC, "out")),
-    preset: str = typer.Option("cpu", "--preset", help=fh(TC, "preset")),
-    chunk: Optional[int] = typer.Option(None, "--chunk", help=fh(PC, "chunk") + " (preset: 90)"),
+    config_file: Optional[Path] = typer.Option(None, "--config", metavar="FILE.toml", help=CONFIG_HELP),
+    preset: Optional[str] = typer.Option(None, "--preset", help=fh(TC, "preset") + " Default: cpu."),
+    chunk: Optional[int] = typer.Option(None, "--chunk", help=fh(PC, "chunk")),
     steps: Optional[int] = typer.Option(None, "--steps", help=fh(TC, "steps")),
     epochs: Optional[int] = typer.Option(None, "--epochs", help=fh(TC, "epochs")),
     split: Optional[str] = typer.Option(None, "--split", help=fh(TC, "split")),
-    resume: bool = typer.Option(False, "--resume", help=fh(TC, "resume")),
-    device: str = typer.Option("auto", "--device", help=fh(TC, "device")),
-    seed: int = typer.Option(0, "--seed", help=fh(TC, "seed")),
+    seed: Optional[int] = typer.Option(None, "--seed", help=fh(TC, "seed") + " Default: 0."),
     split_seed: Optional[int] = typer.Option(None, "--split-seed", help=fh(TC, "split_seed")),
-    loss: Optional[str] = typer.Option(None, "--loss", help=fh(PC, "loss")),
-    batch_size: Optional[int] = typer.Option(None, "--batch-size", help=fh(PC, "batch_size")),
-    lr: Optional[float] = typer.Option(None, "--lr", help=fh(PC, "lr")),
-    kl_weight: Optional[float] = typer.Option(None, "--kl-weight", help=fh(PC, "kl_weight")),
-    image_size: Optional[str] = typer.Option(None, "--image-size", help="WxH: " + fh(PC, "image_width")),
-    dim_model: Optional[int] = typer.Option(None, "--dim-model", help=fh(PC, "dim_model")),
-    n_decoder_layers: Optional[int] = typer.Option(None, "--decoder-layers", help=fh(PC, "n_decoder_layers")),
-    dropout: Optional[float] = typer.Option(None, "--dropout", help=fh(PC, "dropout")),
-    state_noise: Optional[float] = typer.Option(None, "--state-noise", help=fh(PC, "state_noise")),
-    keypoints: Optional[int] = typer.Option(None, "--keypoints", help=fh(PC, "keypoints")),
-    keypoint_frame: Optional[str] = typer.Option(None, "--keypoint-frame", help=fh(PC, "keypoint_frame")),
-    pooled_token: Optional[bool] = typer.Option(None, "--pooled-token/--no-pooled-token", help=fh(PC, "pooled_token")),
-    aim_aux: Optional[float] = typer.Option(None, "--aim-aux", metavar="WEIGHT", help=fh(PC, "aim_aux")),
-    action_mode: Optional[str] = typer.Option(None, "--action-mode", help=fh(PC, "action_mode")),
-    precision: Optional[str] = typer.Option(None, "--precision", help=fh(PC, "precision")),
-    image_shift: Optional[int] = typer.Option(None, "--image-shift", help=fh(PC, "image_shift")),
-    image_rotate: Optional[float] = typer.Option(None, "--image-rotate", metavar="DEG", help=fh(PC, "image_rotate")),
-    shift_independent: Optional[bool] = typer.Option(None, "--shift-independent/--shift-shared",
-                                                     help=fh(PC, "image_shift_independent")),
-    shift_scene: Optional[str] = typer.Option(None, "--shift-scene", metavar="MM_PER_PX|auto",
-                                              help=fh(PC, "shift_scene") + " 'auto': " +
-                                              fh(TC, "shift_scene_auto")),
-    gripper_input: Optional[bool] = typer.Option(None, "--gripper-input/--no-gripper-input",
-                                                 help=fh(PC, "gripper_input")),
-    roll_input: Optional[bool] = typer.Option(None, "--roll-input/--no-roll-input", help=fh(PC, "roll_input")),
-    xy_input: Optional[bool] = typer.Option(None, "--xy-input/--no-xy-input", help=fh(PC, "xy_input")),
-    ema: Optional[float] = typer.Option(None, "--ema-decay", metavar="DECAY", help=fh(PC, "ema_decay")),
-    val_fraction: float = typer.Option(0.1, "--val-fraction", help=fh(TC, "val_fraction")),
-    eval_every: int = typer.Option(500, "--eval-every", help=fh(TC, "eval_every")),
-    checkpoint_every: int = typer.Option(500, "--checkpoint-every", help=fh(TC, "checkpoint_every")),
+    resume: Optional[bool] = typer.Option(None, "--resume", help=fh(TC, "resume")),
+    device: Optional[str] = typer.Option(None, "--device", help=fh(TC, "device") + " Default: auto."),
     threads: Optional[int] = typer.Option(None, "--threads", help=fh(TC, "threads")),
-    cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help=fh(TC, "cache_dir")),
     json_out: bool = JSON_OPT,
 ) -> None:
-    """Train the RCM-ACT policy (calibrated inputs) or the ACT baseline (synced inputs)."""
-    size = parse_size(image_size)
-    scene_auto = shift_scene is not None and shift_scene.strip().lower() == "auto"
-    policy = policy_preset(preset, chunk=chunk, loss=loss, batch_size=batch_size, lr=lr, kl_weight=kl_weight,
-                           image_width=size[0] if size else None, image_height=size[1] if size else None,
-                           dim_model=dim_model, n_decoder_layers=n_decoder_layers, dropout=dropout,
-                           state_noise=state_noise, keypoints=keypoints, action_mode=action_mode,
-                           image_shift=image_shift, gripper_input=gripper_input, roll_input=roll_input,
-                           xy_input=xy_input, precision=precision, image_shift_independent=shift_independent,
-                           ema_decay=ema, keypoint_frame=keypoint_frame, pooled_token=pooled_token,
-                           aim_aux=aim_aux, image_rotate=image_rotate,
-                           shift_scene=None if scene_auto else parse_number("shift_scene", shift_scene))
-    cfg = TC(episodes=episodes, out=out, policy=policy, preset=preset, steps=steps, epochs=epochs, split=split,
-             val_fraction=val_fraction, seed=seed, split_seed=split_seed, resume=resume, device=device, eval_every=eval_every,
-             checkpoint_every=checkpoint_every, threads=threads, cache_dir=cache_dir,
-             shift_scene_auto=scene_auto)
+    """Train the RCM-ACT policy (calibrated inputs) or the ACT baseline (synced inputs).
+
+    With no options: the reproduction's recipe (docs/policy.md). Every other setting of
+    TrainConfig and PolicyConfig is set through --config FILE.toml (docs/policy.md)."""
+    cfg = train_stage.resolve_config(episodes, out, config_file, preset, policy={"chunk": chunk}, steps=steps,
+                                     epochs=epochs, split=split, seed=seed, split_seed=split_seed, resume=resume, device=device,
+                                     threads=threads)
     extra = "loss {task.fields[loss]:.4f}  lr {task.fields[lr]:.1e}  {task.fields[sps]:.0f} samples/s"
-    show = not json_out and int(os.environ.get("RANK", "0")) == 0
+    show = not json_out and train_stage.is_main_process()
     with progress_bar(show, extra=extra) as bar:
         res = train_stage.run(cfg, bar if show else None)
-    if int(os.environ.get("RANK", "0")) != 0:
+    if not train_stage.is_main_process():  # under torchrun only rank 0 reports
         return
     if json_out:
         return print_json(res)
@@ -340,8 +310,6 @@ def train(
 
 # ==== evaluate / failure-classify / report / demo ====================================
 # (evaluation commands)
-from rcmact_cli.stages import evaluate as evaluate_stage  # noqa: E402
-from rcmact_cli.stages import rollout as rollout_stage  # noqa: E402
 
 RC, EC = rollout_stage.RolloutConfig, evaluate_stage.EvaluateConfig
 
@@ -350,35 +318,27 @@ RC, EC = rollout_stage.RolloutConfig, evaluate_stage.EvaluateConfig
 @command
 def simulate_rollout(
     run: Path = typer.Argument(..., help=fh(RC, "run"), show_default=False),
-    out: Path = typer.Option(Path("rollouts"), "--out", "-o", help=fh(RC, "out")),
-    trials: int = typer.Option(20, "--trials", "-n", help=fh(RC, "trials")),
-    seed: int = typer.Option(1000, "--seed", help=fh(RC, "seed")),
-    workers: int = typer.Option(1, "--workers", "-j", help=fh(RC, "workers")),
-    drift: bool = typer.Option(False, "--drift", help=fh(RC, "drift")),
-    time_limit: float = typer.Option(25.0, "--time-limit", help=fh(RC, "time_limit_s")),
-    query_hz: float = typer.Option(5.0, "--query-hz", help=fh(RC, "query_hz")),
-    control_hz: float = typer.Option(15.0, "--control-hz", help=fh(RC, "control_hz")),
-    delay_ms: float = typer.Option(80.0, "--inference-delay-ms", help=fh(RC, "inference_delay_ms")),
-    weighting: str = typer.Option("exp", "--weighting", help=fh(RC, "weighting")),
-    m: float = typer.Option(0.8, "--buffer-m", help=fh(RC, "m")),
-    n_chunks: int = typer.Option(3, "--buffer-n", help=fh(RC, "n_chunks")),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help=fh(RC, "out") + " Default: rollouts."),
+    config_file: Optional[Path] = typer.Option(None, "--config", metavar="FILE.toml", help=CONFIG_HELP),
+    runtime: Optional[str] = typer.Option(None, "--runtime", help="Deployment runtime preset: rcmact (the "
+                                          "reproduction's, default) or paper (Sec. III-D); docs/policy.md."),
+    trials: Optional[int] = typer.Option(None, "--trials", "-n", help=fh(RC, "trials") + " Default: 20."),
+    seed: Optional[int] = typer.Option(None, "--seed", help=fh(RC, "seed") + " Default: 1000."),
+    workers: Optional[int] = typer.Option(None, "--workers", "-j", help=fh(RC, "workers") + " Default: 1."),
+    drift: Optional[bool] = typer.Option(None, "--drift/--no-drift", help=fh(RC, "drift")),
+    time_limit: Optional[float] = typer.Option(None, "--time-limit", help=fh(RC, "time_limit_s") + " Default: 25."),
     fiducials: Optional[int] = typer.Option(None, "--fiducials", help=fh(RC, "fiducials")),
-    image_size: Optional[str] = typer.Option(None, "--image-size", metavar="WxH", help=fh(RC, "image_size")),
-    video: bool = typer.Option(False, "--video", help=fh(RC, "video")),
-    gripper: str = typer.Option("continuous", "--gripper", help=fh(RC, "gripper")),
-    close_above: float = typer.Option(0.5, "--close-above", help=fh(RC, "gripper_close_above")),
-    open_below: float = typer.Option(0.3, "--open-below", help=fh(RC, "gripper_open_below")),
-    checkpoint: str = typer.Option("best", "--checkpoint", help=fh(RC, "checkpoint")),
-    ensemble: Optional[list[Path]] = typer.Option(None, "--ensemble", help=fh(RC, "ensemble") + " Repeat for each run."),
+    checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help=fh(RC, "checkpoint") + " Default: best."),
+    video: Optional[bool] = typer.Option(None, "--video", help=fh(RC, "video")),
     json_out: bool = JSON_OPT,
 ) -> None:
-    """Deploy a trained policy in closed loop on the simulated rig, recording every trial."""
-    cfg = RC(run=run, out=out, trials=trials, seed=seed, workers=workers, drift=drift,
-             time_limit_s=time_limit, query_hz=query_hz, control_hz=control_hz,
-             inference_delay_ms=delay_ms, weighting=weighting, m=m, n_chunks=n_chunks,
-             fiducials=fiducials, image_size=parse_size(image_size), video=video, gripper=gripper,
-             gripper_close_above=close_above, gripper_open_below=open_below, checkpoint=checkpoint,
-             ensemble=tuple(ensemble or ()))
+    """Deploy a trained policy in closed loop on the simulated rig, recording every trial.
+
+    Runtime settings (buffer m and N, gripper thresholds, rates) and the rest of RolloutConfig
+    are set through --config FILE.toml, e.g. a [runtime] table with m = 0.6."""
+    cfg = rollout_stage.resolve_config(run, config_file, runtime, out=out, trials=trials, seed=seed,
+                                       workers=workers, drift=drift, time_limit_s=time_limit,
+                                       fiducials=fiducials, checkpoint=checkpoint, video=video)
     with progress_bar(not json_out) as bar:
         res = rollout_stage.run(cfg, bar)
     if json_out:
@@ -438,7 +398,6 @@ def print_evaluation(res) -> None:
 
 
 # -- select (stages/select.py) --
-from rcmact_cli.stages import select as select_stage  # noqa: E402
 
 SLC = select_stage.SelectConfig
 
@@ -469,7 +428,6 @@ def select(
 
 
 # -- failure-classify and report (stages/failure_classify.py, stages/report.py) --
-from rcmact_cli.stages import failure_classify as failure_stage  # noqa: E402
 
 FC = failure_stage.FailureConfig
 
@@ -512,7 +470,6 @@ def failure_classify(
     console.print(f"[dim]wrote {res.out}[/]")
 
 
-from rcmact_cli.stages import report as report_stage  # noqa: E402
 
 RPC = report_stage.ReportConfig
 
@@ -558,7 +515,6 @@ def print_report_tables(res) -> None:
         console.print(rt)
 
 
-from rcmact_cli.stages import demo as demo_stage  # noqa: E402
 
 DC = demo_stage.DemoConfig
 

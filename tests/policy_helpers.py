@@ -85,6 +85,7 @@ def tiny_weights(episodes: Path, out: Path, steps: int = 3, **policy_changes) ->
     from rcmact_cli.policy.checkpoint import load_checkpoint
     from rcmact_cli.stages import train as T
 
+    scene = str(policy_changes.pop("shift_scene", "auto"))  # a setting of train, resolved into the policy
     T.run(T.TrainConfig(episodes=episodes, out=out, policy=dataclasses.replace(TINY, **policy_changes),
-                        steps=steps, val_fraction=0))
+                        steps=steps, val_fraction=0, shift_scene=scene))
     return load_checkpoint(out / "checkpoints" / "last.pt")["model"]

@@ -48,14 +48,15 @@ def test_demo_episodes_override_is_checked():
     assert r.exit_code == 2 and "at least 5" in r.output
 
 
-def test_full_preset_deploys_with_the_measured_runtime(tmp_path):
-    """The full preset's rollouts use the binary gripper and ACT ensembling of docs/results.md."""
-    from rcmact_cli.stages import demo, rollout
+def test_both_presets_deploy_with_the_rcmact_runtime(tmp_path):
+    """The demo deploys with `simulate rollout`'s default: the binary gripper and ACT ensembling."""
+    from rcmact_cli.policy.runtime import RUNTIMES
+    from rcmact_cli.stages import rollout
 
-    cfg = rollout.RolloutConfig(run=tmp_path, **demo.PRESETS["full"].runtime)
-    assert (cfg.gripper, cfg.gripper_close_above, cfg.gripper_open_below) == ("binary", 0.15, 0.5)
-    assert (cfg.weighting, cfg.n_chunks) == ("act", 15)
-    assert demo.PRESETS["quick"].runtime is None  # the quick preset keeps the paper's runtime
+    rt = rollout.RolloutConfig(run=tmp_path).runtime
+    assert rt == RUNTIMES["rcmact"] and rt.label() == "rcmact"
+    assert (rt.gripper, rt.gripper_close_above, rt.gripper_open_below, rt.weighting, rt.n_chunks) == \
+        ("binary", 0.15, 0.5, "act", 15)
 
 
 def test_full_preset_trains_five_folds_and_deploys_the_selected_one(tmp_path):
@@ -73,7 +74,9 @@ def test_full_preset_trains_five_folds_and_deploys_the_selected_one(tmp_path):
         assert (out / "runs" / f"fold{k}" / "eval" / "offline.json").is_file()
     assert len({tuple(c["test_episodes"]) for c in sel["candidates"]}) == 5
     conf = json.loads((out / "runs" / "fold1" / "config.json").read_text())["policy"]
-    assert conf["shift_scene"] == 0.126 and conf["image_shift"] == 3  # the recipe of docs/results.md
+    # the recipe of docs/results.md: the scene shift read from the recordings' camera matrices
+    assert abs(conf["shift_scene"] - 0.126) < 0.001 and conf["image_shift"] == 3
+    assert conf["action_mode"] == "relative-xy"
     link = out / "runs" / "rcm-act"
     assert link.is_symlink() and link.resolve() == Path(sel["selected"]).resolve()
     assert sel["candidates"][0]["run"] == sel["selected"]

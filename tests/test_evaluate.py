@@ -148,31 +148,36 @@ def test_rollouts_from_another_phantom_refused(chain, tmp_path):
 
 
 def test_cli_rollout_json(chain):
+    small = chain / "small.toml"
+    small.write_text("image_size = [32, 24]\n[runtime]\nname = \"paper\"\nm = 0.6\n")
     r = runner.invoke(app, ["simulate", "rollout", str(chain / "run"), "--trials", "1",
-                            "--time-limit", "1", "--image-size", "32x24", "--out",
+                            "--time-limit", "1", "--config", str(small), "--out",
                             str(chain / "cli_roll"), "--json"])
     assert r.exit_code == 0, r.output
     res = json.loads(r.stdout)
     assert res["trials"][0]["trial"] == 0
-
-
-def test_cli_rollout_with_an_ensemble_records_its_members(chain, tmp_path):
+    index = json.loads((chain / "cli_roll" / "rollouts.json").read_text())
+    assert index["runtime"] == "paper (m 0.6)" and index["config"]["runtime"]["n_chunks"] == 3
+    assert index["config"]["image_size"] == [32, 24]
     r = runner.invoke(app, ["simulate", "rollout", str(chain / "run"), "--trials", "1", "--time-limit", "1",
-                            "--image-size", "32x24", "--out", str(tmp_path / "ens"), "--ensemble",
-                            str(chain / "run"), "--json"])
-    assert r.exit_code == 0, r.output
-    index = json.loads((tmp_path / "ens" / "rollouts.json").read_text())
-    assert [e["sha256"] for e in index["ensemble"]] == [index["checkpoint"]["sha256"]]
-    assert index["config"]["ensemble"] == [str(chain / "run")]
-    r = runner.invoke(app, ["simulate", "rollout", str(chain / "run"), "--trials", "1", "--out",
-                            str(tmp_path / "bad"), "--ensemble", str(tmp_path / "nowhere")])
-    assert r.exit_code == 2 and "run directory not found" in r.output
-    assert not (tmp_path / "bad").exists()
+                            "--config", str(small), "--runtime", "rcmact", "--out", str(chain / "cli_roll2")])
+    assert r.exit_code == 0, r.output  # --runtime picks the preset, the file's m applies over it
+    index = json.loads((chain / "cli_roll2" / "rollouts.json").read_text())
+    assert index["runtime"] == "rcmact (m 0.6)" and index["config"]["runtime"]["gripper"] == "binary"
+    for text, where in (("[runtime]\nm = 2.0\n", "runtime.m"), ("trails = 3\n", "trails"),
+                        ("[runtime]\nname = \"fast\"\n", "--runtime")):
+        small.write_text(text)
+        r = runner.invoke(app, ["simulate", "rollout", str(chain / "run"), "--config", str(small),
+                                "--out", str(chain / "bad_roll")])
+        assert r.exit_code == 2 and where in r.output, r.output
+    assert not (chain / "bad_roll").exists()
 
 
 def test_checkpoint_option_picks_best_or_last(chain, tmp_path):
+    small = tmp_path / "small.toml"
+    small.write_text("image_size = [32, 24]\n")
     r = runner.invoke(app, ["simulate", "rollout", str(chain / "run"), "--trials", "1", "--time-limit", "1",
-                            "--image-size", "32x24", "--out", str(tmp_path / "last"), "--checkpoint", "last", "--json"])
+                            "--config", str(small), "--out", str(tmp_path / "last"), "--checkpoint", "last", "--json"])
     assert r.exit_code == 0, r.output
     index = json.loads((tmp_path / "last" / "rollouts.json").read_text())
     assert index["checkpoint"]["path"].endswith("last.pt")
@@ -191,7 +196,7 @@ def test_checkpoint_option_picks_best_or_last(chain, tmp_path):
 
 def test_binary_gripper_state_has_hysteresis_and_an_armed_release():
     from rcmact_cli.core.errors import ConfigError
-    from rcmact_cli.stages.rollout import RolloutConfig, gripper_state
+    from rcmact_cli.policy.runtime import RuntimeConfig, gripper_state
 
     def run(seq, **kw):
         state, out = "open", []
@@ -208,4 +213,4 @@ def test_binary_gripper_state_has_hysteresis_and_an_armed_release():
     assert run(seq, close_above=0.15, open_below=0.5) == [False, True, True, True, True, True, True, False,
                                                           False, False, True]  # the ramp down cannot re-close
     with pytest.raises(ConfigError):
-        RolloutConfig(run=Path("r"), gripper_close_above=1.2)
+        RuntimeConfig(gripper_close_above=1.2)

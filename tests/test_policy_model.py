@@ -154,6 +154,17 @@ def test_sine_positions_are_distinct_per_cell():
     assert torch.cdist(pos, pos).add(torch.eye(12) * 10).min() > 1e-3
 
 
+def golden_forward(cfg: PolicyConfig) -> torch.Tensor:
+    """The chunk (2, K, 5) of a seed-0 model of `cfg` on seeded random states and stereo frames."""
+    torch.manual_seed(0)
+    m = ACTModel(cfg, 5, 5, 2).eval()
+    g = torch.Generator().manual_seed(1)
+    q = torch.randn(2, 5, generator=g)
+    img = torch.randint(0, 256, (2, 2, cfg.image_height, cfg.image_width, 3), generator=g, dtype=torch.uint8)
+    with torch.no_grad():
+        return m(q, img)[0]
+
+
 def test_golden_output_of_a_fixed_seed_model():
     """Pins the network's numbers so a silent change to the model shows up here.
 
@@ -163,17 +174,28 @@ def test_golden_output_of_a_fixed_seed_model():
         img = torch.randint(0, 256, (2, 2, 24, 32, 3), generator=g, dtype=torch.uint8)
         out = m(q, img)[0]; print(out[0, 0].tolist(), out.sum(), out[1, -1].sum())
     """
-    torch.manual_seed(0)
-    m = ACTModel(TINY, 5, 5, 2).eval()
-    g = torch.Generator().manual_seed(1)
-    q = torch.randn(2, 5, generator=g)
-    img = torch.randint(0, 256, (2, 2, 24, 32, 3), generator=g, dtype=torch.uint8)
-    with torch.no_grad():
-        out = m(q, img)[0]
+    out = golden_forward(TINY)
     assert out.shape == (2, 8, 5)
     np.testing.assert_allclose(out[0, 0].numpy(), [-0.083268, 0.148126, -0.092758, -1.094555, 0.0608], atol=2e-4)
     assert float(out.sum()) == pytest.approx(-16.72679, abs=2e-3)
     assert float(out[1, -1].sum()) == pytest.approx(-1.124361, abs=2e-4)
+
+
+def test_golden_output_of_the_deployed_cpu_preset():
+    """Pins the cpu preset's path (16 spatial-softmax keypoints and a pooled token per camera,
+    96x72 frames), the network every reproduction trains and deploys.
+
+    Regenerate (only after an intended model change) with:
+        torch.manual_seed(0); m = ACTModel(PRESETS["cpu"], 5, 5, 2).eval()
+        g = torch.Generator().manual_seed(1); q = torch.randn(2, 5, generator=g)
+        img = torch.randint(0, 256, (2, 2, 72, 96, 3), generator=g, dtype=torch.uint8)
+        out = m(q, img)[0]; print(out[0, 0].tolist(), out.sum(), out[1, -1].sum())
+    """
+    out = golden_forward(PRESETS["cpu"])
+    assert out.shape == (2, 90, 5)
+    np.testing.assert_allclose(out[0, 0].numpy(), [-0.812872, 0.195732, -0.856196, 0.654833, 0.461581], atol=2e-4)
+    assert float(out.sum()) == pytest.approx(-46.56045, abs=5e-3)
+    assert float(out[1, -1].sum()) == pytest.approx(-0.266102, abs=2e-4)
 
 
 def test_presets_build_and_paper_is_resnet18_with_seven_decoder_layers():
@@ -271,91 +293,3 @@ def test_dropout_drops_its_fraction_uniformly_and_keeps_the_mean():
     assert torch.equal(d(x), y)  # seeded
     assert torch.equal(d.eval()(x), x)
 
-
-@pytest.mark.parametrize("frame", ["image", "centred"])
-def test_centred_keypoints_ignore_a_shift_of_the_whole_scene(monkeypatch, frame):
-    """Moving every keypoint of every camera by the same offset (what a shift of the whole scene
-    in the frames does) changes nothing in 'centred' coordinates and everything in 'image' ones;
-    an offset of one camera only (a change of disparity, i.e. of depth) always shows."""
-    import rcmact_cli.policy.modeling as M
-
-    cfg = dataclasses.replace(TINY, keypoints=4, keypoint_frame=frame)
-    torch.manual_seed(0)
-    m = ACTModel(cfg, 5, 5, 2).eval()
-    q, img, _, _ = batch(cfg)
-    real = M.spatial_softmax
-
-    def moved(offset):
-        monkeypatch.setattr(M, "spatial_softmax", lambda lg, t: real(lg, t) + offset)
-        with torch.no_grad():
-            return m(q, img)[0]
-
-    base = moved(torch.zeros(2))
-    both = moved(torch.tensor([0.3, -0.2]))  # (B*N, K, 2) + (2,): every camera alike
-    left_only = torch.zeros(img.shape[0], 2, 1, 2)  # (B, N, 1, 2)
-    left_only[:, 0, 0, 0] = 0.3
-    one = moved(left_only.reshape(-1, 1, 2))  # rows of (B*N, K, 2) are batch-major, camera-minor
-    assert torch.allclose(base, both, atol=1e-5) is (frame == "centred")
-    assert not torch.allclose(base, one, atol=1e-5)
-
-
-def test_without_the_pooled_token_only_keypoints_are_tokens_and_the_deep_stages_are_frozen():
-    cfg = dataclasses.replace(TINY, keypoints=4, pooled_token=False)
-    m = ACTModel(cfg, 5, 5, 2)
-    q, img, a, pad = batch(cfg)
-    tokens, pos, _ = m.image_tokens(img)
-    assert tokens.shape[1] == pos.shape[1] == 2 * 4  # 4 keypoints x 2 cameras, no pooled token
-    with_pooled = ACTModel(dataclasses.replace(cfg, pooled_token=True), 5, 5, 2)
-    assert with_pooled.image_tokens(img)[0].shape[1] == 2 * 5
-    assert m.state_dict().keys() == with_pooled.state_dict().keys()  # one checkpoint layout
-    pred, mu, logvar = m(q, img, a, pad)
-    act_loss(pred, a, pad, mu, logvar)["loss"].backward()
-    frozen = {n for n, p in m.named_parameters() if not p.requires_grad}
-    assert frozen >= {"image_proj.weight", "backbone.body.2.0.weight"}
-    assert all(p.grad is not None for n, p in m.named_parameters() if p.requires_grad)  # DDP needs this
-    assert m.keypoint_logits.weight.grad.abs().sum() > 0
-
-
-def test_keypoint_options_are_validated():
-    with pytest.raises(ConfigError, match="keypoint-frame"):
-        dataclasses.replace(TINY, keypoints=4, keypoint_frame="world")
-    with pytest.raises(ConfigError, match="keypoints > 0"):
-        dataclasses.replace(TINY, keypoints=0, pooled_token=False)
-
-
-def test_the_aim_reads_keypoints_0_and_1_undoes_the_shift_and_is_trained_by_its_own_loss_only(monkeypatch):
-    import rcmact_cli.policy.modeling as M
-
-    cfg = dataclasses.replace(TINY, keypoints=4, aim_aux=1.0)
-    torch.manual_seed(0)
-    m = ACTModel(cfg, 5, 5, 2)
-    q, img, a, pad = batch(cfg)
-    pred, mu, logvar, aim = m(q, img, a, pad, return_aim=True)
-    assert aim.shape == (3, 2, 2) and len(m(q, img, a, pad)) == 3  # (B, tip/grasp, x/y)
-    # the policy's loss does not reach the aim map (its token reads a detached offset) ...
-    act_loss(pred, a, pad, mu, logvar)["loss"].backward(retain_graph=True)
-    assert m.aim_map.weight.grad is None and m.aim_proj.weight.grad.abs().sum() > 0
-    # ... the auxiliary loss does, down to the keypoint detector
-    m.keypoint_logits.weight.grad = None
-    aim.pow(2).sum().backward()
-    assert m.aim_map.weight.grad.abs().sum() > 0 and m.keypoint_logits.weight.grad.abs().sum() > 0
-    m.eval()
-    real = M.spatial_softmax
-
-    def aim_with(offset, shift=None):
-        monkeypatch.setattr(M, "spatial_softmax", lambda lg, t: real(lg, t) + offset)
-        with torch.no_grad():
-            return m(q, img, return_aim=True, shift=shift)[3]
-
-    base = aim_with(torch.zeros(2))
-    # content moved right by 4 px in every view: keypoints move by 4 px (the map spans cell centres,
-    # stride 4: 2 / (w - 1) per cell) and the given shift undoes it exactly
-    w_mid = cfg.image_width // 4
-    moved = torch.tensor([2.0 / (w_mid - 1), 0.0])
-    shift = torch.tensor([4.0, 0.0]).expand(3, 2, 2)
-    assert torch.allclose(base, aim_with(moved, shift), atol=1e-5)
-    assert not torch.allclose(base, aim_with(moved), atol=1e-4)
-    # the offset (grasp point - tip) is unchanged by a common move of both keypoints
-    assert torch.allclose(base[:, 1] - base[:, 0], (lambda x: x[:, 1] - x[:, 0])(aim_with(moved)), atol=1e-5)
-    with pytest.raises(ConfigError, match="aim-aux"):
-        dataclasses.replace(TINY, keypoints=1, aim_aux=1.0)

@@ -11,7 +11,10 @@ from rcmact_cli.core.errors import InputError
 from rcmact_cli.core.geometry import random_rotation
 from rcmact_cli.policy.checkpoint import save_checkpoint
 from rcmact_cli.policy.modeling import ACTModel
-from rcmact_cli.policy.runtime import Policy
+from rcmact_cli.policy.runtime import RUNTIMES, Policy, RuntimeConfig
+
+# The paper's runtime without inference delay: the buffer's mechanics alone.
+PLAIN = dataclasses.replace(RUNTIMES["paper"], inference_delay_ms=0.0)
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +39,7 @@ def obs(q, seed=0):
 def test_realignment_round_trip_and_act_maps_back_to_the_robot_frame(ckpt):
     rng = np.random.default_rng(3)
     R, d = random_rotation(rng, 30.0), np.array([1.0, -2.0, 0.5])
-    pol = Policy.load(ckpt)
+    pol = Policy.load(ckpt, PLAIN)
     pol.reset(transform=(R, d))
     q_c0 = np.array([5.0, 4.0, 3.0, 0.2, 1.0])
     q_robot = q_c0.copy()
@@ -55,7 +58,7 @@ def test_realignment_round_trip_and_act_maps_back_to_the_robot_frame(ckpt):
 
 
 def test_query_rate_is_separate_from_the_control_rate(ckpt):
-    pol = Policy.load(ckpt, query_hz=5.0)
+    pol = Policy.load(ckpt, PLAIN)
     calls = []
     real = pol.predict_chunk
     pol.predict_chunk = lambda q, im: calls.append(1) or real(q, im)
@@ -69,7 +72,7 @@ def test_query_rate_is_separate_from_the_control_rate(ckpt):
 def test_ensembling_blends_chunks_and_none_uses_the_latest(ckpt):
     outs = {}
     for w in ("exp", "none"):
-        pol = Policy.load(ckpt, query_hz=15.0, weighting=w)
+        pol = Policy.load(ckpt, dataclasses.replace(PLAIN, query_hz=15.0, weighting=w))
         pol.reset()
         outs[w] = [pol.act(obs([5, 4, 3, 0, 0], seed=i), i / 15.0) for i in range(3)]
     assert np.allclose(outs["exp"][0], outs["none"][0])  # one chunk: identical
@@ -77,7 +80,7 @@ def test_ensembling_blends_chunks_and_none_uses_the_latest(ckpt):
 
 
 def test_inference_delay_holds_the_pose_until_the_chunk_arrives(ckpt):
-    pol = Policy.load(ckpt, inference_delay_s=0.1)
+    pol = Policy.load(ckpt, dataclasses.replace(PLAIN, inference_delay_ms=100.0))
     pol.reset()
     q = np.array([5.0, 4.0, 3.0, 0.0, 0.0])
     assert np.allclose(pol.act(obs(q), 0.0), q)
@@ -95,32 +98,24 @@ def test_observation_errors(ckpt):
         pol.predict_chunk(np.zeros((2, 3)), {})
 
 
-def _other_ckpt(tmp_path, ckpt, **changes):
-    """A second checkpoint: other weights (seed 1) and other statistics; `changes` to its config."""
-    from rcmact_cli.policy.checkpoint import load_checkpoint
-    data = dict(load_checkpoint(ckpt))
-    cfg = dataclasses.replace(TINY, **changes)
-    torch.manual_seed(1)
-    data["model"] = ACTModel(cfg, 5, 5, 2).state_dict()
-    data["policy_config"] = dataclasses.asdict(cfg)
-    data["stats"] = {**data["stats"], "action_mean": [4, 4, 2, 0.1, 0.4]}
-    p = tmp_path / "other.pt"
-    save_checkpoint(p, data)
-    return p
+def test_named_runtimes_are_the_documented_settings_and_label_their_changes():
+    paper, ours = RUNTIMES["paper"], RUNTIMES["rcmact"]
+    assert (paper.weighting, paper.m, paper.n_chunks, paper.gripper) == ("exp", 0.8, 3, "continuous")
+    assert (paper.query_hz, paper.control_hz, paper.inference_delay_ms) == (5.0, 15.0, 80.0)  # Sec. IV-A
+    assert (ours.weighting, ours.n_chunks, ours.gripper, ours.gripper_close_above, ours.gripper_open_below) == \
+        ("act", 15, "binary", 0.15, 0.5)
+    assert paper.label() == "paper" and ours.label() == "rcmact"
+    assert dataclasses.replace(paper, m=0.6).label() == "paper (m 0.6)"
+    for bad in ({"weighting": "avg"}, {"n_chunks": 0}, {"gripper": "soft"}, {"m": 0.0}, {"name": "mine"}):
+        with pytest.raises(InputError):
+            dataclasses.replace(paper, **bad)
 
 
-def test_an_ensemble_averages_its_members_chunks(ckpt, tmp_path):
-    other = _other_ckpt(tmp_path, ckpt)
-    q = np.array([[5.0, 4.0, 3.0, 0.1, 0.0], [4.0, 5.0, 2.5, -0.1, 1.0]])
-    ims = obs(q[0])["images"]
-    batch = {c: np.stack([v, v[::-1]]) for c, v in ims.items()}
-    a, b = Policy.load(ckpt).predict_chunk(q, batch), Policy.load(other).predict_chunk(q, batch)
-    assert not np.allclose(a, b)
-    both = Policy.load(ckpt, ensemble=[other]).predict_chunk(q, batch)
-    np.testing.assert_allclose(both, (a + b) / 2, rtol=1e-12, atol=1e-12)
-    np.testing.assert_array_equal(Policy.load(ckpt, ensemble=[]).predict_chunk(q, batch), a)
-
-
-def test_an_ensemble_of_mismatched_policies_is_refused(ckpt, tmp_path):
-    with pytest.raises(InputError, match="member 1 differs .*chunk"):
-        Policy.load(ckpt, ensemble=[_other_ckpt(tmp_path, ckpt, chunk=TINY.chunk + 2)])
+def test_the_binary_runtime_sends_the_gripper_as_a_state(ckpt):
+    blended = Policy.load(ckpt, PLAIN)
+    binary = Policy.load(ckpt, dataclasses.replace(PLAIN, gripper="binary", gripper_close_above=0.15,
+                                                   gripper_open_below=0.5))
+    for t in range(6):
+        a, b = blended.act(obs([5, 4, 3, 0, 0], seed=t), t / 15.0), binary.act(obs([5, 4, 3, 0, 0], seed=t), t / 15.0)
+        assert np.array_equal(a[:4], b[:4]) and b[4] in (0.0, 1.0)
+        assert b[4] == (1.0 if binary.gripper in ("closed", "armed") else 0.0)

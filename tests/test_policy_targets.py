@@ -21,10 +21,6 @@ def test_targets_round_trip_and_leave_the_gripper_absolute():
     rng = np.random.default_rng(0)
     q = rng.normal(size=(4, 5))  # (B, S)
     a = rng.normal(size=(4, 6, 5))  # (B, K, A)
-    rel = D.to_targets(a, q, "relative")
-    assert np.allclose(rel[..., :4], a[..., :4] - q[:, None, :4])
-    assert np.array_equal(rel[..., 4], a[..., 4])  # gripper
-    assert np.allclose(D.from_targets(rel, q, "relative"), a)
     assert D.to_targets(a, q, "absolute") is a and D.from_targets(a, q, "absolute") is a
     xy = D.to_targets(a, q, "relative-xy")
     assert np.allclose(xy[..., :2], a[..., :2] - q[:, None, :2]) and np.array_equal(xy[..., 2:], a[..., 2:])
@@ -35,52 +31,46 @@ def test_relative_stats_and_batches_are_offsets_from_the_current_state(tmp_path)
     paths = sorted(make_episodes(tmp_path / "eps", n=2, rows=30).glob("*.h5"))
     eps = [D.load_episode(D.read_episode_info(p), TINY.image_size, tmp_path / "cache") for p in paths]
     k = 5
-    stats = D.compute_stats(eps, chunk=k, action_mode="relative")
+    stats = D.compute_stats(eps, chunk=k, action_mode="relative-xy")
     # by hand: every valid chunk entry of every row (the 60 rows are under max_frames)
-    offs = np.concatenate([e.action[t:t + k] - np.r_[e.qpos[t, :4], 0.0] for e in eps for t in range(len(e))])
+    offs = np.concatenate([e.action[t:t + k] - np.r_[e.qpos[t, :2], 0.0, 0.0, 0.0] for e in eps for t in range(len(e))])
     assert np.allclose(stats["action_mean"], offs.mean(0))
     assert np.allclose(stats["action_std"], np.maximum(offs.std(0, ddof=1), D.STD_MIN))
     absolute = D.compute_stats(eps)
     assert np.allclose(stats["abs_action_std"], absolute["action_std"])  # evaluation's unit is kept
-    ds = D.ChunkDataset(eps, k, stats, "relative")
+    ds = D.ChunkDataset(eps, k, stats, "relative-xy")
     b = ds.batch([3])
     e, t = eps[0], 3
-    want = (e.action[t:t + k] - np.r_[e.qpos[t, :4], 0.0] - stats["action_mean"]) / stats["action_std"]
+    want = (e.action[t:t + k] - np.r_[e.qpos[t, :2], 0.0, 0.0, 0.0] - stats["action_mean"]) / stats["action_std"]
     assert np.allclose(b["action"][0], want, atol=1e-6)
 
 
 def test_shift_images_moves_content_with_edge_padding_and_is_seeded():
     img = np.zeros((1, 2, 10, 12, 3), np.uint8)
     img[0, :, 4, 5] = 255  # one bright pixel per camera
-    for independent in (True, False):
-        out = D.shift_images(img, 2, np.random.default_rng(5), independent)
-        again = D.shift_images(img, 2, np.random.default_rng(5), independent)
-        assert out.shape == img.shape and np.array_equal(out, again)
-        dy, dx = np.random.default_rng(5).integers(0, 5, size=(2, 1, 2 if independent else 1))
-        for c in range(2):
-            ys, xs = np.nonzero(out[0, c, :, :, 0])
-            k = c if independent else 0
-            assert (ys[0], xs[0]) == (4 + 2 - dy[0, k], 5 + 2 - dx[0, k])  # moved by up to 2 px
-        same, shift = D.shift_images(img, 2, np.random.default_rng(5), independent, return_shift=True)
-        assert np.array_equal(same, out) and shift.shape == (1, 2, 2)
-        for c in range(2):  # the content's move (+x right, +y down), what the aim undoes
-            ys, xs = np.nonzero(out[0, c, :, :, 0])
-            assert (xs[0] - 5, ys[0] - 4) == tuple(shift[0, c])
-    shared = D.shift_images(np.repeat(img, 20, axis=0), 2, np.random.default_rng(1))
+    out, shift = D.shift_images(img, 2, np.random.default_rng(5))
+    again, _ = D.shift_images(img, 2, np.random.default_rng(5))
+    assert out.shape == img.shape and np.array_equal(out, again) and shift.shape == (1, 2, 2)
+    dy, dx = np.random.default_rng(5).integers(0, 5, size=(2, 1, 1))
+    for c in range(2):
+        ys, xs = np.nonzero(out[0, c, :, :, 0])
+        assert (ys[0], xs[0]) == (4 + 2 - dy[0, 0], 5 + 2 - dx[0, 0])  # moved by up to 2 px
+        assert (xs[0] - 5, ys[0] - 4) == tuple(shift[0, c])  # the content's move (+x right, +y down)
+    shared, _ = D.shift_images(np.repeat(img, 20, axis=0), 2, np.random.default_rng(1))
     assert np.array_equal(shared[:, 0], shared[:, 1])  # both views alike: disparity kept
     assert len({tuple(np.argwhere(f[:, :, 0])[0]) for f in shared[:, 0]}) > 1
-    assert D.shift_images(img, 0, np.random.default_rng(0)) is img
+    assert D.shift_images(img, 0, np.random.default_rng(0))[0] is img
     edge = np.tile(np.arange(12, dtype=np.uint8)[None, None, None, :, None], (1, 1, 10, 1, 3))
-    moved = D.shift_images(edge, 3, np.random.default_rng(1))
+    moved, _ = D.shift_images(edge, 3, np.random.default_rng(1))
     assert moved.min() == 0 and moved.max() == 11  # replicated edge, never wrapped-around content
 
 
 def test_relative_policy_predicts_offsets_and_the_runtime_adds_the_state(tmp_path):
     eps = make_episodes(tmp_path / "eps", n=3)
-    cfg = dataclasses.replace(TINY, action_mode="relative", image_shift=2)
+    cfg = dataclasses.replace(TINY, action_mode="relative-xy", image_shift=2)
     T.run(T.TrainConfig(episodes=eps, out=tmp_path / "run", policy=cfg, steps=4, val_fraction=0))
     data = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
-    assert data["policy_config"]["action_mode"] == "relative"
+    assert data["policy_config"]["action_mode"] == "relative-xy"
     pol = Policy.load(tmp_path / "run" / "checkpoints" / "best.pt")
     rng = np.random.default_rng(0)
     images = {c: rng.integers(0, 256, (2, 24, 32, 3), dtype=np.uint8) for c in ("left", "right")}
@@ -90,8 +80,8 @@ def test_relative_policy_predicts_offsets_and_the_runtime_adds_the_state(tmp_pat
         qn = torch.as_tensor((q - pol.q_mean) / pol.q_std, dtype=torch.float32)
         img = torch.as_tensor(pol._images(images, batched=True))
         raw = pol.model(qn, img)[0].double().numpy() * pol.a_std + pol.a_mean  # offsets
-    assert np.allclose(chunk[..., :4], raw[..., :4] + q[:, None, :4])
-    assert np.allclose(chunk[..., 4], raw[..., 4])
+    assert np.allclose(chunk[..., :2], raw[..., :2] + q[:, None, :2])
+    assert np.allclose(chunk[..., 2:], raw[..., 2:])
 
 
 def test_image_shift_changes_training_and_bad_values_are_refused(tmp_path):
@@ -103,90 +93,21 @@ def test_image_shift_changes_training_and_bad_values_are_refused(tmp_path):
     assert any(not torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
 
 
-def test_cli_train_takes_action_mode_image_shift_and_gripper_input(tmp_path):
+def test_cli_train_takes_policy_settings_from_a_config_file(tmp_path):
     eps = make_episodes(tmp_path / "eps", n=3)
-    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "bad"), "--action-mode", "delta"])
-    assert r.exit_code == 2 and "--action-mode" in r.output and "relative" in r.output
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[policy]\naction_mode = "delta"\n')
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "bad"), "--config", str(bad)])
+    assert r.exit_code == 2 and "bad.toml: policy.action_mode" in r.output and "relative-xy" in r.output
     assert not (tmp_path / "bad" / "checkpoints").exists()
-    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "ok"), "--chunk", "8", "--steps", "2",
-                                 "--action-mode", "relative", "--image-shift", "3", "--no-gripper-input",
-                                 "--val-fraction", "0", "--json"])
+    good = tmp_path / "absolute.toml"
+    good.write_text('val_fraction = 0\nsteps = 2\n[policy]\naction_mode = "absolute"\nimage_shift = 2\n')
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "ok"), "--chunk", "8", "--steps", "1",
+                                 "--config", str(good), "--json"])
     assert r.exit_code == 0, r.output
-    cfg = load_checkpoint(tmp_path / "ok" / "checkpoints" / "last.pt")["policy_config"]
-    assert (cfg["action_mode"], cfg["image_shift"], cfg["gripper_input"]) == ("relative", 3, False)
-
-
-def test_without_gripper_input_the_prediction_ignores_the_gripper_state():
-    from rcmact_cli.policy.modeling import ACTModel
-
-    rng = np.random.default_rng(0)
-    img = torch.as_tensor(rng.integers(0, 256, (2, 2, 24, 32, 3), dtype=np.uint8))
-    q = torch.randn(2, 5)
-    q2 = q.clone()
-    q2[:, 4] += 3.0  # only the gripper opening differs
-    for flag, same in ((False, True), (True, False)):
-        torch.manual_seed(0)
-        m = ACTModel(dataclasses.replace(TINY, gripper_input=flag), 5, 5, 2).eval()
-        with torch.no_grad():
-            assert torch.allclose(m(q, img)[0], m(q2, img)[0]) is same
-        if not flag:
-            assert "state_keep" not in m.state_dict()  # old checkpoints load unchanged
-
-
-def test_without_roll_input_the_prediction_ignores_the_roll_state():
-    from rcmact_cli.policy.modeling import ACTModel
-
-    rng = np.random.default_rng(1)
-    img = torch.as_tensor(rng.integers(0, 256, (2, 2, 24, 32, 3), dtype=np.uint8))
-    q = torch.randn(2, 5)
-    q_roll, q_grip = q.clone(), q.clone()
-    q_roll[:, 3] += 3.0  # only the roll differs
-    q_grip[:, 4] += 3.0  # only the gripper differs
-    for flag in (False, True):
-        torch.manual_seed(0)
-        m = ACTModel(dataclasses.replace(TINY, roll_input=flag), 5, 5, 2).eval()
-        with torch.no_grad():
-            assert torch.allclose(m(q, img)[0], m(q_roll, img)[0]) is not flag
-            assert not torch.allclose(m(q, img)[0], m(q_grip, img)[0])  # the gripper is still read
-
-
-def test_cli_train_takes_no_roll_input(tmp_path):
-    with pytest.raises(ConfigError, match="absolute roll target"):
-        dataclasses.replace(TINY, roll_input=False, action_mode="relative")
-    eps = make_episodes(tmp_path / "eps", n=3)
-    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "ok"), "--chunk", "8", "--steps", "2",
-                                 "--no-roll-input", "--val-fraction", "0", "--json"])
-    assert r.exit_code == 0, r.output
-    cfg = load_checkpoint(tmp_path / "ok" / "checkpoints" / "last.pt")["policy_config"]
-    assert (cfg["roll_input"], cfg["gripper_input"]) == (False, True)
-
-
-def test_without_xy_input_the_prediction_ignores_the_in_plane_position():
-    from rcmact_cli.policy.modeling import ACTModel
-
-    rng = np.random.default_rng(2)
-    img = torch.as_tensor(rng.integers(0, 256, (2, 2, 24, 32, 3), dtype=np.uint8))
-    q = torch.randn(2, 5)
-    q_xy, q_z = q.clone(), q.clone()
-    q_xy[:, :2] += 3.0  # only x, y differ
-    q_z[:, 2] += 3.0  # only z differs
-    for flag in (False, True):
-        torch.manual_seed(0)
-        m = ACTModel(dataclasses.replace(TINY, xy_input=flag), 5, 5, 2).eval()
-        with torch.no_grad():
-            assert torch.allclose(m(q, img)[0], m(q_xy, img)[0]) is not flag
-            assert not torch.allclose(m(q, img)[0], m(q_z, img)[0])  # depth is still read
-    no_xy = dataclasses.replace(TINY, xy_input=False)
-    assert ACTModel(no_xy, 5, 5, 2).state_dict().keys() == ACTModel(TINY, 5, 5, 2).state_dict().keys()
-
-
-def test_cli_train_takes_no_xy_input(tmp_path):
-    eps = make_episodes(tmp_path / "eps", n=3)
-    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "ok"), "--chunk", "8", "--steps", "2",
-                                 "--no-xy-input", "--action-mode", "relative-xy", "--val-fraction", "0", "--json"])
-    assert r.exit_code == 0, r.output
-    cfg = load_checkpoint(tmp_path / "ok" / "checkpoints" / "last.pt")["policy_config"]
-    assert (cfg["xy_input"], cfg["roll_input"], cfg["action_mode"]) == (False, True, "relative-xy")
+    data = load_checkpoint(tmp_path / "ok" / "checkpoints" / "last.pt")
+    cfg = data["policy_config"]
+    assert (cfg["action_mode"], cfg["image_shift"], cfg["chunk"], data["step"]) == ("absolute", 2, 8, 1)  # flags over the file
 
 
 def test_bf16_training_runs_learns_and_is_validated(tmp_path):
@@ -201,49 +122,6 @@ def test_bf16_training_runs_learns_and_is_validated(tmp_path):
     assert np.isfinite(res.final_loss) and losses[-1] < losses[0]
     data = load_checkpoint(out / "checkpoints" / "last.pt")
     assert all(v.dtype == torch.float32 for v in data["model"].values() if v.is_floating_point())
-
-
-def test_cli_train_takes_centred_keypoints_without_the_pooled_token(tmp_path):
-    eps = make_episodes(tmp_path / "eps", n=3)
-    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "ok"), "--chunk", "8", "--steps", "2",
-                                 "--keypoint-frame", "centred", "--no-pooled-token", "--image-size", "32x24",
-                                 "--val-fraction", "0", "--json"])
-    assert r.exit_code == 0, r.output
-    cfg = load_checkpoint(tmp_path / "ok" / "checkpoints" / "last.pt")["policy_config"]
-    assert (cfg["keypoints"], cfg["keypoint_frame"], cfg["pooled_token"]) == (16, "centred", False)
-    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "bad"), "--steps", "2",
-                                 "--keypoint-frame", "world"])
-    assert r.exit_code != 0 and "keypoint" in r.output
-
-
-def test_aim_labels_are_the_grasp_point_on_the_rows_before_the_closure(tmp_path):
-    paths = sorted(make_episodes(tmp_path / "eps", n=2, rows=30).glob("*.h5"))
-    eps = [D.load_episode(D.read_episode_info(p), TINY.image_size, tmp_path / "cache") for p in paths]
-    stats = D.compute_stats(eps, chunk=5, action_mode="relative-xy")
-    ds = D.ChunkDataset(eps, 5, stats, "relative-xy")
-    b = ds.batch(np.arange(len(ds)))
-    q_std = np.asarray(stats["qpos_std"])[:2]
-    rows = 0
-    for e in eps:
-        g = int(np.flatnonzero(e.action[:, 4] > 0.5)[0])  # by hand: the first closing command
-        want = (e.action[g, :2] - np.asarray(stats["qpos_mean"])[:2]) / q_std  # (2,)
-        got, valid = b["aim"][rows:rows + len(e)], b["aim_valid"][rows:rows + len(e)]
-        assert valid[:g].all() and not valid[g:].any()
-        assert np.allclose(got[:g], want, atol=1e-5) and not got[g:].any()
-        rows += len(e)
-
-
-def test_training_with_the_aim_learns_it_and_the_cli_stores_it(tmp_path):
-    eps = make_episodes(tmp_path / "eps", n=4, rows=40, ring_px=3.0, tip_px=1.5)  # ring and tip in view
-    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "ok"), "--chunk", "8", "--steps", "600", "--lr", "1e-3",
-                                 "--image-size", "32x24", "--keypoints", "4", "--aim-aux", "1",
-                                 "--val-fraction", "0", "--json"])
-    assert r.exit_code == 0, r.output
-    cfg = load_checkpoint(tmp_path / "ok" / "checkpoints" / "last.pt")["policy_config"]
-    assert cfg["aim_aux"] == 1.0
-    aims = [json.loads(line)["aim"] for line in (tmp_path / "ok" / "metrics.jsonl").read_text().splitlines()
-            if "aim" in line]
-    assert len(aims) >= 20 and np.mean(aims[-3:]) < 0.75 * np.mean(aims[:3]), aims  # tip + grasp point
 
 
 def _project(geometry, cam: str, p: np.ndarray, w: int, h: int) -> np.ndarray:
@@ -271,74 +149,6 @@ def spot_centre(frames: np.ndarray, c: int) -> np.ndarray:
     return np.array([xs.mean(), ys.mean()])
 
 
-def test_rotated_frames_show_the_rig_scene_turned_about_the_c0_z_axis():
-    from rcmact_cli.sim.scene import PhantomGeometry
-    g, w, h = PhantomGeometry(), 96, 72  # the recipe's frame size
-    rng = np.random.default_rng(3)
-    for _ in range(6):
-        p = np.array([rng.uniform(-3, 3), rng.uniform(-2, 2), rng.uniform(0, 2)])
-        deg = rng.uniform(-20, 20)
-        r = np.radians(deg)
-        turned = np.array([np.cos(r) * p[0] - np.sin(r) * p[1], np.sin(r) * p[0] + np.cos(r) * p[1], p[2]])
-        img = spot_frames(g, p, w, h)
-        out = D.rotate_frames(img, np.array([deg]))
-        for c, cam in enumerate(g.cameras):
-            seen = spot_centre(out, c)
-            # within a pixel of where the camera sees the turned point (rounding of the spot: 0.5 px)
-            assert np.abs(seen - _project(g, cam, turned, w, h)).max() < 1.0
-            assert np.abs(seen - _project(g, cam, p, w, h)).max() > 1.0 or abs(deg) < 2
-    same = D.rotate_frames(img, np.zeros(1))
-    assert np.array_equal(same, img)  # no turn, the very pixels
-
-
-def test_rotate_turns_state_targets_and_aim_alike_and_keeps_the_rest(tmp_path):
-    paths = sorted(make_episodes(tmp_path / "eps", n=2, rows=30).glob("*.h5"))
-    eps = [D.load_episode(D.read_episode_info(p), TINY.image_size, tmp_path / "cache") for p in paths]
-    k = 8
-    stats = D.compute_stats(eps, chunk=k, action_mode="relative-xy")
-    ds = D.ChunkDataset(eps, k, stats, action_mode="relative-xy")
-    idx = [0, 5, 23, 30, 50]  # 23 and 50 run past their episode's end: padded entries
-    batch = ds.batch(idx)
-    before = {key: v.copy() for key, v in batch.items()}
-    deg = ds.rotate(batch, 30.0, np.random.default_rng(1))
-    assert deg.shape == (5,) and np.all(np.abs(deg) <= 30) and np.ptp(deg) > 1
-    qm, qs = np.asarray(stats["qpos_mean"]), np.asarray(stats["qpos_std"])
-    am, ast = np.asarray(stats["action_mean"]), np.asarray(stats["action_std"])
-    q0, q1 = before["qpos"] * qs + qm, batch["qpos"] * qs + qm
-    a0 = D.from_targets(before["action"] * ast + am, q0, "relative-xy")  # absolute, C0
-    a1 = D.from_targets(batch["action"] * ast + am, q1, "relative-xy")
-    r = np.radians(deg)
-    rot = np.stack([np.stack([np.cos(r), -np.sin(r)], -1), np.stack([np.sin(r), np.cos(r)], -1)], -2)  # (B,2,2)
-    assert np.allclose(q1[:, :2], np.einsum("bij,bj->bi", rot, q0[:, :2]), atol=1e-4)
-    valid = ~before["is_pad"]
-    # every commanded point turned about the C0 origin, as the state was: the offsets stay label-exact
-    assert np.allclose(a1[..., :2][valid], np.einsum("bij,bkj->bki", rot, a0[..., :2])[valid], atol=1e-4)
-    assert np.array_equal(batch["action"][before["is_pad"]], before["action"][before["is_pad"]])
-    for key in ("is_pad", "aim_valid"):
-        assert np.array_equal(batch[key], before[key])
-    assert np.array_equal(batch["qpos"][:, 2:], before["qpos"][:, 2:])  # height, roll, gripper
-    assert np.array_equal(batch["action"][..., 2:], before["action"][..., 2:])
-    assert not np.array_equal(batch["images"], before["images"])
-    g0, g1 = before["aim"] * qs[:2] + qm[:2], batch["aim"] * qs[:2] + qm[:2]
-    v = before["aim_valid"]
-    assert v.any() and np.allclose(g1[v], np.einsum("bij,bj->bi", rot, g0)[v], atol=1e-4)
-
-
-def test_image_rotate_changes_training_is_recorded_and_bad_values_are_refused(tmp_path):
-    for bad in (-1.0, 181.0):
-        with pytest.raises(ConfigError, match="image-rotate"):
-            dataclasses.replace(TINY, image_rotate=bad)
-    eps = make_episodes(tmp_path / "eps", n=3)
-    weights = [tiny_weights(eps, tmp_path / f"run{deg}", image_rotate=deg) for deg in (0.0, 15.0)]
-    assert any(not torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
-    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "cli"), "--chunk", "8", "--steps", "2",
-                                 "--image-rotate", "15", "--val-fraction", "0", "--json"])
-    assert r.exit_code == 0, r.output
-    assert load_checkpoint(tmp_path / "cli" / "checkpoints" / "last.pt")["policy_config"]["image_rotate"] == 15.0
-    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "bad"), "--image-rotate", "200"])
-    assert r.exit_code != 0 and "--image-rotate" in r.output and not (tmp_path / "bad" / "checkpoints").exists()
-
-
 def test_scene_shift_frames_show_the_rig_scene_moved_in_c0(tmp_path):
     from rcmact_cli.sim.scene import PhantomGeometry
     g, w, h = PhantomGeometry(), 96, 72
@@ -351,7 +161,7 @@ def test_scene_shift_frames_show_the_rig_scene_moved_in_c0(tmp_path):
     for i in range(8):
         p = np.array([rng.uniform(-3, 3), rng.uniform(-2, 2), rng.uniform(0, 2.5)])
         img = spot_frames(g, p, w, h)
-        out, shift = D.shift_images(img, 6, np.random.default_rng(i), return_shift=True)
+        out, shift = D.shift_images(img, 6, np.random.default_rng(i))
         t = ds.move_scene(ds.batch([0]), shift, mm_per_px)[0]
         for c, cam in enumerate(g.cameras):
             seen = spot_centre(out, c)
@@ -363,7 +173,7 @@ def test_scene_shift_frames_show_the_rig_scene_moved_in_c0(tmp_path):
     assert moved >= 6  # the check above bit
 
 
-def test_move_scene_moves_state_aim_and_absolute_targets_and_keeps_offsets(tmp_path):
+def test_move_scene_moves_state_and_absolute_targets_and_keeps_offsets(tmp_path):
     paths = sorted(make_episodes(tmp_path / "eps", n=2, rows=30).glob("*.h5"))
     eps = [D.load_episode(D.read_episode_info(p), TINY.image_size, tmp_path / "cache") for p in paths]
     idx = [0, 5, 23, 30, 50]  # 23 and 50 run past their episode's end: padded entries
@@ -390,26 +200,24 @@ def test_move_scene_moves_state_aim_and_absolute_targets_and_keeps_offsets(tmp_p
         assert np.array_equal(batch["action"][before["is_pad"]], before["action"][before["is_pad"]])
         if mode == "relative-xy":
             assert np.array_equal(batch["action"], before["action"])
-        v = before["aim_valid"]
-        g0, g1 = before["aim"] * qs[:2] + qm[:2], batch["aim"] * qs[:2] + qm[:2]
-        assert v.any() and np.allclose(g1[v] - g0[v], t[v], atol=1e-4)
-        assert np.array_equal(batch["aim"][~v], before["aim"][~v])
 
 
 def test_shift_scene_changes_training_is_recorded_and_bad_values_are_refused(tmp_path):
-    for bad in ({"shift_scene": -0.1, "image_shift": 2}, {"shift_scene": 0.126, "image_shift": 0},
-                {"shift_scene": 0.126, "image_shift": 2, "image_shift_independent": True}):
+    for bad in ({"shift_scene": -0.1, "image_shift": 2}, {"shift_scene": 0.126, "image_shift": 0}):
         with pytest.raises(ConfigError, match="shift-scene"):
             dataclasses.replace(TINY, **bad)
     eps = make_episodes(tmp_path / "eps", n=3)
     weights = [tiny_weights(eps, tmp_path / f"run{s}", image_shift=2, shift_scene=s) for s in (0.0, 0.126)]
     assert any(not torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    conf = tmp_path / "scene.toml"
+    conf.write_text('shift_scene = 0.126\nval_fraction = 0\n[policy]\nimage_shift = 2\n')
     r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "cli"), "--chunk", "8", "--steps", "2",
-                                 "--image-shift", "2", "--shift-scene", "0.126", "--val-fraction", "0", "--json"])
+                                 "--config", str(conf), "--json"])
     assert r.exit_code == 0, r.output
     assert load_checkpoint(tmp_path / "cli" / "checkpoints" / "last.pt")["policy_config"]["shift_scene"] == 0.126
-    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "bad"), "--shift-scene", "0.126"])
-    assert r.exit_code != 0 and "--shift-scene" in r.output and not (tmp_path / "bad" / "checkpoints").exists()
+    conf.write_text('shift_scene = 0.126\n[policy]\nimage_shift = 0\n')
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "bad"), "--config", str(conf)])
+    assert r.exit_code == 2 and "scene.toml: shift_scene" in r.output and not (tmp_path / "bad" / "checkpoints").exists()
 
 
 def _set_camera_matrix(eps, P) -> None:
@@ -430,32 +238,29 @@ def test_shift_scene_auto_reads_the_floor_scale_from_the_camera_matrices(tmp_pat
     from rcmact_cli.core.errors import InputError
 
     eps = make_episodes(tmp_path / "eps", n=3)  # 32x24 frames
+    aug = dataclasses.replace(TINY, image_shift=2)  # trains at 32x24: 0.25 mm per px
+    T.run(T.TrainConfig(episodes=eps, out=tmp_path / "none", policy=aug, steps=1, val_fraction=0))
+    none = load_checkpoint(tmp_path / "none" / "checkpoints" / "last.pt")
+    assert none["policy_config"]["shift_scene"] == 0.0  # no camera model: the frames move alone
     overhead = np.array([[4.0, 0, 0, 16], [0, -4.0, 0, 12], [0, 0, 0, 1]])  # 4 px per mm, image down = -y
     _set_camera_matrix(eps, overhead)
-    aug = dataclasses.replace(TINY, image_shift=2)  # trains at 32x24: 0.25 mm per px
-    T.run(T.TrainConfig(episodes=eps, out=tmp_path / "auto", policy=aug, steps=3, val_fraction=0,
-                        shift_scene_auto=True))
+    T.run(T.TrainConfig(episodes=eps, out=tmp_path / "auto", policy=aug, steps=3, val_fraction=0))  # auto: default
     auto = load_checkpoint(tmp_path / "auto" / "checkpoints" / "last.pt")
     assert auto["policy_config"]["shift_scene"] == pytest.approx(0.25)
     given = tiny_weights(eps, tmp_path / "given", image_shift=2, shift_scene=0.25)
     assert all(torch.equal(auto["model"][k], given[k]) for k in given)  # the same training as the number
 
     r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "cli"), "--chunk", "8", "--steps", "1",
-                                 "--image-shift", "2", "--shift-scene", "auto", "--val-fraction", "0", "--json"])
+                                 "--json"])
     assert r.exit_code == 0, r.output  # the cpu preset trains at 96x72: 0.25 * 32 / 96
     assert load_checkpoint(tmp_path / "cli" / "checkpoints" / "last.pt")["policy_config"]["shift_scene"] == \
         pytest.approx(0.25 / 3, abs=1e-6)
 
-    with pytest.raises(ConfigError, match="number or auto"):
-        T.TrainConfig(episodes=eps, out=tmp_path / "x", policy=dataclasses.replace(aug, shift_scene=0.2),
-                      shift_scene_auto=True)
-    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "x"), "--image-shift", "2",
-                                 "--shift-scene", "big"])
-    assert r.exit_code != 0 and "expected a number" in r.output
-    for P, why in ((np.array([[4.0, 0, 0, 16], [0, 4.0, 0, 12], [0, 0, 0, 1]]), "image axes"),  # image down = +y
-                   (None, "no camera matrix")):
-        _set_camera_matrix(eps, P)
-        with pytest.raises(InputError, match=why):
-            T.run(T.TrainConfig(episodes=eps, out=tmp_path / f"bad{why[:2]}", policy=aug, steps=1, val_fraction=0,
-                                shift_scene_auto=True))
-        assert not (tmp_path / f"bad{why[:2]}" / "checkpoints").exists()
+    with pytest.raises(ConfigError, match="set by train"):
+        T.TrainConfig(episodes=eps, out=tmp_path / "x", policy=dataclasses.replace(aug, shift_scene=0.2))
+    with pytest.raises(ConfigError, match="auto or a number"):
+        T.TrainConfig(episodes=eps, out=tmp_path / "x", policy=aug, shift_scene="big")
+    _set_camera_matrix(eps, np.array([[4.0, 0, 0, 16], [0, 4.0, 0, 12], [0, 0, 0, 1]]))  # image down = +y
+    with pytest.raises(InputError, match="image axes"):
+        T.run(T.TrainConfig(episodes=eps, out=tmp_path / "badax", policy=aug, steps=1, val_fraction=0))
+    assert not (tmp_path / "badax" / "checkpoints").exists()

@@ -174,20 +174,27 @@ def test_bad_inputs_give_one_clear_error_and_write_nothing(tmp_path):
 
 def test_cli_train_json_and_error_exit(tmp_path):
     eps = make_episodes(tmp_path / "eps", n=2)
+    conf = tmp_path / "small.toml"
+    conf.write_text('[policy]\nimage_width = 32\nimage_height = 24\ndim_model = 32\nbatch_size = 4\nloss = "l1"\n')
     r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "run"), "--steps", "2",
-                                 "--chunk", "8", "--image-size", "32x24", "--dim-model", "32", "--batch-size", "4",
-                                 "--loss", "l1", "--threads", "1", "--ema-decay", "0.99", "--json"])
+                                 "--chunk", "8", "--config", str(conf), "--threads", "1", "--json"])
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout)
     assert out["steps"] == 2 and out["method"] == "RCM-ACT" and out["parameters"] > 0
-    assert json.loads((tmp_path / "run/config.json").read_text())["policy"]["ema_decay"] == 0.99
-    assert "train_model" in load_checkpoint(tmp_path / "run/checkpoints/last.pt")
+    policy = json.loads((tmp_path / "run/config.json").read_text())["policy"]
+    assert (policy["loss"], policy["dim_model"], policy["image_width"], policy["chunk"]) == ("l1", 32, 32, 8)
     r = CliRunner().invoke(app, ["train", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "directory not found" in r.output
     r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "y"), "--split", "7/5"])
     assert r.exit_code == 2 and "--split" in r.output
-    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "z"), "--ema-decay", "1.5"])
-    assert r.exit_code == 2 and "--ema-decay" in r.output and not (tmp_path / "z").exists()
+    for text, where in (("[policy]\ndropout = 1.5\n", "policy.dropout"), ("stepz = 3\n", "stepz"),
+                        ("[policy]\nchunk = \"big\"\n", "policy.chunk"), ("steps = [\n", "not valid TOML")):
+        conf.write_text(text)
+        r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "z"), "--config", str(conf)])
+        assert r.exit_code == 2 and where in r.output and "small.toml" in r.output, r.output
+        assert not (tmp_path / "z").exists()
+    r = CliRunner().invoke(app, ["train", str(eps), "--out", str(tmp_path / "z"), "--config", str(tmp_path / "no.toml")])
+    assert r.exit_code == 2 and "config file not found" in r.output
     assert "--resume" in CliRunner().invoke(app, ["train", "--help"]).output
 
 
@@ -219,62 +226,11 @@ def test_ddp_two_cpu_processes_gloo(eps, tmp_path):
     assert load_checkpoint(tmp_path / "ddp/checkpoints/last.pt")["step"] == 4
 
 
-def test_state_noise_is_validated_and_changes_training(tmp_path):
-    import dataclasses
+def test_resume_stays_exact_with_the_scene_shift(eps, tmp_path):
+    aug = dataclasses.replace(TINY, image_shift=2, action_mode="relative-xy")
+    T.run(cfg(eps, tmp_path / "a", policy=aug, shift_scene="0.126"))
 
-    import pytest
-    import torch
-
-    from rcmact_cli.core.errors import ConfigError
-    from tests.policy_helpers import TINY, make_episodes, tiny_weights
-
-    with pytest.raises(ConfigError, match="state-noise|state_noise"):
-        dataclasses.replace(TINY, state_noise=-1.0)
-    eps = make_episodes(tmp_path / "eps", n=3)
-    a, b = (tiny_weights(eps, tmp_path / f"run{noise}", state_noise=noise) for noise in (0.0, 0.5))
-    assert any(not torch.equal(a[k], b[k]) for k in a)  # the noise really reached the input
-
-
-def test_ema_weights_are_deployed_and_resume_stays_exact(eps, tmp_path):
-    ema_cfg = dataclasses.replace(TINY, ema_decay=0.9)
-    T.run(cfg(eps, tmp_path / "a", policy=ema_cfg, eval_every=12))
-    last = load_checkpoint(tmp_path / "a/checkpoints/last.pt")
-    avg, raw = last["model"], last["train_model"]
-    assert any(not torch.equal(avg[k], raw[k]) for k in avg)  # the average is not the last iterate
-    # the same training without the average ends at the same raw weights
-    T.run(cfg(eps, tmp_path / "plain"))
-    plain = weights(tmp_path / "plain/checkpoints/last.pt")
-    assert all(torch.equal(raw[k], plain[k]) for k in raw)
-    best = load_checkpoint(tmp_path / "a/checkpoints/best.pt")
-    assert best["step"] == 12 and all(torch.equal(best["model"][k], avg[k]) for k in avg)  # the average is validated and saved
-    pol = Policy.load(tmp_path / "a/checkpoints/last.pt")
-    assert all(torch.equal(v, avg[k]) for k, v in pol.model.state_dict().items())
-
-    interrupted_run(cfg(eps, tmp_path / "c", policy=ema_cfg), at=8)
-    T.run(cfg(eps, tmp_path / "c", policy=ema_cfg, resume=True))
-    resumed = load_checkpoint(tmp_path / "c/checkpoints/last.pt")
-    for key in ("model", "train_model"):
-        assert all(torch.equal(resumed[key][k], last[key][k]) for k in last[key]), key
-
-
-def test_update_ema_by_hand():
-    a, b = torch.nn.Linear(2, 1), torch.nn.Linear(2, 1)
-    with torch.no_grad():
-        a.weight.fill_(1.0), b.weight.fill_(3.0)
-    T.update_ema(a, b, 0.99, step=0)  # warm-up: d = min(0.99, 1/10) = 0.1
-    assert torch.allclose(a.weight, torch.full_like(a.weight, 0.1 * 1 + 0.9 * 3))
-    T.update_ema(a, b, 0.5, step=1000)  # d = 0.5
-    assert torch.allclose(a.weight, torch.full_like(a.weight, 0.5 * 2.8 + 0.5 * 3))
-    with pytest.raises(InputError, match="must be in") as e:
-        dataclasses.replace(TINY, ema_decay=1.0)
-    assert e.value.field == "--ema-decay"
-
-
-def test_resume_stays_exact_with_rotation_and_scene_shift(eps, tmp_path):
-    aug = dataclasses.replace(TINY, image_rotate=20.0, image_shift=2, shift_scene=0.126, action_mode="relative-xy")
-    T.run(cfg(eps, tmp_path / "a", policy=aug))
-
-    interrupted_run(cfg(eps, tmp_path / "c", policy=aug), at=7)
-    T.run(cfg(eps, tmp_path / "c", policy=aug, resume=True))
+    interrupted_run(cfg(eps, tmp_path / "c", policy=aug, shift_scene="0.126"), at=7)
+    T.run(cfg(eps, tmp_path / "c", policy=aug, shift_scene="0.126", resume=True))
     wa, wc = weights(tmp_path / "a/checkpoints/last.pt"), weights(tmp_path / "c/checkpoints/last.pt")
     assert all(torch.equal(wa[k], wc[k]) for k in wa), "resumed run differs from the uninterrupted one"

@@ -3,15 +3,16 @@
 Two presets share one dataclass (lerobot's `configuration_act.py` pattern):
 
 * `cpu`   small CNN (stride 16) + 128-wide transformer on 96x72 stereo frames with
-          spatial-softmax keypoint tokens: 146-225 samples/s on 2 CPU cores
-          (docs/performance.md), 0.12 mm per pixel of the simulated microscope, and as fast as
-          the earlier 64x48 stride-8 grid-token preset (a first measurement that suggested 6x
-          was taken on a loaded machine and did not hold).
+          spatial-softmax keypoint tokens (0.126 mm per pixel of the simulated microscope);
+          what the reproduction trains on a 2-core CPU (docs/performance.md).
 * `paper` ResNet-18-style backbone + 512-wide transformer (4 encoder / 7 decoder / 4 CVAE
           encoder layers, all decoder layers used), the ACT size the paper trains on a GPU.
 
 Defaults that the paper fixes (Sec. IV-A "Training of Models"): chunk 90, beta 0.5,
-AdamW lr 3e-4, betas (0.9, 0.95), cosine decay, dropout 0.1, batch 32.
+AdamW lr 3e-4, betas (0.9, 0.95), cosine decay, dropout 0.1, batch 32. Defaults that the
+reproduction adds (docs/results.md): in-plane targets as offsets from the tip ('relative-xy')
+and a shared 3-px image shift read as a move of the scene (`shift_scene`, set from the
+recordings' camera matrices by `rcmact train`).
 """
 
 from __future__ import annotations
@@ -25,8 +26,7 @@ from rcmact_cli.core.errors import ConfigError
 
 BACKBONES = ("small", "resnet18")
 LOSSES = ("mse", "l1")
-ACTION_MODES = ("absolute", "relative", "relative-xy")
-KEYPOINT_FRAMES = ("image", "centred")
+ACTION_MODES = ("relative-xy", "absolute")
 PRECISIONS = ("fp32", "bf16")
 
 
@@ -44,17 +44,6 @@ class PolicyConfig:
     backbone_stride: int = doc(16, "Total downsampling of the backbone (small: 4, 8 or 16; resnet18: 32).")
     keypoints: int = doc(0, "Image tokens: 0 = one token per backbone cell (ACT); K > 0 = K spatial-softmax "
                             "keypoints per camera, read at stride 4, plus one pooled token (small backbone).")
-    keypoint_frame: str = doc("image", "Coordinates of the keypoint tokens: 'image' (each keypoint's place in its "
-                                       "frame) or 'centred' (minus the mean of every keypoint of every camera, so "
-                                       "a shift of the whole scene in the frames changes no token and disparities "
-                                       "are kept).")
-    pooled_token: bool = doc(True, "With keypoints, add one token per camera of the mean-pooled final map (a "
-                                   "summary of the whole view); False leaves the keypoints alone.")
-    aim_aux: float = doc(0.0, "Weight of an auxiliary 'aim' loss (0 = off): one linear map of keypoint 0's stereo "
-                              "coordinates must give the tip's x, y (every row), and the same map of keypoint 1 "
-                              "the episode's grasp point (the commanded x, y at the demo's first closure, on the "
-                              "rows before it), both state-normalised; their difference enters the encoder as one "
-                              "more token. The labels come from the demos' own kinematics.")
     # --- transformer
     dim_model: int = doc(128, "Transformer width.")
     n_heads: int = doc(4, "Attention heads.")
@@ -73,44 +62,23 @@ class PolicyConfig:
     beta2: float = doc(0.95, "AdamW beta2 (paper: 0.95).")
     weight_decay: float = doc(1e-4, "AdamW weight decay (ACT: 1e-4).")
     grad_clip: float = doc(10.0, "Gradient-norm clip (LeRobot ACT: 10); 0 disables.")
-    ema_decay: float = doc(0.0, "Keep an exponential moving average of the weights (decay per step, warmed up as "
-                                "min(decay, (1 + step) / (10 + step))); when on, validation, best.pt and "
-                                "last.pt's deployable weights are the average. 0 = off.")
     batch_size: int = doc(32, "Samples per optimiser step, summed over DDP processes (paper: 32).")
     kl_weight: float = doc(0.5, "beta, the weight of the KL term (paper: 0.5).")
-    state_noise: float = doc(0.0, "Std of Gaussian noise added to the normalised state input in training "
-                                  "(0 = off): makes the policy look rather than replay proprioception.")
     precision: str = doc("fp32", "Training arithmetic: 'fp32', or 'bf16' autocast of the forward pass (weights, "
                                  "optimiser and loss stay float32; CPU with AVX-512 BF16 or a GPU). Inference is fp32.")
     loss: str = doc("mse", "Reconstruction loss over valid chunk entries: 'mse' (paper) or 'l1' (ACT code).")
-    action_mode: str = doc("absolute", "Chunk targets: 'absolute' states a_{t+i} (paper, ACT) or 'relative' offsets "
-                                       "a_{t+i} - q_t of x, y, z, theta (gripper stays absolute), so the approach "
-                                       "is steered by where the ring is relative to the tip; 'relative-xy' "
-                                       "offsets for x, y only.")
-    gripper_input: bool = doc(True, "Feed the measured gripper opening (the state's last entry) to the policy; "
-                                     "False zeroes it, so closing is decided from the images and the pose, "
-                                     "not extrapolated from a closure already under way.")
-    roll_input: bool = doc(True, "Feed the measured roll theta (the state's fourth entry) to the policy; False "
-                                 "zeroes it, so the roll target is read from where the images place the tip "
-                                 "and the ring rather than copied from the current roll.")
-    xy_input: bool = doc(True, "Feed the measured in-plane tip position x, y (the state's first two entries) to "
-                               "the policy; False zeroes them, so in-plane targets can only be read from where "
-                               "the images place the ring relative to the tip (with 'relative-xy' targets the "
-                               "policy is then translation-invariant in plane).")
-    image_shift: int = doc(0, "Training augmentation: shift each sample's frames by up to this many pixels "
+    action_mode: str = doc("relative-xy", "Chunk targets: 'relative-xy' (the recipe) states a_{t+i} with x, y as "
+                                          "offsets a_{t+i} - q_t from the current tip, so the approach is steered "
+                                          "by where the ring is relative to the tip; 'absolute' states a_{t+i} "
+                                          "(paper, ACT).")
+    image_shift: int = doc(3, "Training augmentation: shift each sample's frames by up to this many pixels "
                               "(edge-replicated; all cameras alike, keeping stereo disparity); 0 = off.")
-    image_shift_independent: bool = doc(False, "Shift each camera on its own instead (spoils disparity).")
     shift_scene: float = doc(0.0, "With image_shift: the frames' scale at the floor in mm per pixel (the simulated "
                                   "rig at 96x72: 0.126). > 0 makes the shift a move of the task scene in C0 "
-                                  "under a fixed microscope: the state's x, y, absolute in-plane targets and "
-                                  "the aim label move with the frames (image x = C0 x, image down = C0 -y), so "
+                                  "under a fixed microscope: the state's x, y and absolute in-plane targets "
+                                  "move with the frames (image x = C0 x, image down = C0 -y), so "
                                   "where the frames put the ring stays consistent with the calibrated state; "
                                   "0 = the frames move alone, as if the microscope had moved.")
-    image_rotate: float = doc(0.0, "Training augmentation: turn each sample's scene about the C0 z axis by a "
-                                   "uniform angle in +-this many degrees: every camera's frame about its centre, "
-                                   "the state's x, y and the in-plane targets alike (label-exact where the "
-                                   "microscope looks down the C0 z axis at the origin, as the simulated rig's "
-                                   "does); 0 = off.")
 
     def __post_init__(self) -> None:
         positive = ("chunk", "image_width", "image_height", "backbone_width", "dim_model", "n_heads",
@@ -126,13 +94,6 @@ class PolicyConfig:
             raise ConfigError("loss", self.loss, f"must be one of {', '.join(LOSSES)}")
         if self.keypoints < 0 or (self.keypoints and self.backbone != "small"):
             raise ConfigError("keypoints", self.keypoints, "must be >= 0, and 0 for the resnet18 backbone")
-        if self.keypoint_frame not in KEYPOINT_FRAMES:
-            raise ConfigError("keypoint_frame", self.keypoint_frame, f"must be one of {', '.join(KEYPOINT_FRAMES)}")
-        if not self.keypoints and (self.keypoint_frame != "image" or not self.pooled_token):
-            raise ConfigError("keypoint_frame", self.keypoint_frame,
-                              "keypoint_frame and pooled_token apply only with keypoints > 0")
-        if self.aim_aux < 0 or (self.aim_aux > 0 and self.keypoints < 2):
-            raise ConfigError("aim_aux", self.aim_aux, "must be >= 0, and needs keypoints >= 2")
         allowed = (4, 8, 16) if self.backbone == "small" else (32,)
         if self.backbone_stride not in allowed:
             raise ConfigError("backbone_stride", self.backbone_stride,
@@ -144,33 +105,28 @@ class PolicyConfig:
             raise ConfigError("n_heads", self.n_heads, f"must divide dim_model={self.dim_model}")
         if self.dim_model % 4:
             raise ConfigError("dim_model", self.dim_model, "must be a multiple of 4 (2-D sine positions)")
-        for name in ("dropout", "attn_dropout", "ema_decay"):
+        for name in ("dropout", "attn_dropout"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ConfigError(name, getattr(self, name), "must be in [0, 1)")
         for name in ("lr", "beta1", "beta2"):
             v = getattr(self, name)
             if not (v > 0 and (name == "lr" or v < 1)):
                 raise ConfigError(name, v, "must be > 0" + ("" if name == "lr" else " and < 1"))
-        for name in ("lr_min_ratio", "weight_decay", "grad_clip", "kl_weight", "state_noise"):
+        for name in ("lr_min_ratio", "weight_decay", "grad_clip", "kl_weight"):
             if getattr(self, name) < 0:
                 raise ConfigError(name, getattr(self, name), "must be >= 0")
         if self.precision not in PRECISIONS:
             raise ConfigError("precision", self.precision, f"must be one of {', '.join(PRECISIONS)}")
         if self.action_mode not in ACTION_MODES:
             raise ConfigError("action_mode", self.action_mode, f"must be one of {', '.join(ACTION_MODES)}")
-        if not self.roll_input and self.action_mode == "relative":
-            raise ConfigError("roll_input", False, "needs an absolute roll target: action_mode 'absolute' or "
-                                                   "'relative-xy' (the 'relative' roll is an offset from the roll it would not see)")
         if not isinstance(self.image_shift, int) or self.image_shift < 0 or \
                 2 * self.image_shift >= min(self.image_width, self.image_height):
             raise ConfigError("image_shift", self.image_shift, "must be an integer >= 0 and under half the image side")
         if self.shift_scene < 0:
             raise ConfigError("shift_scene", self.shift_scene, "must be >= 0 mm per pixel")
-        if self.shift_scene > 0 and (self.image_shift == 0 or self.image_shift_independent):
+        if self.shift_scene > 0 and self.image_shift == 0:
             raise ConfigError("shift_scene", self.shift_scene,
                               "needs a shared image_shift > 0 (the scene moves alike in every camera)")
-        if not 0.0 <= self.image_rotate <= 180.0:
-            raise ConfigError("image_rotate", self.image_rotate, "must be in [0, 180] degrees")
         if self.warmup_steps < 0:
             raise ConfigError("warmup_steps", self.warmup_steps, "must be >= 0")
 
@@ -194,9 +150,9 @@ PRESETS: dict[str, PolicyConfig] = {
                           n_encoder_layers=4, n_decoder_layers=7, n_vae_layers=4, attn_dropout=0.1),
 }
 
-# Default training budget per preset when neither --steps nor --epochs is given. cpu: about
-# 25 min on 2 cores at the measured throughput (docs/performance.md); paper: a GPU run.
-PRESET_STEPS: dict[str, int] = {"cpu": 6000, "paper": 20000}
+# Default training budget per preset when neither --steps nor --epochs is given. cpu: the
+# reproduction's 3500 steps (docs/results.md); paper: a GPU run.
+PRESET_STEPS: dict[str, int] = {"cpu": 3500, "paper": 20000}
 
 
 def preset(name: str, **overrides: Any) -> PolicyConfig:

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
-import cv2
 import numpy as np
 
 from rcmact_cli.core import formats as F
@@ -108,6 +107,15 @@ def scan_episodes(paths: Sequence[Path]) -> list[EpisodeInfo]:
         dup = sorted({i for i in ids if ids.count(i) > 1})
         raise InputError(f"duplicate episode_id {dup[0]!r}", infos[ids.index(dup[0])].path, F.A_EPISODE_ID)
     return infos
+
+
+def has_camera_matrices(infos: Sequence[EpisodeInfo]) -> bool:
+    """Whether any camera of any episode carries its camera matrix P."""
+    for e in infos:
+        with F.open_h5(e.path) as f:
+            if any(F.A_P in f[F.image_key(cam)].attrs for cam in e.cameras):
+                return True
+    return False
 
 
 def scene_mm_per_px(infos: Sequence[EpisodeInfo], size: tuple[int, int], tolerance: float = 0.02) -> float:
@@ -206,9 +214,9 @@ def load_episode(info: EpisodeInfo, size: tuple[int, int], cache_dir: Path) -> E
 
 # --- normalisation ---------------------------------------------------------------------------
 # The action entries each mode predicts as offsets from q_t (the rest stay absolute):
-# `relative` x, y, z, theta; `relative-xy` only the in-plane position, where the ring's place
-# varies between scenes (grasp height and gripper are the same in every scene).
-RELATIVE = {"relative": slice(0, 4), "relative-xy": slice(0, 2)}
+# `relative-xy` the in-plane position, where the ring's place varies between scenes (grasp
+# height and gripper are the same in every scene).
+RELATIVE = {"relative-xy": slice(0, 2)}
 
 
 def to_targets(actions: np.ndarray, qpos_t: np.ndarray, mode: str) -> np.ndarray:
@@ -269,52 +277,24 @@ def compute_stats(episodes: Sequence[Episode], max_frames: int = 2000, chunk: in
             "image_mean": img_mean.tolist(), "image_std": np.maximum(img_std, STD_MIN).tolist()}
 
 
-def shift_images(images: np.ndarray, max_px: int, rng: np.random.Generator,
-                 independent: bool = False,
-                 return_shift: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+def shift_images(images: np.ndarray, max_px: int,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Translate each sample's frames (B, N, H, W, 3) by integers in [-max_px, max_px], replicating
-    the edge. Shared (default): every camera of a sample moves alike, as the views of near-parallel
-    microscope cameras do when the scene moves sideways, so stereo disparity (depth) is kept and
-    only the absolute in-plane place is spoiled. Independent: each camera moves on its own.
-    With `return_shift`, also the content's move (B, N, 2) in pixels, (+x right, +y down)."""
+    the edge; every camera of a sample moves alike, as the views of near-parallel microscope
+    cameras do when the scene moves sideways, so stereo disparity (depth) is kept and only the
+    absolute in-plane place is spoiled. Returns the frames and the content's move (B, N, 2) in
+    pixels (+x right, +y down)."""
     if max_px <= 0:
-        return (images, np.zeros((*images.shape[:2], 2), np.float32)) if return_shift else images
+        return images, np.zeros((*images.shape[:2], 2), np.float32)
     b, n, h, w, _ = images.shape
     padded = np.pad(images, ((0, 0), (0, 0), (max_px, max_px), (max_px, max_px), (0, 0)), mode="edge")
-    dy, dx = rng.integers(0, 2 * max_px + 1, size=(2, b, n if independent else 1))
-    if not independent:
-        dy, dx = np.repeat(dy, n, axis=1), np.repeat(dx, n, axis=1)  # (B, N)
+    dy, dx = rng.integers(0, 2 * max_px + 1, size=(2, b, 1))
+    dy, dx = np.repeat(dy, n, axis=1), np.repeat(dx, n, axis=1)  # (B, N)
     out = np.empty_like(images)
     for i in range(b):
         for c in range(n):
             out[i, c] = padded[i, c, dy[i, c]:dy[i, c] + h, dx[i, c]:dx[i, c] + w]
-    if return_shift:
-        return out, np.stack([max_px - dx, max_px - dy], axis=-1).astype(np.float32)  # (B, N, 2)
-    return out
-
-
-def rotate_frames(images: np.ndarray, degrees: np.ndarray) -> np.ndarray:
-    """Turn each sample's frames (B, N, H, W, 3) about the frame centre by its angle (B,) in degrees,
-    counter-clockwise as seen (image y down), bilinear, edge replicated. All cameras of a sample turn
-    alike: for microscope cameras looking down the C0 z axis at the origin this is the scene turned
-    about that axis by the same angle (C0 x towards y; the cameras' image x is C0 x, image up C0 y)."""
-    b, n, h, w, _ = images.shape
-    out = np.empty_like(images)
-    centre = ((w - 1) / 2.0, (h - 1) / 2.0)  # cv2's pixel-centre coordinates of the principal point
-    for i in range(b):
-        m = cv2.getRotationMatrix2D(centre, float(degrees[i]), 1.0)
-        for c in range(n):
-            out[i, c] = cv2.warpAffine(images[i, c], m, (w, h), flags=cv2.INTER_LINEAR,
-                                       borderMode=cv2.BORDER_REPLICATE)
-    return out
-
-
-def turn_xy(xy: np.ndarray, radians: np.ndarray) -> np.ndarray:
-    """Points or offsets (B, ..., 2) turned about the origin by per-sample angles (B,)."""
-    c = np.cos(radians).reshape(-1, *([1] * (xy.ndim - 2)))
-    s = np.sin(radians).reshape(c.shape)
-    x, y = xy[..., 0], xy[..., 1]
-    return np.stack([c * x - s * y, s * x + c * y], axis=-1)
+    return out, np.stack([max_px - dx, max_px - dy], axis=-1).astype(np.float32)  # (B, N, 2)
 
 
 class ChunkDataset:
@@ -325,9 +305,6 @@ class ChunkDataset:
         self.episodes, self.chunk, self.action_mode = list(episodes), chunk, action_mode
         self.q_mean, self.q_std = np.asarray(stats["qpos_mean"]), np.asarray(stats["qpos_std"])
         self.a_mean, self.a_std = np.asarray(stats["action_mean"]), np.asarray(stats["action_std"])
-        # Each episode's grasp point: the commanded tip place at its first closure (None: never closes).
-        self.grasp_row = [grasp_frame(e.action[:, -1]) for e in self.episodes]
-        self.grasp = [None if g is None else e.action[g, :2] for e, g in zip(self.episodes, self.grasp_row)]
         self.index = np.concatenate([np.stack([np.full(len(e), i), np.arange(len(e))], 1)
                                      for i, e in enumerate(self.episodes)]) if self.episodes else np.zeros((0, 2), int)
 
@@ -335,9 +312,7 @@ class ChunkDataset:
         return len(self.index)
 
     def batch(self, indices: Sequence[int]) -> dict[str, np.ndarray]:
-        """qpos (B, S) f32, images (B, N, H, W, 3) u8, action (B, K, A) f32, is_pad (B, K) bool, and the
-        aim label: aim (B, 2) f32, the episode's grasp point (the commanded x, y at its first closure)
-        normalised as the state's x, y, with aim_valid (B,) bool, True on rows before that closure."""
+        """qpos (B, S) f32, images (B, N, H, W, 3) u8, action (B, K, A) f32, is_pad (B, K) bool."""
         b, k = len(indices), self.chunk
         e0 = self.episodes[0]
         n_cam = len(e0.frames)
@@ -346,8 +321,6 @@ class ChunkDataset:
         images = np.empty((b, n_cam, h, w, 3), np.uint8)
         action = np.zeros((b, k, e0.action.shape[1]), np.float32)  # padded entries stay 0 (normalised mean)
         is_pad = np.ones((b, k), bool)
-        aim = np.zeros((b, 2), np.float32)
-        aim_valid = np.zeros(b, bool)
         for j, s in enumerate(indices):
             ei, t = self.index[s]
             e = self.episodes[ei]
@@ -357,40 +330,18 @@ class ChunkDataset:
             a = to_targets(e.action[t:t + k][None], e.qpos[t][None], self.action_mode)[0]  # (k', A), k' <= k
             action[j, :len(a)] = (a - self.a_mean) / self.a_std
             is_pad[j, :len(a)] = False
-            if self.grasp[ei] is not None and t < self.grasp_row[ei]:
-                aim[j] = (self.grasp[ei] - self.q_mean[:2]) / self.q_std[:2]
-                aim_valid[j] = True
-        return {"qpos": qpos, "images": images, "action": action, "is_pad": is_pad, "aim": aim,
-                "aim_valid": aim_valid}
+        return {"qpos": qpos, "images": images, "action": action, "is_pad": is_pad}
 
     def move_scene(self, batch: dict[str, np.ndarray], shift_px: np.ndarray, mm_per_px: float) -> np.ndarray:
         """Augment a batch in place to match frames shifted by `shift_px` (B, N, 2) (pixels, +x right,
         +y down; every camera alike, as `shift_images` draws them): the task scene moved in C0 under
         a fixed microscope by t = (dx, -dy) * mm_per_px (image x = C0 x, image up = C0 y). The state's
-        x, y and the aim label move by t, absolute in-plane targets too; offsets from the tip
-        ('relative', 'relative-xy') and height, roll and gripper stay. Returns t (B, 2) in mm."""
+        x, y move by t, absolute in-plane targets too; offsets from the tip ('relative-xy') and
+        height, roll and gripper stay. Returns t (B, 2) in mm."""
         t = np.stack([shift_px[:, 0, 0], -shift_px[:, 0, 1]], axis=-1) * mm_per_px  # (B, 2)
         qs, ast = self.q_std[:2], self.a_std[:2]
         batch["qpos"][:, :2] += (t / qs).astype(np.float32)
-        batch["aim"][:] = np.where(batch["aim_valid"][:, None], batch["aim"] + t / qs, batch["aim"])
         if self.action_mode == "absolute":
             act = batch["action"][..., :2] + (t / ast)[:, None, :]
             batch["action"][..., :2] = np.where(batch["is_pad"][..., None], batch["action"][..., :2], act)
         return t
-
-    def rotate(self, batch: dict[str, np.ndarray], max_deg: float, rng: np.random.Generator) -> np.ndarray:
-        """Augment a batch in place: each sample's scene turned about the C0 z axis by a uniform angle in
-        [-max_deg, max_deg]. Frames turn about their centres (`rotate_frames`); the state's x, y, the
-        in-plane targets (points about the origin, offsets as vectors: the same map) and the aim label
-        turn alike; height, roll and gripper stay, as under a rigid turn of the rig with its robot.
-        Returns the angles (B,) in degrees."""
-        deg = rng.uniform(-max_deg, max_deg, size=len(batch["qpos"]))
-        rad = np.radians(deg)
-        qm, qs, am, ast = self.q_mean[:2], self.q_std[:2], self.a_mean[:2], self.a_std[:2]
-        batch["images"] = rotate_frames(batch["images"], deg)
-        batch["qpos"][:, :2] = (turn_xy(batch["qpos"][:, :2] * qs + qm, rad) - qm) / qs
-        aim = (turn_xy(batch["aim"] * qs + qm, rad) - qm) / qs
-        batch["aim"][:] = np.where(batch["aim_valid"][:, None], aim, batch["aim"])
-        act = (turn_xy(batch["action"][..., :2] * ast + am, rad) - am) / ast
-        batch["action"][..., :2] = np.where(batch["is_pad"][..., None], batch["action"][..., :2], act)
-        return deg

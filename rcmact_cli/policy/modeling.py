@@ -263,14 +263,6 @@ class ACTModel(nn.Module):
             self.keypoint_temperature = nn.Parameter(torch.ones(()))
             self.keypoint_proj = nn.Linear(2, d)
             self.keypoint_embed = nn.Embedding(cfg.keypoints + 1, d)  # which keypoint; last = pooled token
-        if cfg.aim_aux > 0:
-            # Keypoint 0 of every camera -> the tip's x, y; keypoint 1 -> the grasp point's; one linear
-            # map from the stereo image coordinates for both (one camera geometry), a bias each. Their
-            # difference, the aim, enters the encoder as a token.
-            self.aim_map = nn.Linear(2 * n_cameras, 2, bias=False)
-            self.aim_bias = nn.Parameter(torch.zeros(2, 2))  # rows: tip, grasp point
-            self.aim_proj = nn.Linear(2, d)
-            self.aim_pos = nn.Embedding(1, d)
         self.camera_embed = nn.Embedding(n_cameras, d)
         self.latent_proj = nn.Linear(cfg.latent_dim, d)
         self.state_proj = nn.Linear(state_dim, d)
@@ -286,29 +278,12 @@ class ACTModel(nn.Module):
             # q/k/v weights take no part in training: frozen, which DistributedDataParallel requires of
             # parameters that produce no gradient. They stay in the state dict and parameter counts.
             self.decoder_layers[0].self_attn.in_proj_weight.requires_grad_(False)
-        if cfg.keypoints and not cfg.pooled_token:
-            # Without the pooled token the backbone past its stride-4 map, the final map's projection
-            # and the pooled token's embedding are never computed: frozen, as DDP requires of
-            # parameters without gradient, and kept in the state dict so every checkpoint has one layout.
-            unused = [*self.backbone.body[2:].parameters(), *self.image_proj.parameters()]
-            for p in unused:
-                p.requires_grad_(False)
         self.decoder_norm = nn.LayerNorm(d)
         self.action_head = nn.Linear(d, action_dim)
         self._pos_cache: dict[tuple[int, int], torch.Tensor] = {}
-        keep = torch.ones(state_dim)
-        if not cfg.gripper_input:
-            keep[-1] = 0.0  # the gripper opening is the state's last entry
-        if not cfg.roll_input:
-            keep[3] = 0.0  # the roll theta: q = [x, y, z, theta, gripper]
-        if not cfg.xy_input:
-            keep[:2] = 0.0  # the in-plane tip position
-        self.register_buffer("state_keep", keep, persistent=False)
-        self.mask_state = bool((keep == 0).any())
 
-    def image_tokens(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """Backbone features of every camera as tokens, with their positions, and the keypoints'
-        places (B, N, K, 2) in pixels from the frame's centre (None with grid tokens)."""
+    def image_tokens(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Backbone features of every camera as tokens, with their positions."""
         b, n, h_img, w_img, _ = images.shape  # (B, N, H, W, 3) uint8 or float in 0..255
         x = images.reshape(b * n, h_img, w_img, 3).permute(0, 3, 1, 2).float() / 255.0  # (B*N, 3, H, W)
         x = (x - self.image_mean) / self.image_std
@@ -320,45 +295,19 @@ class ACTModel(nn.Module):
         if (h, w) not in self._pos_cache:
             self._pos_cache[(h, w)] = sine_2d(h, w, d).to(f.device)
         pos = self._pos_cache[(h, w)][None] + self.camera_embed.weight[:, None, :]  # (N, h*w, D)
-        return tokens, pos.reshape(1, n * h * w, d), None  # (B, N*h*w, D), (1, N*h*w, D)
+        return tokens, pos.reshape(1, n * h * w, d)  # (B, N*h*w, D), (1, N*h*w, D)
 
-    def keypoint_tokens(self, x: torch.Tensor, b: int, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """K keypoint tokens (content = projected (x, y)) and, with pooled_token, one pooled token per
-        camera; their positions; the keypoints in pixels from the frame's centre (B, N, K, 2)."""
-        if self.cfg.pooled_token:
-            final, mid = self.backbone.forward_with_mid(x)  # (B*N, C, h, w), (B*N, C_mid, H/4, W/4)
-        else:
-            mid = self.backbone.body[:2](x)  # (B*N, C_mid, H/4, W/4): the deeper stages feed only the pooled token
-        kp_img = spatial_softmax(self.keypoint_logits(mid), self.keypoint_temperature)  # (B*N, K, 2)
-        kp = kp_img
-        if self.cfg.keypoint_frame == "centred":
-            k = kp.shape[1]
-            kp = kp.reshape(b, n * k, 2)
-            kp = (kp - kp.mean(dim=1, keepdim=True)).reshape(b * n, k, 2)  # one offset for all cameras
+    def keypoint_tokens(self, x: torch.Tensor, b: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """K keypoint tokens (content = projected (x, y) in the frame) and one token per camera of
+        the mean-pooled final map (a summary of the whole view), with their positions."""
+        final, mid = self.backbone.forward_with_mid(x)  # (B*N, C, h, w), (B*N, C_mid, H/4, W/4)
+        kp = spatial_softmax(self.keypoint_logits(mid), self.keypoint_temperature)  # (B*N, K, 2)
         tokens = self.keypoint_proj(kp)  # (B*N, K, D)
-        if self.cfg.pooled_token:
-            pooled = self.image_proj(final).mean(dim=(2, 3))[:, None]  # (B*N, 1, D)
-            tokens = torch.cat([tokens, pooled], dim=1)  # (B*N, K+1, D)
+        pooled = self.image_proj(final).mean(dim=(2, 3))[:, None]  # (B*N, 1, D)
+        tokens = torch.cat([tokens, pooled], dim=1)  # (B*N, K+1, D)
         t, d = tokens.shape[1], tokens.shape[2]
         pos = self.keypoint_embed.weight[None, :t] + self.camera_embed.weight[:, None, :]  # (N, T, D)
-        # keypoints in pixels of the frame from its centre (the map's [-1, 1] spans its cell centres)
-        h_mid, w_mid = mid.shape[-2:]
-        half = torch.tensor([(w_mid - 1) * x.shape[-1] / w_mid, (h_mid - 1) * x.shape[-2] / h_mid],
-                            device=kp_img.device) / 2.0
-        kp_frame = kp_img * half  # (B*N, K, 2)
-        return (tokens.reshape(b, n * t, d), pos.reshape(1, n * t, d),  # (B, N*T, D), (1, N*T, D)
-                kp_frame.reshape(b, n, -1, 2))  # (B, N, K, 2)
-
-    def aim(self, kp: torch.Tensor, shift: torch.Tensor | None = None) -> torch.Tensor:
-        """The tip's and the grasp point's x, y (B, 2, 2), state-normalised, from keypoints 0 and 1
-        (B, N, K, 2) in pixels from the frame's centre; `shift` (B, N, 2), in pixels, is the training
-        augmentation's move of the frames' content, undone here so that the labels stay exact."""
-        if shift is not None:
-            kp = kp - shift[:, :, None, :]
-        # In tens of pixels, the map's weights are O(1) (a pixel is ~0.1 mm, the state std ~1-2 mm):
-        # with frame widths as the unit they had to grow to ~5, which AdamW at 3e-4 takes ~10^4 steps.
-        pts = kp[:, :, :2].transpose(1, 2).flatten(2) / 10.0  # (B, 2, 2N): keypoints 0 and 1, every camera
-        return self.aim_map(pts) + self.aim_bias  # (B, 2, 2)
+        return tokens.reshape(b, n * t, d), pos.reshape(1, n * t, d)  # (B, N*T, D), (1, N*T, D)
 
     def encode_latent(self, qpos: torch.Tensor, actions: torch.Tensor,
                       is_pad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -375,14 +324,11 @@ class ACTModel(nn.Module):
         return stats.chunk(2, dim=1)  # (B, L), (B, L)
 
     def forward(self, qpos: torch.Tensor, images: torch.Tensor, actions: torch.Tensor | None = None,
-                is_pad: torch.Tensor | None = None, return_aim: bool = False,
-                shift: torch.Tensor | None = None) -> tuple[torch.Tensor | None, ...]:
-        """Predict the chunk (B, K, A); with `actions` (training) also return mu, logvar of z; with
-        `return_aim` also the tip and grasp point estimates (B, 2, 2) the auxiliary loss trains
-        (None with aim_aux = 0); `shift` (B, N, 2) is the frames' augmentation shift in pixels."""
+                is_pad: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """Predict the chunk (B, K, A); with `actions` (training) also return mu, logvar of z
+        (None, None at inference)."""
         b = qpos.shape[0]  # qpos (B, A_state), images (B, N, H, W, 3), actions (B, K, A)
-        if self.mask_state:
-            qpos = qpos * self.state_keep  # (B, A_state), the entries left out (gripper, roll, x-y) zeroed
         if actions is not None:
             if is_pad is None:
                 is_pad = torch.zeros(actions.shape[:2], dtype=torch.bool, device=qpos.device)
@@ -391,14 +337,7 @@ class ACTModel(nn.Module):
         else:
             mu = logvar = None
             z = qpos.new_zeros(b, self.cfg.latent_dim)  # z = 0 at inference (ACT)
-        img, img_pos, kp = self.image_tokens(images)
-        aim = None
-        if self.cfg.aim_aux > 0:
-            aim = self.aim(kp, shift)  # (B, 2, 2): tip, grasp point
-            # The token reads the offset without training it: only the auxiliary loss shapes the aim.
-            offset = (aim[:, 1] - aim[:, 0]).detach()  # (B, 2), unchanged by the shift
-            img = torch.cat([self.aim_proj(offset)[:, None], img], dim=1)  # (B, 1 + N*T, D)
-            img_pos = torch.cat([self.aim_pos.weight[None], img_pos], dim=1)
+        img, img_pos = self.image_tokens(images)
         x = torch.cat([self.latent_proj(z)[:, None], self.state_proj(qpos)[:, None], img], dim=1)  # (B, S, D)
         pos = torch.cat([self.token_pos.weight[None], img_pos], dim=1)  # (1, S, D)
         for layer in self.encoder_layers:
@@ -408,7 +347,7 @@ class ACTModel(nn.Module):
         for i, layer in enumerate(self.decoder_layers):  # every layer, output of the last one is used
             y = layer(y, query_pos, x, pos, zero_input=i == 0)
         out = self.action_head(self.decoder_norm(y))  # (B, K, A)
-        return (out, mu, logvar, aim) if return_aim else (out, mu, logvar)
+        return out, mu, logvar
 
 
 def act_loss(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor, mu: torch.Tensor | None,

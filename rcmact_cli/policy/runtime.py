@@ -1,6 +1,6 @@
-"""Deploying a trained policy: realign, normalise, query, ensemble, map back (paper Alg. 2).
+"""Deploying a trained policy: realign, normalise, query, buffer, map back (paper Alg. 2).
 
-    policy = Policy.load("runs/rcm/checkpoints/best.pt")
+    policy = Policy.load("runs/rcm/checkpoints/best.pt", RUNTIMES["paper"])
     policy.reset(transform=(R, d))        # this episode's calibration, p_robot = R p_C0 + d
     for t, obs in stream:                  # obs = {"qpos": (5,) robot frame, "images": {cam: HxWx3 RGB}}
         target = policy.act(obs, t)        # (5,) target state in the robot frame
@@ -9,21 +9,28 @@
 and the action buffer indexes chunks by time, so the control rate (paper: 15 Hz) is the
 caller's choice. Offline evaluation uses `predict_chunk` on batches in frame C0.
 
-`Policy.load(ckpt, ensemble=[ckpt2, ...])` deploys several trained models as one policy: each
-predicts its chunk with its own normalisation, and the chunks (in C0 units) are averaged
-before the action buffer, e.g. training seeds of one recipe on the same episodes.
+How the policy is deployed is a `RuntimeConfig`, named presets in `RUNTIMES`:
+
+* `paper`  the paper's runtime (Sec. III-D, IV-A.4): queries at 5 Hz, targets at 15 Hz, 80 ms
+           inference delay, exponential weighting w_i = m^i with m = 0.8 over N = 3 chunks, the
+           gripper entry sent as a jaw position.
+* `rcmact` the reproduction's (docs/results.md): the same rates and delay, ACT's weighting over
+           the 15 chunks that cover each time, and the gripper sent as an open/close state with
+           an early close (above 0.15) and an armed release (below 0.5, `gripper_state`).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping
 
 import numpy as np
 import torch
 
-from rcmact_cli.core.errors import InputError
-from rcmact_cli.policy.buffer import ActionBuffer
+from rcmact_cli.core.config import doc
+from rcmact_cli.core.errors import ConfigError, InputError
+from rcmact_cli.policy.buffer import WEIGHTINGS, ActionBuffer
 from rcmact_cli.policy.checkpoint import load_checkpoint
 from rcmact_cli.policy.configuration import PolicyConfig, policy_config_from_dict
 from rcmact_cli.policy.data import from_targets
@@ -31,6 +38,83 @@ from rcmact_cli.core.images import resize
 from rcmact_cli.policy.modeling import ACTModel
 
 POS = slice(0, 3)  # x, y, z (mm) are the entries the RCM transform acts on; theta, gripper pass through
+GRIPPER_MODES = ("binary", "continuous")
+GRIPPER_SHUT = ("closed", "armed")  # binary gripper states in which the jaws are sent shut
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """How a trained policy is deployed: rates, the action buffer and how the gripper is sent."""
+
+    name: str = doc("rcmact", help="The preset these settings started from (RUNTIMES): paper or rcmact.")
+    query_hz: float = doc(5.0, help="Policy query rate (paper: 5 Hz).")
+    control_hz: float = doc(15.0, help="Rate at which buffered targets are sent (paper: 15 Hz).")
+    inference_delay_ms: float = doc(80.0, help="Delay before a queried chunk can be used (paper: <= 80 ms).")
+    weighting: str = doc("act", help="Buffer weighting: exp (w_i = m^i, newest first; paper), act "
+                                     "(original ACT exp(-k i), oldest first), none (latest chunk).")
+    m: float = doc(0.8, help="Buffer decay m of the exp weighting (paper: 0.8).")
+    n_chunks: int = doc(15, help="Chunks kept in the buffer, N (paper: 3).")
+    gripper: str = doc("binary", help="How the gripper entry of a target is sent: continuous (a jaw position; "
+                                      "paper) or binary (an open/close state, `gripper_state`).")
+    gripper_close_above: float = doc(0.15, help="Binary gripper: the commanded opening above which the jaws "
+                                                "are sent shut (0 open .. 1 closed).")
+    gripper_open_below: float = doc(0.5, help="Binary gripper: shut jaws open again once the command, having "
+                                              "been at or above this while shut, falls below it.")
+
+    def __post_init__(self) -> None:
+        if self.name not in ("paper", "rcmact"):
+            raise ConfigError("runtime", self.name, "use paper or rcmact")
+        for name in ("query_hz", "control_hz"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(name, getattr(self, name), "must be positive")
+        if self.inference_delay_ms < 0:
+            raise ConfigError("inference_delay_ms", self.inference_delay_ms, "must be >= 0")
+        if self.weighting not in WEIGHTINGS:
+            raise ConfigError("weighting", self.weighting, f"use one of {', '.join(WEIGHTINGS)}")
+        if not 0 < self.m <= 1:
+            raise ConfigError("m", self.m, "must be in (0, 1]")
+        if self.n_chunks < 1:
+            raise ConfigError("n_chunks", self.n_chunks, "must be at least 1")
+        if self.gripper not in GRIPPER_MODES:
+            raise ConfigError("gripper", self.gripper, f"use one of {', '.join(GRIPPER_MODES)}")
+        for name in ("gripper_close_above", "gripper_open_below"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ConfigError(name, getattr(self, name), "must be in 0..1")
+
+    def label(self) -> str:
+        """The preset's name, with the settings that differ from it: 'paper', 'paper (m 0.6, n_chunks 5)'."""
+        base = RUNTIMES[self.name]
+        diff = [f"{f} {getattr(self, f):g}" if isinstance(getattr(self, f), float) else f"{f} {getattr(self, f)}"
+                for f in RuntimeConfig.__dataclass_fields__ if getattr(self, f) != getattr(base, f)]
+        return self.name + (f" ({', '.join(diff)})" if diff else "")
+
+
+RUNTIMES: dict[str, RuntimeConfig] = {
+    "paper": RuntimeConfig(name="paper", weighting="exp", m=0.8, n_chunks=3, gripper="continuous",
+                           gripper_close_above=0.5, gripper_open_below=0.3),
+    "rcmact": RuntimeConfig(),
+}
+
+
+def gripper_state(command: float, state: str, close_above: float = 0.5, open_below: float = 0.3) -> str:
+    """The next state of the binary gripper: "open", "closed", "armed" or "released".
+
+    A blended chunk ramps the gripper entry through intermediate values; sent as a jaw
+    position, that slow partial closure narrows the jaws before the wire is between them.
+    The controller instead receives a state: it shuts once the command exceeds close_above;
+    once the command has been at or above open_below while shut ("armed"), it opens when the
+    command falls below open_below ("released"), and may close again only after the command
+    has come down to close_above. With open_below <= close_above this is a plain hysteresis;
+    with open_below > close_above an early closing decision (a low close_above) still lets
+    the release wait for a clear opening command, and the opening ramp cannot re-close it.
+    """
+    if state == "open":
+        return "closed" if command > close_above else "open"
+    if state == "closed":
+        return "armed" if command >= open_below else "closed"
+    if state == "armed" and command >= open_below:
+        return "armed"
+    return "open" if command <= close_above else "released"  # armed and let go, or released
 
 
 def build_model(data: Mapping[str, Any]) -> tuple[ACTModel, PolicyConfig]:
@@ -46,9 +130,8 @@ def build_model(data: Mapping[str, Any]) -> tuple[ACTModel, PolicyConfig]:
 class Policy:
     """A trained RCM-ACT policy with its action buffer and the episode's RCM transform."""
 
-    def __init__(self, data: Mapping[str, Any], device: str = "cpu", query_hz: float = 5.0,
-                 weighting: str = "exp", m: float = 0.8, n_chunks: int = 3, act_k: float = 0.01,
-                 inference_delay_s: float = 0.0, ensemble: Sequence[Mapping[str, Any]] = ()):
+    def __init__(self, data: Mapping[str, Any], runtime: RuntimeConfig | None = None, device: str = "cpu",
+                 act_k: float = 0.01):
         self.device = torch.device(device)
         self.model, self.config = build_model(data)
         self.model.to(self.device)
@@ -60,32 +143,17 @@ class Policy:
         self.a_mean, self.a_std = np.asarray(s["action_mean"]), np.asarray(s["action_std"])
         # Absolute-action spread, the unit of evaluation's MSE (equal to a_std in absolute mode).
         self.abs_a_std = np.asarray(s.get("abs_action_std", s["action_std"]))
-        self.members = [(self.model, self.config, self.q_mean, self.q_std, self.a_mean, self.a_std)]
-        for k, other in enumerate(ensemble):
-            model, cfg = build_model(other)
-            same = {"cameras": tuple(other["cameras"]) == self.cameras,
-                    "rate_hz": abs(float(other["rate_hz"]) - self.rate_hz) < 1e-9,
-                    "chunk": cfg.chunk == self.config.chunk, "image size": cfg.image_size == self.config.image_size,
-                    "state/action dims": (other["state_dim"], other["action_dim"]) == (data["state_dim"], data["action_dim"])}
-            if not all(same.values()):
-                raise InputError(f"ensemble member {k + 1} differs from the first policy in "
-                                 f"{', '.join(n for n, ok in same.items() if not ok)}", field="ensemble")
-            o = other["stats"]
-            self.members.append((model.to(self.device), cfg, np.asarray(o["qpos_mean"]), np.asarray(o["qpos_std"]),
-                                 np.asarray(o["action_mean"]), np.asarray(o["action_std"])))
-        if query_hz <= 0:
-            raise InputError(f"query_hz must be > 0, got {query_hz}", field="query_hz")
-        self.query_hz = query_hz
-        self.buffer = ActionBuffer(self.rate_hz, n_chunks, weighting, m, act_k, inference_delay_s)
+        self.runtime = runtime or RUNTIMES["rcmact"]
+        rt = self.runtime
+        self.query_hz = rt.query_hz
+        self.buffer = ActionBuffer(self.rate_hz, rt.n_chunks, rt.weighting, rt.m, act_k, rt.inference_delay_ms / 1000.0)
+        self.gripper = "open"
         self.reset()
 
     @classmethod
-    def load(cls, checkpoint: str | Path, device: str = "cpu", ensemble: Sequence[str | Path] = (),
-             **runtime: Any) -> "Policy":
-        """Load a checkpoint file (or a run directory: its best.pt), and any `ensemble` members'
-        checkpoints to average with it; `runtime` sets query_hz, weighting, ..."""
-        return cls(load_checkpoint(checkpoint, map_location=device), device=device,
-                   ensemble=[load_checkpoint(c, map_location=device) for c in ensemble], **runtime)
+    def load(cls, checkpoint: str | Path, runtime: RuntimeConfig | None = None, device: str = "cpu") -> "Policy":
+        """Load a checkpoint file (or a run directory: its best.pt) to deploy with `runtime`."""
+        return cls(load_checkpoint(checkpoint, map_location=device), runtime, device=device)
 
     @property
     def chunk(self) -> int:
@@ -103,6 +171,7 @@ class Policy:
             self.R = np.asarray(transform[0], dtype=np.float64).reshape(3, 3)
             self.d = np.asarray(transform[1], dtype=np.float64).reshape(3)
         self.buffer.reset()
+        self.gripper = "open"
         self.last_query_t: float | None = None
         self.n_calls = 0
 
@@ -140,15 +209,23 @@ class Policy:
         if qpos_c0.ndim != 2 or qpos_c0.shape[1] != len(self.q_mean):
             raise InputError(f"qpos must be (B, {len(self.q_mean)}), got {qpos_c0.shape}", field="qpos")
         img = torch.as_tensor(self._images(images, batched=True), device=self.device)  # (B, N, H, W, 3)
-        out = 0.0
-        for model, cfg, q_mean, q_std, a_mean, a_std in self.members:  # one, or an ensemble's models
-            q = torch.as_tensor((qpos_c0 - q_mean) / q_std, dtype=torch.float32, device=self.device)  # (B, S)
-            pred = model(q, img)[0].double().cpu().numpy()  # (B, K, A) normalised
-            out = out + from_targets(pred * a_std + a_mean, qpos_c0, cfg.action_mode)  # (B, K, A) in C0
-        return out / len(self.members)  # (B, K, A)
+        q = torch.as_tensor((qpos_c0 - self.q_mean) / self.q_std, dtype=torch.float32, device=self.device)  # (B, S)
+        pred = self.model(q, img)[0].double().cpu().numpy()  # (B, K, A) normalised
+        return from_targets(pred * self.a_std + self.a_mean, qpos_c0, self.config.action_mode)  # (B, K, A) in C0
 
     def act(self, observation: Mapping[str, Any], t_s: float | None = None) -> np.ndarray:
-        """The target state (5,) in the robot frame for time t_s (s; default: call count / 15 Hz)."""
+        """The target state (5,) in the robot frame for time t_s (s; default: call count / 15 Hz), its
+        gripper entry as the runtime sends it (a jaw position, or 0/1 for the binary gripper)."""
+        target = self.blended(observation, t_s)
+        rt = self.runtime
+        if rt.gripper == "binary":
+            self.gripper = gripper_state(float(target[4]), self.gripper, rt.gripper_close_above,
+                                         rt.gripper_open_below)
+            target[4] = 1.0 if self.gripper in GRIPPER_SHUT else 0.0
+        return target
+
+    def blended(self, observation: Mapping[str, Any], t_s: float | None = None) -> np.ndarray:
+        """The buffer's blended target (5,) in the robot frame for time t_s, before the gripper rule."""
         t = float(t_s) if t_s is not None else self.n_calls / 15.0
         self.n_calls += 1
         q_robot = np.asarray(observation["qpos"], dtype=np.float64)

@@ -337,8 +337,8 @@ class EyeSimEnv:
         h_prev, h_cmd = q_prev[4], self.g.jaw_opening / 2 * (1.0 - self.ctrl.cmd[4])
         # The closure starts where the jaws last opened. A hold is not an opening: between two
         # 15 Hz targets the 60 Hz joints stand still, and a continuous close spans several
-        # targets, so restarting at holds put every such closure's start one target before
-        # the wire (until session 12; the paper's continuous gripper then clipped the rim).
+        # targets, and restarting at holds would put every such closure's start one target
+        # before the wire (the paper's continuous gripper would then clip the rim).
         if h_cmd > h_prev:
             self._h_open = max(h_cmd, r_w)
         if self.grasp is None:

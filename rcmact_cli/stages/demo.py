@@ -1,27 +1,23 @@
 """Demo: the whole chain, each stage's files kept under one output folder.
 
-  quick (default, `make demo`): ingest -> sync -> calibrate -> train (a short budget) ->
-        evaluate offline -> closed-loop rollouts -> failure-classify -> report, on the raw
-        episodes given (sample_data/); minutes on a 2-core CPU. The policy is undertrained:
-        the quick preset shows the chain, not the paper's numbers.
-  full: first simulates 30 expert demonstrations (DART noise 0.3 mm; `episodes` overrides the
-        count), then trains RCM-ACT (cpu preset, chunk 90, relative-xy targets, 3-px shared
-        image shift read as a move of the scene at 0.126 mm/px, 3500 steps) on each of the
+  quick (default, `make demo`): ingest -> sync -> calibrate -> train (the recipe, a short
+        budget) -> evaluate offline -> closed-loop rollouts (the rcmact runtime) ->
+        failure-classify -> report, on the raw episodes given (sample_data/); minutes on a
+        2-core CPU. The policy is undertrained: the quick preset shows the chain, not the
+        paper's numbers.
+  full: first simulates 30 expert demonstrations (`simulate demos` defaults; `episodes`
+        overrides the count), then trains the recipe (`rcmact train` defaults) on each of the
         five splits 1/5 .. 5/5, evaluates each on its held-out fold, deploys the one with the
         lowest held-out grasp deviation (the paper's model selection, `rcmact select`;
-        runs/rcm-act links to it) and runs 20 closed-loop trials with the binary gripper and
-        ACT ensembling over 15 chunks: the reproduction recorded in docs/results.md (docs/reproduce.sh runs it two trainings at a time, plus
-        the paper-runtime deployment and a second set of fresh scenes).
+        runs/rcm-act links to it) for 20 closed-loop trials with the rcmact runtime: the
+        reproduction of docs/results.md.
 
-Both presets train with the recipe docs/results.md arrived at (in-plane offsets as targets,
-shifted frames); the quick preset's sample_data episodes were recorded without DART noise.
-
+Both presets train and deploy with the commands' defaults; they differ only in the budget.
 Every stage is called through its own `run(config)`, exactly as its command would.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,35 +34,17 @@ STAGES = ("simulate", "ingest", "sync", "calibrate", "train", "evaluate-offline"
 class Preset:
     simulate_episodes: int  # 0: use the given raw episodes
     train_steps: Optional[int]  # None: the policy preset's budget
-    chunk: int
     split: Optional[str]
     trials: int
     time_limit_s: float
-    dart_noise_mm: float = 0.0  # of the simulated demonstrations
-    action_mode: str = "relative-xy"
-    image_shift: int = 3
-    # The shift read as a move of the scene in C0 (policy.shift_scene, mm per px): the value the
-    # measured runs used (train --shift-scene auto reads 0.1263 from the simulated cameras).
-    shift_scene: float = 0.0
-    # The deployment runtime (rollout.RolloutConfig); None keeps the paper's (continuous gripper,
-    # exp weighting, m 0.8, N 3).
-    runtime: Optional[dict[str, Any]] = None
     # Model selection (stages/select.py): train on splits 1/5 .. folds/5 and deploy the run with
     # the lowest held-out grasp deviation; 1 trains `split` alone.
     folds: int = 1
 
 
-# Binary gripper (early close, armed release) + ACT ensembling over 15 chunks: the deployment
-# runtime docs/results.md measured the full task with.
-BINARY_ACT15 = dict(gripper="binary", gripper_close_above=0.15, gripper_open_below=0.5, weighting="act",
-                    n_chunks=15)
-
-
 PRESETS = {
-    "quick": Preset(simulate_episodes=0, train_steps=150, chunk=90, split=None, trials=2,
-                    time_limit_s=12.0),
-    "full": Preset(simulate_episodes=30, train_steps=3500, chunk=90, split="1/5", trials=20,
-                   time_limit_s=25.0, dart_noise_mm=0.3, runtime=BINARY_ACT15, folds=5, shift_scene=0.126),
+    "quick": Preset(simulate_episodes=0, train_steps=150, split=None, trials=2, time_limit_s=12.0),
+    "full": Preset(simulate_episodes=30, train_steps=None, split="1/5", trials=20, time_limit_s=25.0, folds=5),
 }
 
 
@@ -108,7 +86,6 @@ class DemoResult:
 
 def run(cfg: DemoConfig, progress: Optional[ProgressFn] = None) -> DemoResult:
     """Run every stage in order; returns timings and the final report."""
-    from rcmact_cli.policy.configuration import PRESETS as POLICY_PRESETS
     from rcmact_cli.stages import (calibrate, evaluate, failure_classify, ingest, report, rollout,
                                    select, simulate, sync, train)
 
@@ -129,7 +106,7 @@ def run(cfg: DemoConfig, progress: Optional[ProgressFn] = None) -> DemoResult:
     if p.simulate_episodes:
         raw = out / "raw"
         simulate.run(simulate.DemosConfig(out=raw, episodes=cfg.episodes or p.simulate_episodes, seed=cfg.seed,
-                                          workers=cfg.workers, dart_noise_mm=p.dart_noise_mm), progress)
+                                          workers=cfg.workers), progress)
     done("simulate")
     ingest.run(ingest.IngestConfig(inputs=(raw,), out=out / "ingested", strict=True), progress)
     done("ingest")
@@ -138,15 +115,11 @@ def run(cfg: DemoConfig, progress: Optional[ProgressFn] = None) -> DemoResult:
     calibrate.run(calibrate.CalibrateConfig(episodes=out / "synced", out=out / "calibrated"), progress)
     done("calibrate")
     run_dir = out / "runs" / "rcm-act"
-    policy = dataclasses.replace(POLICY_PRESETS["cpu"], chunk=p.chunk, action_mode=p.action_mode,
-                                 image_shift=p.image_shift, shift_scene=p.shift_scene)
     folds = ([(run_dir, p.split)] if p.folds == 1 else
              [(out / "runs" / f"fold{k}", f"{k}/5") for k in range(1, p.folds + 1)])
     for fold_dir, split in folds:
-        train.run(train.TrainConfig(episodes=out / "calibrated", out=fold_dir, policy=policy,
-                                    steps=cfg.steps or p.train_steps, split=split, seed=cfg.seed,
-                                    eval_every=min(500, max(50, (cfg.steps or p.train_steps or 6000) // 10))),
-                  progress)
+        train.run(train.TrainConfig(episodes=out / "calibrated", out=fold_dir, steps=cfg.steps or p.train_steps,
+                                    split=split, seed=cfg.seed), progress)
     done("train")
     held_out_all = p.split is None  # no split: nothing is held out, say so (in-sample)
     for fold_dir, _ in folds:
@@ -160,8 +133,7 @@ def run(cfg: DemoConfig, progress: Optional[ProgressFn] = None) -> DemoResult:
     done("select")
     rollout.run(rollout.RolloutConfig(run=run_dir, out=out / "rollouts", trials=cfg.trials or p.trials,
                                       workers=cfg.workers,
-                                      time_limit_s=cfg.time_limit_s or p.time_limit_s,
-                                      **(p.runtime or {})), progress)
+                                      time_limit_s=cfg.time_limit_s or p.time_limit_s), progress)
     done("rollout")
     res.evaluation = evaluate.run(evaluate.EvaluateConfig(run=run_dir, rollouts=out / "rollouts"),
                                   progress)

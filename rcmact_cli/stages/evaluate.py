@@ -33,7 +33,8 @@ from rcmact_cli.core import formats as F
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
 from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.policy.data import grasp_frame
-from rcmact_cli.stages.rollout import CHECKPOINTS, INDEX, ROLLOUTS_FORMAT, WEIGHTINGS, read_run
+from rcmact_cli.policy.buffer import WEIGHTINGS
+from rcmact_cli.stages.rollout import CHECKPOINTS, INDEX, ROLLOUTS_FORMAT, read_run
 
 STAGE = "evaluate"
 REACH_MAX_Z_MM = 1.5
@@ -148,7 +149,7 @@ def replay_episode(policy, path: Path, progress: ProgressFn, task: str) -> dict[
 
 
 def evaluate_offline(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -> dict[str, Any]:
-    from rcmact_cli.policy.runtime import Policy
+    from rcmact_cli.policy.runtime import Policy, RuntimeConfig
 
     run_cfg = info["config"]
     files = {}
@@ -168,8 +169,10 @@ def evaluate_offline(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -> d
         if not chosen:
             raise InputError(f"none of the run's held-out episodes {held_out} is in this directory "
                              "(use --all-episodes to evaluate in-sample)", cfg.episodes)
-    policy = Policy.load(info["checkpoint"], query_hz=cfg.query_hz, weighting=cfg.weighting,
-                         m=cfg.m, n_chunks=cfg.n_chunks)
+    # Offline replay: the buffer as configured, no inference delay, the gripper entry as predicted.
+    runtime = RuntimeConfig(name="paper", query_hz=cfg.query_hz, weighting=cfg.weighting, m=cfg.m,
+                            n_chunks=cfg.n_chunks, inference_delay_ms=0.0, gripper="continuous")
+    policy = Policy.load(info["checkpoint"], runtime)
     rows = [replay_episode(policy, files[e], progress, f"offline {k + 1}/{len(chosen)} {e}")
             for k, e in enumerate(chosen)]
     trained = [e for e in split.get("train", []) if e in files]
@@ -237,11 +240,12 @@ def evaluate_deployment(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -
             row.update(score_trial(cfg.rollouts / t["file"]))
         trials.append(row)
     rconf = index.get(F.A_CONFIG, {})
+    rt = rconf.get("runtime") or {}
     times = [t["completion_time_s"] for t in trials if t["success"]]
     return {F.A_FORMAT: "rcmact-eval-deployment", F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
             "run": str(cfg.run), "method": info["config"].get("method"), "rollouts": str(cfg.rollouts),
-            "buffer": {"weighting": rconf.get("weighting"), "m": rconf.get("m"),
-                       "n_chunks": rconf.get("n_chunks")},
+            "buffer": {"weighting": rt.get("weighting"), "m": rt.get("m"), "n_chunks": rt.get("n_chunks")},
+            "runtime": index.get("runtime"), "gripper": rt.get("gripper"),
             "fiducials": rconf.get("fiducials") or info["fiducials"], "drift": bool(rconf.get("drift")),
             "chunk": info["config"].get("policy", {}).get("chunk"),
             "n_trials": len(trials), "trials": trials,

@@ -24,43 +24,14 @@ from typing import Any, Optional
 import numpy as np
 
 from rcmact_cli.core import formats as F
-from rcmact_cli.core.config import ProgressFn, doc, progress_or_default, to_jsonable
+from rcmact_cli.core.config import ProgressFn, apply_overrides, doc, progress_or_default, read_toml, replace_given, to_jsonable
 from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.core.images import decode, encode_jpeg
+from rcmact_cli.policy.runtime import RUNTIMES, RuntimeConfig
 
 STAGE = "rollout"
 INDEX = "rollouts.json"
 ROLLOUTS_FORMAT = "rcmact-rollouts"
-WEIGHTINGS = ("exp", "act", "none")
-GRIPPER_MODES = ("binary", "continuous")
-CLOSE_ABOVE, OPEN_BELOW = 0.5, 0.3  # default hysteresis of the binary gripper state
-
-
-GRIPPER_SHUT = ("closed", "armed")  # states in which the jaws are sent shut
-
-
-def gripper_state(command: float, state: str, close_above: float = CLOSE_ABOVE,
-                  open_below: float = OPEN_BELOW) -> str:
-    """The next state of the binary gripper: "open", "closed", "armed" or "released".
-
-    A blended chunk ramps the gripper entry through intermediate values; sent as a jaw
-    position, that slow partial closure narrows the jaws before the wire is between them.
-    The controller instead receives a state: it shuts once the command exceeds close_above;
-    once the command has been at or above open_below while shut ("armed"), it opens when the
-    command falls below open_below ("released"), and may close again only after the command
-    has come down to close_above. With open_below <= close_above this is a plain hysteresis;
-    with open_below > close_above an early closing decision (a low close_above) still lets
-    the release wait for a clear opening command, and the opening ramp cannot re-close it.
-    """
-    if state == "open":
-        return "closed" if command > close_above else "open"
-    if state == "closed":
-        return "armed" if command >= open_below else "closed"
-    if state == "armed" and command >= open_below:
-        return "armed"
-    return "open" if command <= close_above else "released"  # armed and let go, or released
-
-
 @dataclass(frozen=True)
 class RolloutConfig:
     run: Path = doc(help="Training run directory (holds config.json and checkpoints/).")
@@ -70,13 +41,8 @@ class RolloutConfig:
     workers: int = doc(1, help="Trials run in parallel processes.")
     drift: bool = doc(False, help="Mid-episode RCM drift (stress trials).")
     time_limit_s: float = doc(25.0, help="Trial time limit after calibration (s).")
-    query_hz: float = doc(5.0, help="Policy query rate (paper: 5 Hz).")
-    control_hz: float = doc(15.0, help="Rate at which buffered targets are sent (paper: 15 Hz).")
-    inference_delay_ms: float = doc(80.0, help="Delay before a queried chunk can be used (paper: <= 80 ms).")
-    weighting: str = doc("exp", help="Buffer weighting: exp (w_i = m^i, newest first), act "
-                                     "(original ACT exp(-k i), oldest first), none (latest chunk).")
-    m: float = doc(0.8, help="Buffer decay m (paper: 0.8).")
-    n_chunks: int = doc(3, help="Chunks kept in the buffer, N (paper: 3).")
+    runtime: RuntimeConfig = doc(RUNTIMES["rcmact"], help="How the policy is deployed: a preset of "
+                                 "policy/runtime.py RUNTIMES (paper, rcmact) with overrides.")
     fiducials: Optional[int] = doc(None, help="Fiducials used at calibration (default: as the "
                                               "run's training episodes were calibrated).")
     fiducial_noise_mm: float = doc(0.01, help="Std of each fiducial touch measurement per axis (mm).")
@@ -84,40 +50,39 @@ class RolloutConfig:
     video: bool = doc(False, help="Also write an MP4 of the stereo views per trial.")
     jpeg_quality: int = doc(90, help="The rig's camera JPEG quality; live frames pass through it so "
                                      "the policy sees what it was trained on.")
-    gripper: str = doc("continuous", help="How the gripper entry of a target is sent: continuous (a jaw "
-                                          "position) or binary (an open/close state with hysteresis: "
-                                          "close above gripper_close_above, open below gripper_open_below).")
-    gripper_close_above: float = doc(CLOSE_ABOVE, help="Binary gripper: the commanded opening above which "
-                                                       "the jaws are sent shut (0 open .. 1 closed).")
-    gripper_open_below: float = doc(OPEN_BELOW, help="Binary gripper: shut jaws open again once the command, "
-                                                     "having been at or above this while shut, falls below it.")
     checkpoint: str = doc("best", help="Which checkpoint of each run is deployed: best (lowest validation "
                                       "loss) or last (the end of training).")
-    ensemble: tuple[Path, ...] = doc((), help="More training runs deployed together with RUN as one policy: "
-                                             "every query averages their chunks with RUN's (e.g. training "
-                                             "seeds on the same episodes). Each must match RUN's inputs.")
 
     def __post_init__(self):
         if self.trials < 1:
             raise ConfigError("trials", self.trials, "need at least one trial")
         if self.workers < 1:
             raise ConfigError("workers", self.workers, "need at least one worker")
-        if self.weighting not in WEIGHTINGS:
-            raise ConfigError("weighting", self.weighting, f"use one of {', '.join(WEIGHTINGS)}")
-        for name in ("time_limit_s", "query_hz", "control_hz"):
-            if getattr(self, name) <= 0:
-                raise ConfigError(name, getattr(self, name), "must be positive")
-        if self.inference_delay_ms < 0:
-            raise ConfigError("inference_delay_ms", self.inference_delay_ms, "must be >= 0")
-        if self.gripper not in GRIPPER_MODES:
-            raise ConfigError("gripper", self.gripper, f"use one of {', '.join(GRIPPER_MODES)}")
-        for name in ("gripper_close_above", "gripper_open_below"):
-            if not 0 <= getattr(self, name) <= 1:
-                raise ConfigError(name, getattr(self, name), "must be in 0..1")
+        if self.time_limit_s <= 0:
+            raise ConfigError("time_limit_s", self.time_limit_s, "must be positive")
         if self.checkpoint not in CHECKPOINTS:
             raise ConfigError("checkpoint", self.checkpoint, f"use one of {', '.join(CHECKPOINTS)}")
         if self.fiducials not in (None, 1, 2, 3):
             raise ConfigError("fiducials", self.fiducials, "use 1, 2 or 3 fiducials")
+
+
+def resolve_config(run: Path, config_file: Optional[Path] = None, runtime: Optional[str] = None,
+                   **options: Any) -> RolloutConfig:
+    """The RolloutConfig of a command line: the runtime preset (`runtime`, else the file's
+    [runtime] name, else rcmact), the file's overrides over it, then the options given (None =
+    not given)."""
+    data = read_toml(config_file) if config_file is not None else {}
+    table = dict(data.get("runtime", {})) if isinstance(data.get("runtime"), dict) else data.get("runtime", {})
+    name = runtime or (table.pop("name", None) if isinstance(table, dict) else None) or "rcmact"
+    if runtime and isinstance(table, dict):
+        table.pop("name", None)
+    if name not in RUNTIMES:
+        raise ConfigError("runtime", name, f"use one of {', '.join(RUNTIMES)}")
+    base = RolloutConfig(run=run, runtime=RUNTIMES[name])
+    if data:
+        base = apply_overrides(base, {**data, "runtime": table} if "runtime" in data else data,
+                               Path(config_file), skip=("run",))
+    return replace_given(base, **options)
 
 
 @dataclass
@@ -190,9 +155,7 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
         env_cfg = EnvConfig() if cfg.image_size is None else EnvConfig(
             image_width=cfg.image_size[0], image_height=cfg.image_size[1])
         env = EyeSimEnv(env_cfg)
-        policy = Policy.load(run_info["checkpoint"], query_hz=cfg.query_hz, weighting=cfg.weighting,
-                             m=cfg.m, n_chunks=cfg.n_chunks, ensemble=run_info["ensemble"],
-                             inference_delay_s=cfg.inference_delay_ms / 1000.0)
+        policy = Policy.load(run_info["checkpoint"], cfg.runtime)
         rng = np.random.default_rng(seed)
         env.reset(rng, drift=cfg.drift)
         fids = env.touch_fiducials(rng, cfg.fiducial_noise_mm)
@@ -210,7 +173,7 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
         obs, info = env.step(env.qpos_robot())  # one step at rest: the first observation
         rec.add(obs, info, env.qpos_robot())
         t0 = env.t
-        every = max(1, int(round(env.config.control_hz / cfg.control_hz)))
+        every = max(1, int(round(env.config.control_hz / cfg.runtime.control_hz)))
         target = env.qpos_robot()
         done_since = None
         video = None
@@ -219,16 +182,11 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
             cfg.out.mkdir(parents=True, exist_ok=True)
             video = _video_writer(cfg.out / f"trial_{trial:03d}.mp4", w, h, env_cfg.camera_hz)
         k = 0
-        grip = "open"
         while env.t - t0 < cfg.time_limit_s:
             if k % every == 0:
                 # Live frames pass through the rig's JPEG encoder: the policy was trained on them.
                 images = {c: decode(encode_jpeg(im, cfg.jpeg_quality)) for c, im in obs.images.items()}
                 target = policy.act({"qpos": obs.qpos, "images": images}, env.t - t0)
-                if cfg.gripper == "binary":
-                    grip = gripper_state(float(target[4]), grip, cfg.gripper_close_above,
-                                         cfg.gripper_open_below)
-                    target[4] = 1.0 if grip in GRIPPER_SHUT else 0.0
             obs, info = env.step(target)
             rec.add(obs, info, target)
             if video is not None and obs.new_frames.get("left") is not None and "right" in obs.images:
@@ -253,13 +211,7 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
                             inputs=[run_info["checkpoint_record"]])
         rec.write(cfg.out / name, f"trial_{trial:03d}", prov, outcome,
                   extra={"seed": seed, "policy": {"run": str(cfg.run), "method": run_info["config"].get("method"),
-                                                  "query_hz": cfg.query_hz, "control_hz": cfg.control_hz,
-                                                  "inference_delay_ms": cfg.inference_delay_ms,
-                                                  "weighting": cfg.weighting, "m": cfg.m,
-                                                  "gripper": cfg.gripper,
-                                                  "gripper_close_above": cfg.gripper_close_above,
-                                                  "gripper_open_below": cfg.gripper_open_below,
-                                                  "n_chunks": cfg.n_chunks},
+                                                  **to_jsonable(cfg.runtime), "runtime": cfg.runtime.label()},
                          "calibration": row.get("calibration")})
         row.update(file=name, outcome=outcome)
     except Exception as e:  # noqa: BLE001 - a crashed trial is a recorded failure
@@ -282,14 +234,6 @@ def run(cfg: RolloutConfig, progress: Optional[ProgressFn] = None) -> RolloutRes
     progress = progress_or_default(progress)
     run_info = read_run(cfg.run, cfg.checkpoint)
     run_info["checkpoint_record"] = F.input_record(run_info["checkpoint"])
-    run_info["ensemble"] = []
-    for member in cfg.ensemble:
-        other = read_run(member, cfg.checkpoint)
-        for key in ("calibrated", "phantom_id", "fiducials"):
-            if other[key] != run_info[key]:
-                raise InputError(f"ensemble run differs from {cfg.run} in {key} "
-                                 f"({other[key]!r} vs {run_info[key]!r})", member, key)
-        run_info["ensemble"].append(other["checkpoint"])
     if (cfg.out / INDEX).exists() and any(cfg.out.glob("trial_*.h5")):
         old = F.read_json(cfg.out / INDEX, "rollouts index")
         if old.get("phantom_id") not in (None, run_info["phantom_id"]) and run_info["phantom_id"]:
@@ -324,7 +268,6 @@ def run(cfg: RolloutConfig, progress: Optional[ProgressFn] = None) -> RolloutRes
         F.A_FORMAT: ROLLOUTS_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
         F.A_RCMACT_VERSION: F.Provenance("", "", {}, []).rcmact_version,
         F.A_CONFIG: to_jsonable(replace(cfg, out=cfg.out)), "run": str(cfg.run),
-        "method": res.method, "checkpoint": run_info["checkpoint_record"],
-        "ensemble": [F.input_record(c) for c in run_info["ensemble"]],
+        "method": res.method, "checkpoint": run_info["checkpoint_record"], "runtime": cfg.runtime.label(),
         "phantom_id": phantom, "trials": rows})
     return res

@@ -13,7 +13,7 @@ the policy closed the gripper, so for those metrics a run that missed fewer gras
 ranks above one that missed more (a policy that never closes has no score and ranks last).
 With the mean, a runner-up within one standard error of the difference from the winner is
 flagged (`within_noise`, and a note): six held-out episodes often cannot separate two runs
-whose closed loops differ widely (docs/results.md, session 6). Candidates must be comparable: trained from the same
+whose closed loops differ widely (docs/results.md). Candidates must be comparable: trained from the same
 demonstrations (same episode files by SHA-256), evaluated out of sample, with the same
 replay buffer and query rate, on the checkpoint the run holds now. Recipes that differ in
 anything but split and seed are allowed (the paper chose the chunk size this way) but listed

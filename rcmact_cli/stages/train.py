@@ -6,8 +6,12 @@ Writes into the run directory RUN:
   RUN/checkpoints/last.pt     everything needed to resume exactly (weights, optimiser, scheduler, step)
   RUN/checkpoints/best.pt     lowest validation loss (deployable; no optimiser state)
   RUN/cache/                  uint8 frame caches keyed by episode SHA-256 and image size
-With --ema-decay, "model" in both checkpoints is the weight average (what validation scored and what is
-deployed) and last.pt keeps the raw training weights as "train_model" for --resume.
+
+With no options it trains the reproduction's recipe (docs/results.md): the `cpu` preset, chunk 90,
+3500 steps, in-plane targets relative to the tip, a shared 3-px image shift read as a move of the
+scene at the floor scale of the recordings' camera matrices. `--config FILE.toml` applies a file of
+overrides (top-level keys: TrainConfig fields; a [policy] table: PolicyConfig fields) over the
+preset, and command-line options apply over the file.
 
 Exact resume needs no saved RNG state: the data order and the torch seed of every step are
 pure functions of (seed, step, rank), so step s of a resumed run sees what it would have seen.
@@ -16,7 +20,6 @@ Calibrated inputs give "RCM-ACT"; synced inputs give the "ACT" baseline through 
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
 import math
@@ -32,11 +35,11 @@ import torch.distributed as dist
 
 from rcmact_cli import __version__
 from rcmact_cli.core import formats as F
-from rcmact_cli.core.config import doc, to_jsonable
+from rcmact_cli.core.config import apply_overrides, doc, read_toml, replace_given, to_jsonable
 from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.policy import data as D
 from rcmact_cli.policy.checkpoint import load_checkpoint, save_checkpoint
-from rcmact_cli.policy.configuration import PRESET_STEPS, PRESETS, PolicyConfig
+from rcmact_cli.policy.configuration import PRESET_STEPS, PRESETS, PolicyConfig, preset as policy_preset
 from rcmact_cli.policy.modeling import ACTModel, act_loss, count_parameters
 
 RUN_FORMAT = "rcmact-train-run"
@@ -49,7 +52,8 @@ class TrainConfig:
 
     episodes: Path = doc(help="Directory of synced/calibrated episode files (or one file).")
     out: Path = doc(help="Run directory for config.json, metrics.jsonl, checkpoints/ and cache/.")
-    policy: PolicyConfig = doc(default_factory=PolicyConfig, help="Model and optimisation settings (a preset plus overrides).")
+    policy: PolicyConfig = doc(default_factory=lambda: PRESETS["cpu"],
+                               help="Model and optimisation settings (a preset plus overrides).")
     preset: str = doc("cpu", help="Preset the policy config started from: 'cpu' (2-core CPU) or 'paper' (GPU).")
     steps: Optional[int] = doc(None, help="Training budget in optimiser steps (default: the preset's).")
     epochs: Optional[int] = doc(None, help="Training budget in epochs, one epoch = every training frame once.")
@@ -66,9 +70,11 @@ class TrainConfig:
     val_samples: int = doc(512, help="Validation samples per evaluation (evenly spaced over the val episodes).")
     cache_dir: Optional[Path] = doc(None, help="Frame cache directory (default RUN/cache).")
     threads: Optional[int] = doc(None, help="torch CPU threads per process (default: all cores / processes).")
-    shift_scene_auto: bool = doc(False, help="Set the policy's shift_scene from the episodes' camera matrices "
-                                             "(attr P of each camera's frames; docs/formats.md): the floor's mm "
-                                             "per pixel at the policy's image size, recorded in the run.")
+    shift_scene: str = doc("auto", help="The image shift as a move of the scene: 'auto' reads the floor's mm "
+                                        "per pixel at the policy's image size from the episodes' camera "
+                                        "matrices (attr P of each camera's frames; docs/formats.md; 0, the "
+                                        "frames moving alone, where they have none); or a number in mm per "
+                                        "pixel (0 = off). Recorded in the run as the policy's shift_scene.")
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -85,8 +91,18 @@ class TrainConfig:
             raise ConfigError("device", self.device, "must be auto, cpu or cuda")
         if self.split is not None:
             parse_split(self.split)
-        if self.shift_scene_auto and self.policy.shift_scene:
-            raise ConfigError("shift_scene", self.policy.shift_scene, "give a number or auto, not both")
+        if self.shift_scene != "auto":
+            try:
+                value = float(self.shift_scene)
+            except ValueError:
+                raise ConfigError("shift_scene", self.shift_scene, "expected auto or a number of mm per pixel") from None
+            if not value >= 0:
+                raise ConfigError("shift_scene", self.shift_scene, "must be >= 0 mm per pixel")
+            if value > 0 and not self.policy.image_shift:
+                raise ConfigError("shift_scene", self.shift_scene, "needs the policy's image_shift > 0")
+        if self.policy.shift_scene:
+            raise ConfigError("policy.shift_scene", self.policy.shift_scene,
+                              "is set by train's own shift_scene (auto or mm per pixel)")
 
     @property
     def effective_split_seed(self) -> int:
@@ -95,6 +111,19 @@ class TrainConfig:
     @property
     def fold(self) -> Optional[int]:
         return None if self.split is None else parse_split(self.split)
+
+
+def resolve_config(episodes: Path, out: Path, config_file: Optional[Path] = None, preset: Optional[str] = None,
+                   policy: Optional[dict[str, Any]] = None, **options: Any) -> TrainConfig:
+    """The TrainConfig of a command line: the preset (`preset`, else the file's, else cpu), the
+    file's overrides over it, then the options given (None = not given) and `policy` field values."""
+    data = read_toml(config_file) if config_file is not None else {}
+    name = preset or data.get("preset", "cpu")
+    base = TrainConfig(episodes=episodes, out=out, preset=name, policy=policy_preset(name))
+    if data:
+        base = apply_overrides(base, {k: v for k, v in data.items() if k != "preset"}, Path(config_file),
+                               skip=("episodes", "out"))
+    return replace_given(base, policy=base.policy.replace(**(policy or {})), **options)
 
 
 def parse_split(text: str) -> int:
@@ -160,14 +189,6 @@ def batch_indices(step: int, n: int, batch: int, seed: int) -> np.ndarray:
     return perm[j * batch:(j + 1) * batch]
 
 
-def aim_loss(aim: torch.Tensor, tip: torch.Tensor, grasp: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """Mean squared error of the tip estimate aim[:, 0] (B, 2) against the state's x, y on every
-    row plus that of the grasp point estimate aim[:, 1] over the rows where `valid` (B,) holds."""
-    v = valid.to(aim.dtype)[:, None]  # (B, 1)
-    tip_err = ((aim[:, 0] - tip) ** 2).mean()
-    return tip_err + (((aim[:, 1] - grasp) ** 2) * v).sum() / (2 * v.sum()).clamp(min=1.0)
-
-
 def to_tensors(b: dict[str, np.ndarray], device: torch.device) -> dict[str, torch.Tensor]:
     return {k: torch.from_numpy(v).to(device, non_blocking=True) for k, v in b.items()}
 
@@ -189,10 +210,52 @@ def validate(model: torch.nn.Module, ds: D.ChunkDataset, idx: np.ndarray, cfg: P
     return num / max(den, 1.0)
 
 
-def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> TrainResult:
-    """Train; returns a summary. Raises InputError on unusable inputs, never prints."""
-    t_start = time.perf_counter()
-    report = progress or (lambda *a, **k: None)
+@dataclass
+class Setup:
+    """What every step of a training needs: where, on what device, with which rank."""
+
+    config: TrainConfig
+    device: torch.device
+    world: int
+    rank: int
+
+    @property
+    def out(self) -> Path:
+        return Path(self.config.out)
+
+    @property
+    def last_path(self) -> Path:
+        return self.out / "checkpoints" / "last.pt"
+
+    @property
+    def best_path(self) -> Path:
+        return self.out / "checkpoints" / "best.pt"
+
+
+@dataclass
+class Data:
+    """The episodes split and loaded, their normalisation and the resolved policy config."""
+
+    cfg: PolicyConfig
+    infos: list[D.EpisodeInfo]
+    train_ids: list[str]
+    val_ids: list[str]
+    test_ids: list[str]
+    stats: dict[str, list[float]]
+    train_ds: D.ChunkDataset
+    val_ds: Optional[D.ChunkDataset]
+    val_idx: Optional[np.ndarray]
+    per_epoch: int
+    total: int
+
+
+def is_main_process() -> bool:
+    """Rank 0 of a torchrun job, or a plain process: the one that writes files and reports."""
+    return int(os.environ.get("RANK", "0")) == 0
+
+
+def start(config: TrainConfig) -> Setup:
+    """The device, the process group under torchrun, and the CPU threads."""
     world, rank = int(os.environ.get("WORLD_SIZE", "1")), int(os.environ.get("RANK", "0"))
     use_cuda = config.device == "cuda" or (config.device == "auto" and torch.cuda.is_available())
     if config.device == "cuda" and not torch.cuda.is_available():
@@ -202,39 +265,50 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
         dist.init_process_group("nccl" if use_cuda else "gloo")
     if not use_cuda:
         torch.set_num_threads(config.threads or max(1, (os.cpu_count() or 1) // world))
-    cfg, out = config.policy, Path(config.out)
-    ckpt_dir = out / "checkpoints"
-    last_path, best_path = ckpt_dir / "last.pt", ckpt_dir / "best.pt"
+    return Setup(config, device, world, rank)
 
-    # --- inputs, split, checks before anything is written
+
+def resolve_policy(config: TrainConfig, infos: list[D.EpisodeInfo]) -> PolicyConfig:
+    """The policy config with shift_scene resolved: from the camera matrices ('auto'), or as given."""
+    cfg = config.policy
+    if not cfg.image_shift:
+        return cfg
+    if config.shift_scene == "auto":
+        if not D.has_camera_matrices(infos):
+            return cfg  # no camera model: the frames move alone
+        return dataclasses.replace(cfg, shift_scene=round(D.scene_mm_per_px(infos, cfg.image_size), 6))
+    return dataclasses.replace(cfg, shift_scene=float(config.shift_scene))
+
+
+def load_data(s: Setup, report: Callable[..., None]) -> tuple[Data, Optional[dict[str, Any]]]:
+    """Scan and split the episodes, check them before anything is written, build the frame caches
+    (rank 0; the others wait and map them) and the datasets; the resume checkpoint if resuming."""
+    config = s.config
     infos = D.scan_episodes(F.list_h5(config.episodes))
     by_id = {e.episode_id: e for e in infos}
-    if config.shift_scene_auto:
-        cfg = dataclasses.replace(cfg, shift_scene=round(D.scene_mm_per_px(infos, cfg.image_size), 6))
+    cfg = resolve_policy(config, infos)
     train_ids, val_ids, test_ids = split_episodes(list(by_id), config.fold, config.val_fraction,
                                                    config.effective_split_seed)
     longest = max(e.task_rows for e in infos)
     if cfg.chunk > longest:
         raise InputError(f"--chunk {cfg.chunk} is longer than every episode (longest has {longest} task rows)",
                          field="--chunk")
-    if config.resume and not last_path.is_file():
-        raise InputError("--resume but the run has no checkpoints/last.pt", last_path)
-    if not config.resume and (last_path.exists() or best_path.exists()):
-        raise InputError("run directory already holds a training run; pass --resume or choose another --out", out)
-    resume_data = load_checkpoint(last_path) if config.resume else None
+    if config.resume and not s.last_path.is_file():
+        raise InputError("--resume but the run has no checkpoints/last.pt", s.last_path)
+    if not config.resume and (s.last_path.exists() or s.best_path.exists()):
+        raise InputError("run directory already holds a training run; pass --resume or choose another --out", s.out)
+    resume_data = load_checkpoint(s.last_path) if config.resume else None
     if resume_data is not None and resume_data["policy_config"] != to_jsonable(cfg):
         old = resume_data["policy_config"]
         diff = sorted(k for k, v in to_jsonable(cfg).items() if old.get(k) != v)
         raise InputError(f"--resume with a different policy config ({', '.join(diff)}); use the run's settings",
-                         last_path, diff[0])
-
-    # --- data (rank 0 builds the frame caches, the others wait and map them)
-    cache_dir = Path(config.cache_dir) if config.cache_dir else out / "cache"
-    if rank == 0:
+                         s.last_path, diff[0])
+    cache_dir = Path(config.cache_dir) if config.cache_dir else s.out / "cache"
+    if s.rank == 0:
         for i, e in enumerate(infos):
             D.build_cache(e, cfg.image_size, cache_dir)
             report("cache frames", i + 1, len(infos), loss=float("nan"), lr=0.0, sps=0.0)
-    if world > 1:
+    if s.world > 1:
         dist.barrier()
     episodes = {i: D.load_episode(by_id[i], cfg.image_size, cache_dir) for i in train_ids + val_ids}
     stats = resume_data["stats"] if resume_data else D.compute_stats(
@@ -245,127 +319,121 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
                if val_ds else None)
     per_epoch = max(1, len(train_ds) // cfg.batch_size)
     total = config.steps or (config.epochs * per_epoch if config.epochs else PRESET_STEPS[config.preset])
+    return Data(cfg, infos, train_ids, val_ids, test_ids, stats, train_ds, val_ds, val_idx, per_epoch,
+                total), resume_data
 
-    # --- model and optimiser
-    torch.manual_seed(config.seed)
-    ref = infos[0]
-    model = ACTModel(cfg, ref.state_dim, ref.action_dim, len(ref.cameras), tuple(stats["image_mean"]),
-                     tuple(stats["image_std"])).to(device)
+
+def build_model(s: Setup, d: Data, resume_data: Optional[dict[str, Any]]):
+    """The seeded model, AdamW and the cosine schedule, restored from `resume_data` if resuming;
+    returns them with the first step and the best validation loss so far."""
+    cfg, ref = d.cfg, d.infos[0]
+    torch.manual_seed(s.config.seed)
+    model = ACTModel(cfg, ref.state_dim, ref.action_dim, len(ref.cameras), tuple(d.stats["image_mean"]),
+                     tuple(d.stats["image_std"])).to(s.device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(cfg.beta1, cfg.beta2),
                             weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: lr_factor(s, total, cfg.warmup_steps, cfg.lr_min_ratio))
-    start, best_val = 0, None
-    ema = copy.deepcopy(model).requires_grad_(False) if cfg.ema_decay > 0 else None
-    deployable = ema if ema is not None else model  # what is validated, saved as "model" and deployed
+        opt, lambda step: lr_factor(step, d.total, cfg.warmup_steps, cfg.lr_min_ratio))
+    first, best_val = 0, None
     if resume_data is not None:
-        model.load_state_dict(resume_data["train_model" if ema is not None else "model"])
-        if ema is not None:
-            ema.load_state_dict(resume_data["model"])
+        model.load_state_dict(resume_data["model"])
         opt.load_state_dict(resume_data["optimizer"])
         sched.load_state_dict(resume_data["scheduler"])
-        start, best_val = int(resume_data["step"]), resume_data.get("best_val_loss")
-    net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
-    method = D.method_name(infos)
-    meta = {"policy_config": to_jsonable(cfg), "stats": stats, "cameras": list(ref.cameras), "rate_hz": ref.rate_hz,
-            "state_dim": ref.state_dim, "action_dim": ref.action_dim, "method": method,
-            "train_episodes": train_ids, "seed": config.seed}
-    if rank == 0:
-        write_run_config(out, config, cfg, method, infos, train_ids, val_ids, test_ids, total, ref)
-        trim_metrics(out / "metrics.jsonl", start)
+        first, best_val = int(resume_data["step"]), resume_data.get("best_val_loss")
+    return model, opt, sched, first, best_val
 
-    # --- the loop
+
+def train_step(s: Setup, d: Data, net: torch.nn.Module, model: torch.nn.Module, opt, sched,
+               step: int) -> tuple[dict[str, torch.Tensor], int, float]:
+    """One optimiser step; returns the losses, the samples seen and the seconds spent on data.
+
+    Exact resume needs no saved RNG state: the data order, the image shift and the torch seed
+    of every step are pure functions of (seed, step, rank)."""
+    cfg, seed = d.cfg, s.config.seed
+    torch.manual_seed(seed * 1_000_003 + step * 97 + s.rank)  # dropout and z noise of this step
+    t0 = time.perf_counter()
+    idx = batch_indices(step, len(d.train_ds), cfg.batch_size, seed)
+    local = cfg.batch_size // s.world if s.world > 1 else cfg.batch_size
+    idx = idx[s.rank::s.world][:local]
+    batch = d.train_ds.batch(idx)
+    if cfg.image_shift:
+        batch["images"], shift = D.shift_images(batch["images"], cfg.image_shift,
+                                                np.random.default_rng([seed, step, s.rank, 7]))
+        if cfg.shift_scene:  # the scene moved in C0: its labels move with the frames
+            d.train_ds.move_scene(batch, shift, cfg.shift_scene)
+    b = to_tensors(batch, s.device)
+    data_s = time.perf_counter() - t0
+    with torch.autocast(s.device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
+        pred, mu, logvar = net(b["qpos"], b["images"], b["action"], b["is_pad"])  # (B, K, A), (B, L), (B, L)
+    losses = act_loss(pred.float(), b["action"], b["is_pad"], mu.float(), logvar.float(), cfg.loss,
+                      cfg.kl_weight)
+    opt.zero_grad(set_to_none=True)
+    losses["loss"].backward()
+    if cfg.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+    opt.step()
+    sched.step()
+    return losses, len(idx) * s.world, data_s
+
+
+def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> TrainResult:
+    """Train; returns a summary. Raises InputError on unusable inputs, never prints."""
+    t_start = time.perf_counter()
+    report = progress or (lambda *a, **k: None)
+    s = start(config)
+    d, resume_data = load_data(s, report)
+    model, opt, sched, first, best_val = build_model(s, d, resume_data)
+    net = torch.nn.parallel.DistributedDataParallel(model) if s.world > 1 else model
+    ref = d.infos[0]
+    method = D.method_name(d.infos)
+    meta = {"policy_config": to_jsonable(d.cfg), "stats": d.stats, "cameras": list(ref.cameras),
+            "rate_hz": ref.rate_hz, "state_dim": ref.state_dim, "action_dim": ref.action_dim, "method": method,
+            "train_episodes": d.train_ids, "seed": config.seed}
+    metrics = s.out / "metrics.jsonl"
+    if s.rank == 0:
+        write_run_config(s.out, config, d.cfg, method, d.infos, d.train_ids, d.val_ids, d.test_ids, d.total, ref)
+        trim_metrics(metrics, first)
+
     net.train()
-    local = cfg.batch_size // world if world > 1 else cfg.batch_size
-    loss_val, window_t, window_n = float("nan"), time.perf_counter(), 0
-    data_s = model_s = 0.0
-    sps = 0.0
-    for step in range(start, total):
-        torch.manual_seed(config.seed * 1_000_003 + step * 97 + rank)  # dropout and z noise of this step
+    loss_val, window_t, window_n, data_s, model_s, sps = float("nan"), time.perf_counter(), 0, 0.0, 0.0, 0.0
+    for step in range(first, d.total):
         t0 = time.perf_counter()
-        idx = batch_indices(step, len(train_ds), cfg.batch_size, config.seed)
-        idx = idx[rank::world][:local]
-        batch = train_ds.batch(idx)
-        if cfg.image_rotate:  # before the shift; seeded by (seed, step, rank) as well
-            train_ds.rotate(batch, cfg.image_rotate, np.random.default_rng([config.seed, step, rank, 11]))
-        if cfg.image_shift:  # seeded by (seed, step, rank): resume stays exact
-            batch["images"], batch["shift"] = D.shift_images(batch["images"], cfg.image_shift,
-                                                             np.random.default_rng([config.seed, step, rank, 7]),
-                                                             cfg.image_shift_independent, return_shift=True)
-            if cfg.shift_scene:  # the scene moved in C0: its labels move with the frames, none to undo
-                train_ds.move_scene(batch, batch.pop("shift"), cfg.shift_scene)
-        b = to_tensors(batch, device)
-        t1 = time.perf_counter()
-        q_in = b["qpos"]
-        if cfg.state_noise > 0:  # drawn after the step's seed: resume stays exact
-            q_in = q_in + cfg.state_noise * torch.randn_like(q_in)  # (B, S)
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16"):
-            pred, mu, logvar, aim = net(q_in, b["images"], b["action"], b["is_pad"], return_aim=True,
-                                        shift=b.get("shift"))  # (B, K, A), (B, 2, 2) or None
-        losses = act_loss(pred.float(), b["action"], b["is_pad"], mu.float(), logvar.float(), cfg.loss,
-                          cfg.kl_weight)
-        if aim is not None:  # the auxiliary aim loss: the tip on every row, the grasp point before it
-            losses["aim"] = aim_loss(aim.float(), b["qpos"][:, :2], b["aim"], b["aim_valid"])
-            losses["loss"] = losses["loss"] + cfg.aim_aux * losses["aim"]
-        opt.zero_grad(set_to_none=True)
-        losses["loss"].backward()
-        if cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        opt.step()
-        sched.step()
-        if ema is not None:
-            update_ema(ema, model, cfg.ema_decay, step)
-        t2 = time.perf_counter()
-        data_s, model_s, window_n = data_s + (t1 - t0), model_s + (t2 - t1), window_n + len(idx) * world
+        losses, n, step_data_s = train_step(s, d, net, model, opt, sched, step)
+        data_s, model_s = data_s + step_data_s, model_s + (time.perf_counter() - t0 - step_data_s)
+        window_n += n
         loss_val = float(losses["loss"].detach())
         done = step + 1
-        if done % config.log_every == 0 or done == total:
+        if done % config.log_every == 0 or done == d.total:
             now = time.perf_counter()
             sps = window_n / max(now - window_t, 1e-9)
-            if rank == 0:
-                append_metrics(out / "metrics.jsonl", {
-                    "step": done, "epoch": done / per_epoch, "loss": loss_val, "recon": float(losses["recon"].detach()),
-                    "kl": float(losses["kl"].detach()), "lr": sched.get_last_lr()[0], "samples_per_s": sps,
-                    "data_s": data_s, "model_s": model_s,
-                    **({"aim": float(losses["aim"].detach())} if "aim" in losses else {})})
+            if s.rank == 0:
+                append_metrics(metrics, {
+                    "step": done, "epoch": done / d.per_epoch, "loss": loss_val,
+                    "recon": float(losses["recon"].detach()), "kl": float(losses["kl"].detach()),
+                    "lr": sched.get_last_lr()[0], "samples_per_s": sps, "data_s": data_s, "model_s": model_s})
             window_t, window_n, data_s, model_s = now, 0, 0.0, 0.0
-        if done % config.eval_every == 0 or done == total:
-            val = validate(deployable, val_ds, val_idx, cfg, device) if val_ds else loss_val
-            if rank == 0:
-                append_metrics(out / "metrics.jsonl", {"step": done, "val_loss": val if val_ds else None})
+        if done % config.eval_every == 0 or done == d.total:
+            val = validate(model, d.val_ds, d.val_idx, d.cfg, s.device) if d.val_ds else loss_val
+            if s.rank == 0:
+                append_metrics(metrics, {"step": done, "val_loss": val if d.val_ds else None})
             if best_val is None or val < best_val:
                 best_val = val
-                if rank == 0:
-                    save_checkpoint(best_path, {**meta, "model": deployable.state_dict(), "step": done,
-                                                "val_loss": val if val_ds else None, "best_val_loss": best_val})
-        if done % config.checkpoint_every == 0 or done == total:
-            if rank == 0:
-                weights = {"model": deployable.state_dict()}
-                if ema is not None:
-                    weights["train_model"] = model.state_dict()  # the raw weights, for --resume
-                save_checkpoint(last_path, {**meta, **weights, "optimizer": opt.state_dict(),
-                                            "scheduler": sched.state_dict(), "step": done, "total_steps": total,
-                                            "best_val_loss": best_val})
-        report("train", done, total, loss=loss_val, lr=sched.get_last_lr()[0], sps=sps)
-    if world > 1:
+                if s.rank == 0:
+                    save_checkpoint(s.best_path, {**meta, "model": model.state_dict(), "step": done,
+                                                  "val_loss": val if d.val_ds else None, "best_val_loss": best_val})
+        if (done % config.checkpoint_every == 0 or done == d.total) and s.rank == 0:
+            save_checkpoint(s.last_path, {**meta, "model": model.state_dict(), "optimizer": opt.state_dict(),
+                                          "scheduler": sched.state_dict(), "step": done, "total_steps": d.total,
+                                          "best_val_loss": best_val})
+        report("train", done, d.total, loss=loss_val, lr=sched.get_last_lr()[0], sps=sps)
+    if s.world > 1:
         dist.barrier()
-    return TrainResult(out=out, method=method, steps=total, total_steps=total, epochs=total / per_epoch,
-                       n_train=len(train_ids), n_val=len(val_ids), n_test=len(test_ids),
+    return TrainResult(out=s.out, method=method, steps=d.total, total_steps=d.total, epochs=d.total / d.per_epoch,
+                       n_train=len(d.train_ids), n_val=len(d.val_ids), n_test=len(d.test_ids),
                        parameters=count_parameters(model), final_loss=loss_val,
-                       best_val_loss=best_val if val_ds else None, samples_per_s=sps,
-                       seconds=time.perf_counter() - t_start, resumed_from=start if config.resume else None,
-                       best_checkpoint=best_path, last_checkpoint=last_path)
-
-
-def update_ema(ema: torch.nn.Module, model: torch.nn.Module, decay: float, step: int) -> None:
-    """ema <- d * ema + (1 - d) * model, d = min(decay, (1 + step) / (10 + step)) (the warm-up keeps
-    the first steps' random weights from lingering); buffers are copied."""
-    d = min(decay, (1 + step) / (10 + step))
-    with torch.no_grad():
-        e, m = list(ema.parameters()), list(model.parameters())
-        torch._foreach_lerp_(e, m, 1.0 - d)
-        for be, bm in zip(ema.buffers(), model.buffers()):
-            be.copy_(bm)
+                       best_val_loss=best_val if d.val_ds else None, samples_per_s=sps,
+                       seconds=time.perf_counter() - t_start, resumed_from=first if config.resume else None,
+                       best_checkpoint=s.best_path, last_checkpoint=s.last_path)
 
 
 def write_run_config(out: Path, config: TrainConfig, cfg: PolicyConfig, method: str, infos: list[D.EpisodeInfo],
