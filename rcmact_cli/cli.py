@@ -437,23 +437,12 @@ FC = failure_stage.FailureConfig
 def failure_classify(
     rollouts: Path = typer.Argument(..., help=fh(FC, "rollouts"), show_default=False),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help=fh(FC, "out")),
-    slip_min: float = typer.Option(0.4, "--slip-min-mm", help=fh(FC, "slip_min_mm")),
-    slip_max: float = typer.Option(1.1, "--slip-max-mm", help=fh(FC, "slip_max_mm")),
-    vertical: float = typer.Option(20.0, "--vertical-deg", help=fh(FC, "vertical_deg")),
-    approach: float = typer.Option(1.0, "--approach-mm", help=fh(FC, "approach_mm")),
-    misreach_min: float = typer.Option(0.3, "--misreach-min-mm", help=fh(FC, "misreach_min_mm")),
-    misreach_max: float = typer.Option(0.8, "--misreach-max-mm", help=fh(FC, "misreach_max_mm")),
-    drift: float = typer.Option(0.2, "--drift-mm", help=fh(FC, "drift_mm")),
-    drop_yaw: float = typer.Option(10.0, "--drop-yaw-deg", help=fh(FC, "drop_yaw_deg")),
-    lift: float = typer.Option(0.2, "--lift-mm", help=fh(FC, "lift_mm")),
-    lost: float = typer.Option(0.3, "--lost-mm", help=fh(FC, "lost_mm")),
+    config_file: Optional[Path] = typer.Option(None, "--config", metavar="FILE.toml",
+                                               help=CONFIG_HELP + " The thresholds are the paper's (Sec. IV-B)."),
     json_out: bool = JSON_OPT,
 ) -> None:
     """Label every failed rollout trial (slippage, mis-reach, drop, other) from its recorded data."""
-    cfg = FC(rollouts=rollouts, out=out, slip_min_mm=slip_min, slip_max_mm=slip_max,
-             vertical_deg=vertical, approach_mm=approach, misreach_min_mm=misreach_min,
-             misreach_max_mm=misreach_max, drift_mm=drift, drop_yaw_deg=drop_yaw, lift_mm=lift,
-             lost_mm=lost)
+    cfg = replace_given(load_overrides(FC(rollouts=rollouts), config_file, skip=("rollouts",)), out=out)
     with progress_bar(not json_out) as bar:
         res = failure_stage.run(cfg, bar)
     if json_out:

@@ -200,13 +200,17 @@ def test_cli(rollouts, tmp_path):
     assert r.exit_code == 0, r.output
     data = json.loads(r.stdout)
     assert data["n_success"] == 1 and data["confusion"]["agreement"] == 1.0
+    (tmp_path / "yaw.toml").write_text("drop_yaw_deg = 20\n")
     r = runner.invoke(app, ["failure-classify", str(rollouts), "--out", str(tmp_path / "g.json"),
-                            "--drop-yaw-deg", "20"])
+                            "--config", str(tmp_path / "yaw.toml")])
     assert r.exit_code == 0 and "slippage" in r.stdout and "agreement" in r.stdout
     assert json.loads((tmp_path / "g.json").read_text())["counts"]["post_grasp_drop"] == 0
     r = runner.invoke(app, ["failure-classify", str(tmp_path / "missing")])
     assert r.exit_code == 2 and "rollout directory not found" in r.output
     assert len(r.output.strip().splitlines()) == 1
+    (tmp_path / "yaw.toml").write_text("drop_yaw = 20\n")
+    r = runner.invoke(app, ["failure-classify", str(rollouts), "--config", str(tmp_path / "yaw.toml")])
+    assert r.exit_code == 2 and "yaw.toml: drop_yaw: unknown key" in r.output
 
 
 def test_the_closure_starts_where_the_jaws_last_opened():

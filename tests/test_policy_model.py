@@ -293,3 +293,12 @@ def test_dropout_drops_its_fraction_uniformly_and_keeps_the_mean():
     assert torch.equal(d(x), y)  # seeded
     assert torch.equal(d.eval()(x), x)
 
+
+
+def test_configs_with_retired_options_load_only_where_they_were_off():
+    d = dataclasses.asdict(TINY)
+    assert policy_config_from_dict({**d, "aim_aux": 0.0, "pooled_token": True}) == TINY
+    with pytest.raises(ConfigError, match="retired"):
+        policy_config_from_dict({**d, "aim_aux": 1.0})
+    with pytest.raises(ConfigError, match="unknown"):
+        policy_config_from_dict({**d, "warp": 2})

@@ -162,9 +162,22 @@ def preset(name: str, **overrides: Any) -> PolicyConfig:
     return PRESETS[name].replace(**overrides)
 
 
+# Fields of options tried and not adopted (docs/results.md, tag experiments-archive), with the
+# value at which each was off: a checkpoint written before they were removed still loads when
+# it did not use them.
+RETIRED: dict[str, Any] = {"keypoint_frame": "image", "pooled_token": True, "aim_aux": 0.0, "ema_decay": 0.0,
+                           "state_noise": 0.0, "gripper_input": True, "roll_input": True, "xy_input": True,
+                           "image_shift_independent": False, "image_rotate": 0.0}
+
+
 def policy_config_from_dict(d: dict[str, Any]) -> PolicyConfig:
     """Rebuild a PolicyConfig from its JSON form (unknown keys are an error, not ignored)."""
     names = {f.name for f in dataclasses.fields(PolicyConfig)}
+    used = sorted(k for k, off in RETIRED.items() if k in d and d[k] != off)
+    if used:
+        raise ConfigError("policy_config", used, "uses options retired from rcmact (tried, not adopted; "
+                                                 "git tag experiments-archive has them)")
+    d = {k: v for k, v in d.items() if k not in RETIRED}
     unknown = sorted(set(d) - names)
     if unknown:
         raise ConfigError("policy_config", unknown, "unknown policy config fields")
