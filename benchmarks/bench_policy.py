@@ -3,6 +3,7 @@
     python benchmarks/bench_policy.py params
     python benchmarks/bench_policy.py latency [--preset cpu]
     python benchmarks/bench_policy.py throughput [--preset cpu] [--steps 40] [--procs 2]
+    python benchmarks/bench_policy.py share [--steps 60] [--calls 300]
     python benchmarks/bench_policy.py localise [--steps 1500] [--size 64x48]
 
 `throughput` trains through the real data path (ChunkDataset over memory-mapped caches of
@@ -11,6 +12,17 @@ training as two DistributedDataParallel processes (gloo, one thread each, each t
 of every global batch), the way `torchrun --nproc-per-node 2 -m rcmact_cli train` does. `localise` trains the cpu preset
 on 30 synthetic 128x96 stereo episodes whose tool goes to a 1.5 mm dark ring at a random
 place, then reports the held-out error of the predicted final target in mm.
+`share` states one-thread training throughput of the cpu preset at the recipe's configuration
+(chunk 90, relative-xy targets, image shift 3, scene shift 0.126 mm/px: docs/reproduce.sh) and
+batch-1 chunk latency as a share of this machine's fp32 matmul peak, measured in the same run:
+the model's FLOPs come from torch.utils.flop_counter, and the peak is the GFLOP/s of the very
+matrix products the step does (every mm/addmm/bmm at its own shape, each convolution as its
+im2col GEMM, attention as its batched products), replayed back to back with torch.mm/bmm and
+nothing else. Every training step (the real `train.run`, data path included, timed through its
+progress callback) and every batch-1 chunk is followed by one replay of its own products, so
+share of peak = replay time / step time is taken pair by pair under the same background load;
+it is reported as median (p10-p90) over the pairs, in wall time and in thread CPU time (which
+leaves out the time other processes hold the core).
 Figures go to docs/performance.md (Policy section).
 """
 
@@ -30,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from policy_helpers import make_episode  # noqa: E402
 
 from rcmact_cli.policy.configuration import PRESETS, preset  # noqa: E402
-from rcmact_cli.policy.modeling import ACTModel, count_parameters  # noqa: E402
+from rcmact_cli.policy.modeling import ACTModel, act_loss, count_parameters  # noqa: E402
 from rcmact_cli.stages import train as T  # noqa: E402
 
 
@@ -71,14 +83,19 @@ def _throughput_rank(rank: int, procs: int, port: int, cfg_kwargs: dict) -> None
     dist.destroy_process_group()
 
 
+def throughput_episodes(directory: Path) -> None:
+    """Six synthetic 150-row stereo episodes at 128x96, the training data of `throughput` and `share`."""
+    rng = np.random.default_rng(0)
+    directory.mkdir()
+    for i in range(6):
+        make_episode(directory / f"e{i}.h5", rng, f"e{i}", rows=150, hw=(96, 128))
+
+
 def throughput(name: str, steps: int, procs: int = 1) -> None:
     cfg = preset(name)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        rng = np.random.default_rng(0)
-        (tmp / "eps").mkdir()
-        for i in range(6):
-            make_episode(tmp / "eps" / f"e{i}.h5", rng, f"e{i}", rows=150, hw=(96, 128))
+        throughput_episodes(tmp / "eps")
         kwargs = dict(episodes=tmp / "eps", out=tmp / "run", policy=cfg, steps=steps, log_every=steps,
                       eval_every=10 ** 6, checkpoint_every=10 ** 6, val_fraction=0, device="cpu")
         t = time.perf_counter()
@@ -97,6 +114,183 @@ def throughput(name: str, steps: int, procs: int = 1) -> None:
         print(f"{name}, {procs} process(es): {row['samples_per_s']:.0f} samples/s over {steps} steps of batch "
               f"{cfg.batch_size} (rank 0: data {row['data_s']:.2f} s, model {row['model_s']:.2f} s; "
               f"run incl. cache build {wall:.1f} s)")
+
+
+# --- share of the matmul peak ----------------------------------------------------------
+RECIPE = dict(chunk=90, action_mode="relative-xy", image_shift=3, shift_scene=0.126)  # docs/reproduce.sh
+ATEN = torch.ops.aten
+SDPA_CPU = {ATEN._scaled_dot_product_flash_attention_for_cpu.default,
+            ATEN._scaled_dot_product_flash_attention_for_cpu_backward.default}
+
+
+def _flop_mapping() -> dict:
+    """flop_counter formulas for CPU flash attention, which torch's own table leaves out."""
+    from torch.utils import flop_counter as FC
+    return {ATEN._scaled_dot_product_flash_attention_for_cpu:
+            lambda q, k, v, *a, out_shape=None, **kw: FC.sdpa_flop_count(q, k, v),
+            ATEN._scaled_dot_product_flash_attention_for_cpu_backward:
+            lambda g, q, k, v, *a, out_shape=None, **kw: FC.sdpa_backward_flop_count(g, q, k, v)}
+
+
+def gemm_shapes(fn) -> tuple[list[tuple[int, int, int, int]], int]:
+    """Run `fn` once; return the (batch, M, K, N) matrix products it does and its FLOPs.
+
+    mm/addmm/bmm as they are; a convolution as its im2col GEMM (M = N*Ho*Wo, K = C*kh*kw, N = O),
+    its backward as the grad-input and grad-weight GEMMs it computes; attention as the batched
+    products of torch's flop_counter formulas (2 forward, 5 backward)."""
+    from torch.utils.flop_counter import FlopCounterMode
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    shapes: list[tuple[int, int, int, int]] = []
+
+    class Record(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            pk = func.overloadpacket
+            if pk in (ATEN.mm, ATEN.addmm):
+                a, b = args[-2], args[-1]
+                shapes.append((1, a.shape[0], a.shape[1], b.shape[1]))
+            elif pk is ATEN.bmm:
+                shapes.append((args[0].shape[0], args[0].shape[1], args[0].shape[2], args[1].shape[2]))
+            elif pk is ATEN.convolution:
+                w, o = args[1], out  # weight (O, C, kh, kw), output (N, O, Ho, Wo)
+                shapes.append((1, o.shape[0] * o.shape[2] * o.shape[3], w[0].numel(), w.shape[0]))
+            elif pk is ATEN.convolution_backward:
+                g, w, mask = args[0], args[2], args[-1]
+                m, k, n = g.shape[0] * g.shape[2] * g.shape[3], w[0].numel(), w.shape[0]
+                if mask[0]:
+                    shapes.append((1, m, n, k))  # grad input (before col2im)
+                if mask[1]:
+                    shapes.append((1, n, m, k))  # grad weight
+            elif func in SDPA_CPU:
+                fwd = func is ATEN._scaled_dot_product_flash_attention_for_cpu.default
+                q, k = (args[0], args[1]) if fwd else (args[1], args[2])
+                b, h, sq, d = q.shape
+                sk = k.shape[2]
+                bh = b * h
+                shapes.extend([(bh, sq, d, sk), (bh, sq, sk, d)] if fwd else
+                              [(bh, sq, d, sk), (bh, sq, d, sk), (bh, sk, sq, d), (bh, sq, sk, d), (bh, d, sq, sk)])
+            return out
+
+    with FlopCounterMode(display=False, custom_mapping=_flop_mapping()) as fc, Record():
+        fn()
+    return shapes, fc.get_total_flops()
+
+
+class Replay:
+    """The given matrix products (batch, M, K, N) on preallocated fp32 operands, run back to back
+    with torch.mm/bmm and nothing else: the machine's matmul speed at exactly those sizes."""
+
+    def __init__(self, shapes: list[tuple[int, int, int, int]]):
+        g = torch.Generator().manual_seed(0)
+        self.ops = []
+        for bt, m, k, n in shapes:
+            a, b, c = torch.randn(bt, m, k, generator=g), torch.randn(bt, k, n, generator=g), torch.empty(bt, m, n)
+            self.ops.append((torch.mm, a[0], b[0], c[0]) if bt == 1 else (torch.bmm, a, b, c))
+        self.flops = 2 * sum(bt * m * k * n for bt, m, k, n in shapes)
+        self()  # warm-up
+
+    def __call__(self) -> tuple[float, float]:
+        """One pass: (wall s, thread CPU s)."""
+        t, c = time.perf_counter(), time.thread_time()
+        for mm, a, b, out in self.ops:
+            mm(a, b, out=out)
+        return time.perf_counter() - t, time.thread_time() - c
+
+
+def _train_shapes(cfg) -> tuple[list, float]:
+    """The matrix products of one training step (forward + backward) at batch_size and its FLOPs per sample."""
+    torch.manual_seed(0)
+    m = ACTModel(cfg, 5, 5, 2).train()
+    b, k = cfg.batch_size, cfg.chunk
+    q, a = torch.randn(b, 5), torch.randn(b, k, 5)
+    img = torch.randint(0, 256, (b, 2, cfg.image_height, cfg.image_width, 3), dtype=torch.uint8)
+    pad = torch.zeros(b, k, dtype=torch.bool)
+
+    def step() -> None:
+        pred, mu, logvar = m(q, img, a, pad)[:3]
+        act_loss(pred, a, pad, mu, logvar, cfg.loss, cfg.kl_weight)["loss"].backward()
+
+    shapes, flops = gemm_shapes(step)
+    return shapes, flops / b
+
+
+def _inference(cfg):
+    """A batch-1 chunk prediction of the eval-mode model and its inputs."""
+    torch.manual_seed(0)
+    m = ACTModel(cfg, 5, 5, 2).eval().requires_grad_(False)
+    q = torch.zeros(1, 5)
+    img = torch.zeros(1, 2, cfg.image_height, cfg.image_width, 3, dtype=torch.uint8)
+    return lambda: m(q, img)
+
+
+def _spread(x: list[float], scale: float = 1.0, fmt: str = ".0f") -> str:
+    """median (p10-p90) of x * scale."""
+    p10, med, p90 = np.percentile(np.asarray(x) * scale, [10, 50, 90])
+    return f"{med:{fmt}} ({p10:{fmt}}-{p90:{fmt}})"
+
+
+def share(steps: int, calls: int, warmup: int = 5) -> None:
+    """Training steps and batch-1 chunks of the recipe, each followed by one replay of its own matrix
+    products; share of peak = replay time / step time, pair by pair, in wall and in thread CPU time."""
+    torch.set_num_threads(1)
+    cfg = preset("cpu", **RECIPE)
+    train_shapes, train_flops = _train_shapes(cfg)
+    infer = _inference(cfg)
+    with torch.no_grad():
+        infer_shapes, infer_flops = gemm_shapes(infer)
+    train_replay, infer_replay = Replay(train_shapes), Replay(infer_shapes)
+    print(f"cpu preset at the recipe (chunk {cfg.chunk}, {cfg.action_mode}, shift {cfg.image_shift} px, scene "
+          f"{cfg.shift_scene} mm/px), 1 thread, torch {torch.__version__}: {train_flops / 1e9:.3f} GFLOP per "
+          f"training sample ({len(train_shapes)} matrix products a step of batch {cfg.batch_size}), "
+          f"{infer_flops / 1e9:.3f} GFLOP per batch-1 chunk ({len(infer_shapes)} products)", flush=True)
+    pairs: list[tuple[float, float, float, float]] = []  # step wall, step cpu, replay wall, replay cpu
+    mark: list[tuple[float, float]] = []
+
+    def progress(what: str, done: int, total: int, **_) -> None:
+        """Called by train.run after every step: time the step since the last return, then one replay."""
+        if what != "train":
+            return
+        t, c = time.perf_counter(), time.thread_time()
+        if mark and done > warmup:
+            pairs.append((t - mark[0][0], c - mark[0][1], *train_replay()))
+        mark[:] = [(time.perf_counter(), time.thread_time())]
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        throughput_episodes(tmp / "eps")
+        T.run(T.TrainConfig(episodes=tmp / "eps", out=tmp / "run", policy=cfg, steps=steps + warmup,
+                            log_every=10 ** 6, eval_every=10 ** 6, checkpoint_every=10 ** 6, val_fraction=0,
+                            device="cpu", threads=1), progress)
+    b = cfg.batch_size
+    sw, sc, rw, rc = (list(v) for v in zip(*pairs))
+    print(f"training, {len(pairs)} steps (real data path, train.run), each paired with one replay:")
+    print(f"  samples/s: wall {_spread([b / x for x in sw], fmt='.1f')}, CPU {_spread([b / x for x in sc], fmt='.1f')}")
+    print(f"  matmul peak at the step's sizes, GFLOP/s: wall {_spread([train_replay.flops / x / 1e9 for x in rw], fmt='.1f')},"
+          f" CPU {_spread([train_replay.flops / x / 1e9 for x in rc], fmt='.1f')}")
+    print(f"  share of peak, %: wall {_spread([r / s for r, s in zip(rw, sw)], 100)}, "
+          f"CPU {_spread([r / s for r, s in zip(rc, sc)], 100)}", flush=True)
+    lw, lc, iw, ic = [], [], [], []
+    with torch.no_grad():
+        for _ in range(10):
+            infer()
+        for _ in range(calls):
+            t, c = time.perf_counter(), time.thread_time()
+            infer()
+            lw.append(time.perf_counter() - t)
+            lc.append(time.thread_time() - c)
+            w, cc = infer_replay()
+            iw.append(w)
+            ic.append(cc)
+    print(f"batch-1 chunk, {calls} calls, each paired with one replay:")
+    print(f"  latency, ms: wall {_spread(lw, 1e3, '.2f')}, CPU {_spread(lc, 1e3, '.2f')}")
+    print(f"  matmul peak at its sizes, GFLOP/s: wall {_spread([infer_replay.flops / x / 1e9 for x in iw], fmt='.1f')}")
+    print(f"  share of peak, %: wall {_spread([r / s for r, s in zip(iw, lw)], 100)}, "
+          f"CPU {_spread([r / s for r, s in zip(ic, lc)], 100)}")
+    square = Replay([(1, 1024, 1024, 1024)])
+    w, c = zip(*(square() for _ in range(5)))
+    print(f"reference, 1024^3 matmul: {_spread([square.flops / x / 1e9 for x in w], fmt='.1f')} GFLOP/s wall, "
+          f"{_spread([square.flops / x / 1e9 for x in c], fmt='.1f')} CPU")
 
 
 def localise(steps: int, size: tuple[int, int]) -> None:
@@ -136,10 +330,11 @@ def localise(steps: int, size: tuple[int, int]) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["params", "latency", "throughput", "localise"])
+    ap.add_argument("what", choices=["params", "latency", "throughput", "share", "localise"])
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--size", default="64x48")
+    ap.add_argument("--calls", type=int, default=300, help="share: batch-1 chunk predictions timed")
     ap.add_argument("--procs", type=int, default=1, help="throughput: DDP processes (gloo, 1 thread each)")
     a = ap.parse_args()
     if a.what == "params":
@@ -148,6 +343,8 @@ def main() -> None:
         latency(a.preset)
     elif a.what == "throughput":
         throughput(a.preset, a.steps or 40, a.procs)
+    elif a.what == "share":
+        share(a.steps or 60, a.calls)
     else:
         w, h = (int(v) for v in a.size.split("x"))
         localise(a.steps or 1500, (w, h))
