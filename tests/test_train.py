@@ -234,3 +234,19 @@ def test_resume_stays_exact_with_the_scene_shift(eps, tmp_path):
     T.run(cfg(eps, tmp_path / "c", policy=aug, shift_scene="0.126", resume=True))
     wa, wc = weights(tmp_path / "a/checkpoints/last.pt"), weights(tmp_path / "c/checkpoints/last.pt")
     assert all(torch.equal(wa[k], wc[k]) for k in wa), "resumed run differs from the uninterrupted one"
+
+
+def test_golden_loss_curve_of_a_fixed_seed_run(eps, tmp_path):
+    """Pins the loss of every step of a short seeded training through the keypoint path with the
+    recipe's augmentation, so a speed change that alters what training computes shows up here
+    (float reassociation moves these by far less than the tolerance).
+
+    Regenerate (only after an intended change to the model, the data or the optimiser) by printing
+    the "loss" of every line of the run's metrics.jsonl."""
+    pol = dataclasses.replace(TINY, keypoints=4, action_mode="relative-xy", image_shift=2, shift_scene=0.126)
+    T.run(cfg(eps, tmp_path / "run", steps=10, log_every=1, eval_every=10 ** 6, checkpoint_every=10 ** 6,
+              policy=pol))
+    rows = [json.loads(ln) for ln in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
+    losses = [r["loss"] for r in rows if "loss" in r]
+    np.testing.assert_allclose(losses, [3.40589, 2.835395, 2.84492, 2.804477, 3.432353, 2.756184, 2.674397,
+                                        2.577662, 2.589258, 2.560969], rtol=1e-4)
