@@ -4,6 +4,7 @@
     python benchmarks/bench_policy.py latency [--preset cpu]
     python benchmarks/bench_policy.py throughput [--preset cpu] [--steps 40] [--procs 2]
     python benchmarks/bench_policy.py share [--steps 60] [--calls 300]
+    python benchmarks/bench_policy.py curve --save FILE | --against FILE [--steps 100]
     python benchmarks/bench_policy.py localise [--steps 1500] [--size 64x48]
 
 `throughput` trains through the real data path (ChunkDataset over memory-mapped caches of
@@ -23,6 +24,8 @@ progress callback) and every batch-1 chunk is followed by one replay of its own 
 share of peak = replay time / step time is taken pair by pair under the same background load;
 it is reported as median (p10-p90) over the pairs, in wall time and in thread CPU time (which
 leaves out the time other processes hold the core).
+`curve` trains the same configuration from seed 0 and writes (`--save`) or checks (`--against`)
+the loss of every step: a speed change must leave the curve where it was, within float tolerance.
 Figures go to docs/performance.md (Policy section).
 """
 
@@ -215,13 +218,15 @@ def _train_shapes(cfg) -> tuple[list, float]:
     return shapes, flops / b
 
 
-def _inference(cfg):
-    """A batch-1 chunk prediction of the eval-mode model and its inputs."""
+def _inference(cfg) -> dict:
+    """Batch-1 chunk predictions of one eval-mode model: eager, and frozen as deployment runs it."""
+    from rcmact_cli.policy.runtime import frozen_chunk
     torch.manual_seed(0)
     m = ACTModel(cfg, 5, 5, 2).eval().requires_grad_(False)
     q = torch.zeros(1, 5)
     img = torch.zeros(1, 2, cfg.image_height, cfg.image_width, 3, dtype=torch.uint8)
-    return lambda: m(q, img)
+    frozen = frozen_chunk(m)
+    return {"eager model": lambda: m(q, img), "frozen (runtime.frozen_chunk)": lambda: frozen(q, img)}
 
 
 def _spread(x: list[float], scale: float = 1.0, fmt: str = ".0f") -> str:
@@ -238,7 +243,7 @@ def share(steps: int, calls: int, warmup: int = 5) -> None:
     train_shapes, train_flops = _train_shapes(cfg)
     infer = _inference(cfg)
     with torch.no_grad():
-        infer_shapes, infer_flops = gemm_shapes(infer)
+        infer_shapes, infer_flops = gemm_shapes(infer["eager model"])
     train_replay, infer_replay = Replay(train_shapes), Replay(infer_shapes)
     print(f"cpu preset at the recipe (chunk {cfg.chunk}, {cfg.action_mode}, shift {cfg.image_shift} px, scene "
           f"{cfg.shift_scene} mm/px), 1 thread, torch {torch.__version__}: {train_flops / 1e9:.3f} GFLOP per "
@@ -262,6 +267,8 @@ def share(steps: int, calls: int, warmup: int = 5) -> None:
         T.run(T.TrainConfig(episodes=tmp / "eps", out=tmp / "run", policy=cfg, steps=steps + warmup,
                             log_every=10 ** 6, eval_every=10 ** 6, checkpoint_every=10 ** 6, val_fraction=0,
                             device="cpu", threads=1), progress)
+        import json
+        last = [json.loads(ln) for ln in (tmp / "run/metrics.jsonl").read_text().splitlines()][-1]
     b = cfg.batch_size
     sw, sc, rw, rc = (list(v) for v in zip(*pairs))
     print(f"training, {len(pairs)} steps (real data path, train.run), each paired with one replay:")
@@ -270,27 +277,59 @@ def share(steps: int, calls: int, warmup: int = 5) -> None:
           f" CPU {_spread([train_replay.flops / x / 1e9 for x in rc], fmt='.1f')}")
     print(f"  share of peak, %: wall {_spread([r / s for r, s in zip(rw, sw)], 100)}, "
           f"CPU {_spread([r / s for r, s in zip(rc, sc)], 100)}", flush=True)
-    lw, lc, iw, ic = [], [], [], []
+    print(f"  data path (batch gather, shift, scene move, to tensors): {last['data_s']:.2f} s of "
+          f"{last['data_s'] + last['model_s']:.1f} s in the loop (wall)")
+    times = {name: ([], [], [], []) for name in infer}  # call wall, call cpu, replay wall, replay cpu
     with torch.no_grad():
-        for _ in range(10):
-            infer()
+        for f in infer.values():
+            for _ in range(10):
+                f()
         for _ in range(calls):
-            t, c = time.perf_counter(), time.thread_time()
-            infer()
-            lw.append(time.perf_counter() - t)
-            lc.append(time.thread_time() - c)
-            w, cc = infer_replay()
-            iw.append(w)
-            ic.append(cc)
-    print(f"batch-1 chunk, {calls} calls, each paired with one replay:")
-    print(f"  latency, ms: wall {_spread(lw, 1e3, '.2f')}, CPU {_spread(lc, 1e3, '.2f')}")
-    print(f"  matmul peak at its sizes, GFLOP/s: wall {_spread([infer_replay.flops / x / 1e9 for x in iw], fmt='.1f')}")
-    print(f"  share of peak, %: wall {_spread([r / s for r, s in zip(iw, lw)], 100)}, "
-          f"CPU {_spread([r / s for r, s in zip(ic, lc)], 100)}")
+            for name, f in infer.items():  # alternating: eager, frozen, eager, ...
+                t, c = time.perf_counter(), time.thread_time()
+                f()
+                lw, lc, iw, ic = times[name]
+                lw.append(time.perf_counter() - t)
+                lc.append(time.thread_time() - c)
+                w, cc = infer_replay()
+                iw.append(w)
+                ic.append(cc)
+    for name, (lw, lc, iw, ic) in times.items():
+        print(f"batch-1 chunk, {name}, {calls} calls, each paired with one replay:")
+        print(f"  latency, ms: wall {_spread(lw, 1e3, '.2f')}, CPU {_spread(lc, 1e3, '.2f')}")
+        print(f"  matmul peak at its sizes, GFLOP/s: wall {_spread([infer_replay.flops / x / 1e9 for x in iw], fmt='.1f')}"
+              f", CPU {_spread([infer_replay.flops / x / 1e9 for x in ic], fmt='.1f')}")
+        print(f"  share of peak, %: wall {_spread([r / s for r, s in zip(iw, lw)], 100)}, "
+              f"CPU {_spread([r / s for r, s in zip(ic, lc)], 100)}")
     square = Replay([(1, 1024, 1024, 1024)])
     w, c = zip(*(square() for _ in range(5)))
     print(f"reference, 1024^3 matmul: {_spread([square.flops / x / 1e9 for x in w], fmt='.1f')} GFLOP/s wall, "
           f"{_spread([square.flops / x / 1e9 for x in c], fmt='.1f')} CPU")
+
+
+def curve(steps: int, save: Path | None, against: Path | None, rtol: float = 1e-3) -> None:
+    """The per-step loss of a seeded one-thread training of the cpu preset at the recipe."""
+    import json
+    cfg = preset("cpu", **RECIPE)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        throughput_episodes(tmp / "eps")
+        T.run(T.TrainConfig(episodes=tmp / "eps", out=tmp / "run", policy=cfg, steps=steps, log_every=1,
+                            eval_every=10 ** 6, checkpoint_every=10 ** 6, val_fraction=0, device="cpu", threads=1))
+        losses = [json.loads(ln)["loss"] for ln in (tmp / "run/metrics.jsonl").read_text().splitlines()
+                  if "loss" in json.loads(ln)]
+    if save:
+        save.write_text(json.dumps({"benchmark": "bench_policy curve", "policy": dataclasses.asdict(cfg),
+                                    "torch": torch.__version__, "losses": losses}) + "\n")
+        print(f"{steps} losses written to {save}: first {losses[0]:.6f}, last {losses[-1]:.6f}")
+    if against:
+        ref = json.loads(against.read_text())["losses"]
+        rel = np.abs(np.asarray(losses) - ref[:len(losses)]) / np.abs(ref[:len(losses)])
+        ok = rel.max() <= rtol
+        print(f"against {against}: max relative difference {rel.max():.2e} over {len(losses)} steps "
+              f"(step {int(rel.argmax()) + 1}; tolerance {rtol:g}): {'same curve' if ok else 'DIFFERENT'}")
+        if not ok:
+            sys.exit(1)
 
 
 def localise(steps: int, size: tuple[int, int]) -> None:
@@ -330,11 +369,13 @@ def localise(steps: int, size: tuple[int, int]) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["params", "latency", "throughput", "share", "localise"])
+    ap.add_argument("what", choices=["params", "latency", "throughput", "share", "curve", "localise"])
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--size", default="64x48")
     ap.add_argument("--calls", type=int, default=300, help="share: batch-1 chunk predictions timed")
+    ap.add_argument("--save", type=Path, default=None, help="curve: write the loss curve here")
+    ap.add_argument("--against", type=Path, default=None, help="curve: compare with this saved curve")
     ap.add_argument("--procs", type=int, default=1, help="throughput: DDP processes (gloo, 1 thread each)")
     a = ap.parse_args()
     if a.what == "params":
@@ -345,6 +386,8 @@ def main() -> None:
         throughput(a.preset, a.steps or 40, a.procs)
     elif a.what == "share":
         share(a.steps or 60, a.calls)
+    elif a.what == "curve":
+        curve(a.steps or 100, a.save, a.against)
     else:
         w, h = (int(v) for v in a.size.split("x"))
         localise(a.steps or 1500, (w, h))

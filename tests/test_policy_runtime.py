@@ -11,7 +11,7 @@ from rcmact_cli.core.errors import InputError
 from rcmact_cli.core.geometry import random_rotation
 from rcmact_cli.policy.checkpoint import save_checkpoint
 from rcmact_cli.policy.modeling import ACTModel
-from rcmact_cli.policy.runtime import RUNTIMES, Policy, RuntimeConfig
+from rcmact_cli.policy.runtime import RUNTIMES, Policy, RuntimeConfig, frozen_chunk
 
 # The paper's runtime without inference delay: the buffer's mechanics alone.
 PLAIN = dataclasses.replace(RUNTIMES["paper"], inference_delay_ms=0.0)
@@ -119,3 +119,33 @@ def test_the_binary_runtime_sends_the_gripper_as_a_state(ckpt):
         a, b = blended.act(obs([5, 4, 3, 0, 0], seed=t), t / 15.0), binary.act(obs([5, 4, 3, 0, 0], seed=t), t / 15.0)
         assert np.array_equal(a[:4], b[:4]) and b[4] in (0.0, 1.0)
         assert b[4] == (1.0 if binary.gripper in ("closed", "armed") else 0.0)
+
+
+@pytest.mark.parametrize("keypoints", [0, 4])
+def test_the_frozen_chunk_gives_the_eager_models_numbers_at_any_batch_size(keypoints):
+    torch.manual_seed(0)
+    m = ACTModel(dataclasses.replace(TINY, keypoints=keypoints), 5, 5, 2).eval()
+    frozen = frozen_chunk(m)
+    g = torch.Generator().manual_seed(1)
+    for b in (1, 3):
+        q = torch.randn(b, 5, generator=g)
+        img = torch.randint(0, 256, (b, 2, 24, 32, 3), generator=g, dtype=torch.uint8)
+        with torch.no_grad():
+            want = m(q, img)[0]  # (B, K, A)
+        got = frozen(q, img)
+        assert got.shape == want.shape
+        torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6)
+    q[0, 0] += 1.0  # a different input gives a different chunk: the trace did not bake its example in
+    assert not torch.allclose(frozen(q, img), want)
+
+
+def test_predict_chunk_is_the_models_chunk_denormalised(ckpt):
+    pol = Policy.load(ckpt)
+    q = np.array([[5.0, 4.0, 3.0, 0.0, 0.5], [6.0, 3.0, 2.0, 0.1, 0.0]])
+    o = obs(q[0])["images"]
+    pred = pol.predict_chunk(q, {c: np.stack([v, v[::-1]]) for c, v in o.items()})  # (2, K, 5)
+    img = torch.as_tensor(pol._images({c: np.stack([v, v[::-1]]) for c, v in o.items()}, batched=True))
+    qn = torch.as_tensor((q - pol.q_mean) / pol.q_std, dtype=torch.float32)
+    with torch.no_grad():
+        raw = pol.model(qn, img)[0].double().numpy()
+    np.testing.assert_allclose(pred, raw * pol.a_std + pol.a_mean, rtol=1e-5, atol=1e-5)

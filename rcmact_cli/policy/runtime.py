@@ -21,6 +21,7 @@ How the policy is deployed is a `RuntimeConfig`, named presets in `RUNTIMES`:
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -127,6 +128,39 @@ def build_model(data: Mapping[str, Any]) -> tuple[ACTModel, PolicyConfig]:
     return model.eval(), cfg
 
 
+class _Chunk(torch.nn.Module):
+    """The eval-mode model's chunk at z = 0 alone: (qpos (B, S), images (B, N, H, W, 3)) -> (B, K, A)."""
+
+    def __init__(self, model: ACTModel):
+        super().__init__()
+        self.model = model
+
+    def forward(self, qpos: torch.Tensor, images: torch.Tensor) -> torch.Tensor:
+        return self.model(qpos, images)[0]
+
+
+def frozen_chunk(model: ACTModel, device: torch.device | str = "cpu") -> torch.jit.ScriptModule:
+    """`model`'s chunk prediction traced and frozen as TorchScript, for deployment.
+
+    The same numbers as the eager model for any batch size (tests/test_policy_runtime.py), in
+    about three quarters of its batch-1 time on one CPU thread: the weights become constants and
+    the per-op Python dispatch of ~300 small operations goes (docs/performance.md). Traced once,
+    on a batch of one; the inference config takes no data-dependent branch, so the trace is the
+    model. Costs ~1-2 s at load, including two warm-up calls of TorchScript's profiling executor."""
+    cfg = model.cfg
+    q = torch.zeros(1, model.state_dim, device=device)
+    img = torch.zeros(1, model.n_cameras, cfg.image_height, cfg.image_width, 3, dtype=torch.uint8, device=device)
+    with torch.no_grad(), warnings.catch_warnings():
+        # The trace warns of values it records as constants (sizes fixed by the config's image size),
+        # and torch 2.x marks TorchScript deprecated; the pinned torch has it and it pays here.
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        warnings.filterwarnings("ignore", r"`torch\.jit\.\w+` is deprecated", DeprecationWarning)
+        frozen = torch.jit.freeze(torch.jit.trace(_Chunk(model.eval()).eval(), (q, img), check_trace=False))
+        for _ in range(2):
+            frozen(q, img)
+    return frozen
+
+
 class Policy:
     """A trained RCM-ACT policy with its action buffer and the episode's RCM transform."""
 
@@ -135,6 +169,7 @@ class Policy:
         self.device = torch.device(device)
         self.model, self.config = build_model(data)
         self.model.to(self.device)
+        self.chunk_fn = frozen_chunk(self.model, self.device)  # what predict_chunk calls: the same numbers, faster
         self.cameras: tuple[str, ...] = tuple(data["cameras"])
         self.rate_hz = float(data["rate_hz"])
         self.method = str(data.get("method", ""))
@@ -210,7 +245,7 @@ class Policy:
             raise InputError(f"qpos must be (B, {len(self.q_mean)}), got {qpos_c0.shape}", field="qpos")
         img = torch.as_tensor(self._images(images, batched=True), device=self.device)  # (B, N, H, W, 3)
         q = torch.as_tensor((qpos_c0 - self.q_mean) / self.q_std, dtype=torch.float32, device=self.device)  # (B, S)
-        pred = self.model(q, img)[0].double().cpu().numpy()  # (B, K, A) normalised
+        pred = self.chunk_fn(q, img).double().cpu().numpy()  # (B, K, A) normalised
         return from_targets(pred * self.a_std + self.a_mean, qpos_c0, self.config.action_mode)  # (B, K, A) in C0
 
     def act(self, observation: Mapping[str, Any], t_s: float | None = None) -> np.ndarray:
