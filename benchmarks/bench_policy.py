@@ -120,7 +120,11 @@ def throughput(name: str, steps: int, procs: int = 1) -> None:
 
 
 # --- share of the matmul peak ----------------------------------------------------------
-RECIPE = dict(chunk=90, action_mode="relative-xy", image_shift=3, shift_scene=0.126)  # docs/reproduce.sh
+# The recipe (docs/reproduce.sh, the defaults): chunk 90, relative-xy targets, 3-px image shift, read as
+# a move of the scene at the simulated rig's 0.126 mm/px (the synthetic episodes carry no camera
+# matrices for `auto` to read it from).
+RECIPE = dict(chunk=90, action_mode="relative-xy", image_shift=3)
+SHIFT_SCENE = "0.126"
 ATEN = torch.ops.aten
 SDPA_CPU = {ATEN._scaled_dot_product_flash_attention_for_cpu.default,
             ATEN._scaled_dot_product_flash_attention_for_cpu_backward.default}
@@ -246,7 +250,7 @@ def share(steps: int, calls: int, warmup: int = 5) -> None:
         infer_shapes, infer_flops = gemm_shapes(infer["eager model"])
     train_replay, infer_replay = Replay(train_shapes), Replay(infer_shapes)
     print(f"cpu preset at the recipe (chunk {cfg.chunk}, {cfg.action_mode}, shift {cfg.image_shift} px, scene "
-          f"{cfg.shift_scene} mm/px), 1 thread, torch {torch.__version__}: {train_flops / 1e9:.3f} GFLOP per "
+          f"{SHIFT_SCENE} mm/px), 1 thread, torch {torch.__version__}: {train_flops / 1e9:.3f} GFLOP per "
           f"training sample ({len(train_shapes)} matrix products a step of batch {cfg.batch_size}), "
           f"{infer_flops / 1e9:.3f} GFLOP per batch-1 chunk ({len(infer_shapes)} products)", flush=True)
     pairs: list[tuple[float, float, float, float]] = []  # step wall, step cpu, replay wall, replay cpu
@@ -266,9 +270,9 @@ def share(steps: int, calls: int, warmup: int = 5) -> None:
         throughput_episodes(tmp / "eps")
         T.run(T.TrainConfig(episodes=tmp / "eps", out=tmp / "run", policy=cfg, steps=steps + warmup,
                             log_every=10 ** 6, eval_every=10 ** 6, checkpoint_every=10 ** 6, val_fraction=0,
-                            device="cpu", threads=1), progress)
+                            device="cpu", threads=1, shift_scene=SHIFT_SCENE), progress)
         import json
-        last = [json.loads(ln) for ln in (tmp / "run/metrics.jsonl").read_text().splitlines()][-1]
+        last = [r for r in map(json.loads, (tmp / "run/metrics.jsonl").read_text().splitlines()) if "data_s" in r][-1]
     b = cfg.batch_size
     sw, sc, rw, rc = (list(v) for v in zip(*pairs))
     print(f"training, {len(pairs)} steps (real data path, train.run), each paired with one replay:")
@@ -315,7 +319,8 @@ def curve(steps: int, save: Path | None, against: Path | None, rtol: float = 1e-
         tmp = Path(tmp)
         throughput_episodes(tmp / "eps")
         T.run(T.TrainConfig(episodes=tmp / "eps", out=tmp / "run", policy=cfg, steps=steps, log_every=1,
-                            eval_every=10 ** 6, checkpoint_every=10 ** 6, val_fraction=0, device="cpu", threads=1))
+                            eval_every=10 ** 6, checkpoint_every=10 ** 6, val_fraction=0, device="cpu", threads=1,
+                            shift_scene=SHIFT_SCENE))
         losses = [json.loads(ln)["loss"] for ln in (tmp / "run/metrics.jsonl").read_text().splitlines()
                   if "loss" in json.loads(ln)]
     if save:

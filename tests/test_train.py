@@ -243,9 +243,9 @@ def test_golden_loss_curve_of_a_fixed_seed_run(eps, tmp_path):
 
     Regenerate (only after an intended change to the model, the data or the optimiser) by printing
     the "loss" of every line of the run's metrics.jsonl."""
-    pol = dataclasses.replace(TINY, keypoints=4, action_mode="relative-xy", image_shift=2, shift_scene=0.126)
+    pol = dataclasses.replace(TINY, keypoints=4, action_mode="relative-xy", image_shift=2)
     T.run(cfg(eps, tmp_path / "run", steps=10, log_every=1, eval_every=10 ** 6, checkpoint_every=10 ** 6,
-              policy=pol))
+              policy=pol, shift_scene="0.126"))
     rows = [json.loads(ln) for ln in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
     losses = [r["loss"] for r in rows if "loss" in r]
     np.testing.assert_allclose(losses, [3.40589, 2.835395, 2.84492, 2.804477, 3.432353, 2.756184, 2.674397,
