@@ -24,7 +24,8 @@ progress callback) and every batch-1 chunk is followed by one replay of its own 
 share of peak = replay time / step time is taken pair by pair under the same background load;
 it is reported as median (p10-p90) over the pairs, in wall time and in thread CPU time (which
 leaves out the time other processes hold the core).
-`curve` trains the same configuration from seed 0 and writes (`--save`) or checks (`--against`)
+`curve` trains the same configuration from seed 0 and writes (`--save`) or checks (`--against`;
+benchmarks/reference/loss_curve_cpu_recipe.json holds the curve of the code before the speed work)
 the loss of every step: a speed change must leave the curve where it was, within float tolerance.
 Figures go to docs/performance.md (Policy section).
 """
@@ -324,8 +325,12 @@ def curve(steps: int, save: Path | None, against: Path | None, rtol: float = 1e-
         losses = [json.loads(ln)["loss"] for ln in (tmp / "run/metrics.jsonl").read_text().splitlines()
                   if "loss" in json.loads(ln)]
     if save:
-        save.write_text(json.dumps({"benchmark": "bench_policy curve", "policy": dataclasses.asdict(cfg),
-                                    "torch": torch.__version__, "losses": losses}) + "\n")
+        import subprocess
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(__file__).parent).stdout.strip()
+        save.write_text(json.dumps({"benchmark": "bench_policy curve", "steps": steps, "seed": 0,
+                                    "policy": dataclasses.asdict(cfg), "shift_scene": SHIFT_SCENE,
+                                    "torch": torch.__version__, "commit": commit, "losses": losses}) + "\n")
         print(f"{steps} losses written to {save}: first {losses[0]:.6f}, last {losses[-1]:.6f}")
     if against:
         ref = json.loads(against.read_text())["losses"]
