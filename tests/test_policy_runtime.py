@@ -10,6 +10,7 @@ from policy_helpers import TINY
 from rcmact_cli.core.errors import InputError
 from rcmact_cli.core.geometry import random_rotation
 from rcmact_cli.policy.checkpoint import save_checkpoint
+from rcmact_cli.policy.data import from_targets
 from rcmact_cli.policy.modeling import ACTModel
 from rcmact_cli.policy.runtime import RUNTIMES, Policy, RuntimeConfig, frozen_chunk
 
@@ -148,4 +149,5 @@ def test_predict_chunk_is_the_models_chunk_denormalised(ckpt):
     qn = torch.as_tensor((q - pol.q_mean) / pol.q_std, dtype=torch.float32)
     with torch.no_grad():
         raw = pol.model(qn, img)[0].double().numpy()
-    np.testing.assert_allclose(pred, raw * pol.a_std + pol.a_mean, rtol=1e-5, atol=1e-5)
+    want = from_targets(raw * pol.a_std + pol.a_mean, q, pol.config.action_mode)  # (2, K, 5) in C0
+    np.testing.assert_allclose(pred, want, rtol=1e-5, atol=1e-5)
