@@ -144,7 +144,7 @@ def frozen_chunk(model: ACTModel, device: torch.device | str = "cpu") -> torch.j
 
     The same numbers as the eager model for any batch size (tests/test_policy_runtime.py), in
     about three quarters of its batch-1 time on one CPU thread: the weights become constants and
-    the per-op Python dispatch of ~300 small operations goes (docs/performance.md). Traced once,
+    the Python of the forward and of its module calls is gone (docs/performance.md). Traced once,
     on a batch of one; the inference config takes no data-dependent branch, so the trace is the
     model. Costs ~1-2 s at load, including two warm-up calls of TorchScript's profiling executor."""
     cfg = model.cfg
