@@ -240,6 +240,11 @@ def _spread(x: list[float], scale: float = 1.0, fmt: str = ".0f") -> str:
     return f"{med:{fmt}} ({p10:{fmt}}-{p90:{fmt}})"
 
 
+def _rate(flops: int, seconds: list[float]) -> str:
+    """GFLOP/s of `flops` done in each of `seconds`, as median (p10-p90)."""
+    return _spread([flops / x / 1e9 for x in seconds], fmt=".1f")
+
+
 def share(steps: int, calls: int, warmup: int = 5) -> None:
     """Training steps and batch-1 chunks of the recipe, each followed by one replay of its own matrix
     products; share of peak = replay time / step time, pair by pair, in wall and in thread CPU time."""
@@ -278,8 +283,8 @@ def share(steps: int, calls: int, warmup: int = 5) -> None:
     sw, sc, rw, rc = (list(v) for v in zip(*pairs))
     print(f"training, {len(pairs)} steps (real data path, train.run), each paired with one replay:")
     print(f"  samples/s: wall {_spread([b / x for x in sw], fmt='.1f')}, CPU {_spread([b / x for x in sc], fmt='.1f')}")
-    print(f"  matmul peak at the step's sizes, GFLOP/s: wall {_spread([train_replay.flops / x / 1e9 for x in rw], fmt='.1f')},"
-          f" CPU {_spread([train_replay.flops / x / 1e9 for x in rc], fmt='.1f')}")
+    print(f"  matmul peak at the step's sizes, GFLOP/s: wall {_rate(train_replay.flops, rw)}, "
+          f"CPU {_rate(train_replay.flops, rc)}")
     print(f"  share of peak, %: wall {_spread([r / s for r, s in zip(rw, sw)], 100)}, "
           f"CPU {_spread([r / s for r, s in zip(rc, sc)], 100)}", flush=True)
     print(f"  data path (batch gather, shift, scene move, to tensors): {last['data_s']:.2f} s of "
@@ -302,14 +307,13 @@ def share(steps: int, calls: int, warmup: int = 5) -> None:
     for name, (lw, lc, iw, ic) in times.items():
         print(f"batch-1 chunk, {name}, {calls} calls, each paired with one replay:")
         print(f"  latency, ms: wall {_spread(lw, 1e3, '.2f')}, CPU {_spread(lc, 1e3, '.2f')}")
-        print(f"  matmul peak at its sizes, GFLOP/s: wall {_spread([infer_replay.flops / x / 1e9 for x in iw], fmt='.1f')}"
-              f", CPU {_spread([infer_replay.flops / x / 1e9 for x in ic], fmt='.1f')}")
+        print(f"  matmul peak at its sizes, GFLOP/s: wall {_rate(infer_replay.flops, iw)}, "
+              f"CPU {_rate(infer_replay.flops, ic)}")
         print(f"  share of peak, %: wall {_spread([r / s for r, s in zip(iw, lw)], 100)}, "
               f"CPU {_spread([r / s for r, s in zip(ic, lc)], 100)}")
     square = Replay([(1, 1024, 1024, 1024)])
     w, c = zip(*(square() for _ in range(5)))
-    print(f"reference, 1024^3 matmul: {_spread([square.flops / x / 1e9 for x in w], fmt='.1f')} GFLOP/s wall, "
-          f"{_spread([square.flops / x / 1e9 for x in c], fmt='.1f')} CPU")
+    print(f"reference, 1024^3 matmul: {_rate(square.flops, w)} GFLOP/s wall, {_rate(square.flops, c)} CPU")
 
 
 def curve(steps: int, save: Path | None, against: Path | None, rtol: float = 1e-3) -> None:
