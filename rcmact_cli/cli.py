@@ -539,6 +539,39 @@ def demo(
     print_report_tables(res.report)
 
 
+# ==== export =========================================================================
+# (datasets for other tools: stages/export.py)
+from rcmact_cli.stages import export as export_stage  # noqa: E402
+
+XC = export_stage.ExportConfig
+export_app = typer.Typer(no_args_is_help=True, help="Write episodes in other tools' dataset formats.")
+app.add_typer(export_app, name="export")
+
+
+@export_app.command("lerobot")
+@command
+def export_lerobot(
+    episodes: Path = typer.Argument(Path("calibrated"), help=fh(XC, "episodes")),
+    out: Path = typer.Option(Path("lerobot"), "--out", "-o", help=fh(XC, "out")),
+    repo_id: Optional[str] = typer.Option(None, "--repo-id", help=fh(XC, "repo_id")),
+    task: str = typer.Option(export_stage.DEFAULT_TASK, "--task", help=fh(XC, "task")),
+    all_rows: bool = typer.Option(False, "--all-rows", help=fh(XC, "all_rows")),
+    crf: int = typer.Option(18, "--crf", help=fh(XC, "crf")),
+    json_out: bool = JSON_OPT,
+) -> None:
+    """Write synced or calibrated episodes as a LeRobot dataset (v3.0: parquet + H.264 videos)."""
+    cfg = XC(episodes=episodes, out=out, repo_id=repo_id, task=task, all_rows=all_rows, crf=crf)
+    run_stage(export_stage.run, cfg, json_out, print_export)
+
+
+def print_export(res) -> None:
+    console.print(table(f"exported {len(res.episodes)} episode(s), {res.total_frames} frames at "
+                        f"{res.fps} fps, as LeRobot dataset {res.repo_id} -> {res.out}",
+                        ["index", "episode", "first row", "frames", "skipped grid steps"],
+                        [[e["episode_index"], e["episode_id"], e["first_row"], e["frames"],
+                          e["skipped_grid_steps"]] for e in res.episodes]))
+
+
 def main() -> None:
     """Console-script entry point."""
     os.environ.setdefault("MUJOCO_GL", "egl")
