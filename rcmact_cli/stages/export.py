@@ -35,7 +35,7 @@ from rcmact_cli.policy.data import EpisodeInfo, scan_episodes
 STAGE = "export"
 EXPORT_FORMAT = "rcmact-lerobot-export"
 PROVENANCE_FILE = "meta/rcmact.json"
-DEFAULT_TASK = "grasp the ring and place it in the target zone"
+DEFAULT_TASK = "grasp the black ring and place it onto the orange ring"  # the paper's task (Sec. III-A)
 BLOCK_FRAMES = 64  # frames read, encoded and sampled per step, per camera
 REPO_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*/[A-Za-z0-9][A-Za-z0-9._-]*$")
 
