@@ -24,11 +24,13 @@ from rcmact_cli.policy.configuration import PolicyConfig as PC
 from rcmact_cli.stages import calibrate as calibrate_stage
 from rcmact_cli.stages import demo as demo_stage
 from rcmact_cli.stages import evaluate as evaluate_stage
+from rcmact_cli.stages import export as export_stage
 from rcmact_cli.stages import failure_classify as failure_stage
 from rcmact_cli.stages import ingest as ingest_stage
 from rcmact_cli.stages import report as report_stage
 from rcmact_cli.stages import rollout as rollout_stage
 from rcmact_cli.stages import select as select_stage
+from rcmact_cli.stages import serve as serve_stage
 from rcmact_cli.stages import simulate as simulate_stage
 from rcmact_cli.stages import sync as sync_stage
 from rcmact_cli.stages import train as train_stage
@@ -330,6 +332,7 @@ def simulate_rollout(
     fiducials: Optional[int] = typer.Option(None, "--fiducials", help=fh(RC, "fiducials")),
     checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help=fh(RC, "checkpoint") + " Default: best."),
     video: Optional[bool] = typer.Option(None, "--video", help=fh(RC, "video")),
+    server: Optional[str] = typer.Option(None, "--server", metavar="URL", help=fh(RC, "server")),
     json_out: bool = JSON_OPT,
 ) -> None:
     """Deploy a trained policy in closed loop on the simulated rig, recording every trial.
@@ -338,7 +341,8 @@ def simulate_rollout(
     are set through --config FILE.toml, e.g. a [runtime] table with m = 0.6."""
     cfg = rollout_stage.resolve_config(run, config_file, runtime, out=out, trials=trials, seed=seed,
                                        workers=workers, drift=drift, time_limit_s=time_limit,
-                                       fiducials=fiducials, checkpoint=checkpoint, video=video)
+                                       fiducials=fiducials, checkpoint=checkpoint, video=video,
+                                       server=server)
     with progress_bar(not json_out) as bar:
         res = rollout_stage.run(cfg, bar)
     if json_out:
@@ -541,7 +545,6 @@ def demo(
 
 # ==== export =========================================================================
 # (datasets for other tools: stages/export.py)
-from rcmact_cli.stages import export as export_stage  # noqa: E402
 
 XC = export_stage.ExportConfig
 export_app = typer.Typer(no_args_is_help=True, help="Write episodes in other tools' dataset formats.")
@@ -570,6 +573,34 @@ def print_export(res) -> None:
                         ["index", "episode", "first row", "frames", "skipped grid steps"],
                         [[e["episode_index"], e["episode_id"], e["first_row"], e["frames"],
                           e["skipped_grid_steps"]] for e in res.episodes]))
+
+
+# ==== serve ==========================================================================
+# (the policy for a rig: stages/serve.py, protocol in policy/wire.py)
+
+SVC = serve_stage.ServeConfig
+
+
+@app.command()
+@command
+def serve(
+    run: Path = typer.Argument(..., help=fh(SVC, "run"), show_default=False),
+    host: str = typer.Option("127.0.0.1", "--host", help=fh(SVC, "host")),
+    port: int = typer.Option(8765, "--port", help=fh(SVC, "port")),
+    config_file: Optional[Path] = typer.Option(None, "--config", metavar="FILE.toml",
+                                               help="Its [runtime] table, as for simulate rollout."),
+    runtime: Optional[str] = typer.Option(None, "--runtime", help="Deployment runtime preset: rcmact (the "
+                                          "reproduction's, default) or paper (Sec. III-D); docs/policy.md."),
+    checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help=fh(SVC, "checkpoint") + " Default: best."),
+) -> None:
+    """Serve a trained policy over a websocket (msgpack): a rig sends observations, gets targets."""
+    deploy = rollout_stage.resolve_config(run, config_file, runtime, checkpoint=checkpoint)
+    cfg = SVC(run=run, host=host, port=port, checkpoint=deploy.checkpoint, runtime=deploy.runtime)
+    try:
+        serve_stage.run(cfg, lambda url: console.print(f"serving {run} ({cfg.runtime.label()}) on {url} "
+                                                       "(Ctrl-C stops)"))
+    except KeyboardInterrupt:
+        console.print("stopped")
 
 
 def main() -> None:

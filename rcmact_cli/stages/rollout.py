@@ -13,6 +13,7 @@ rollouts.json as a failure with its reason, never dropped.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import traceback
@@ -52,6 +53,9 @@ class RolloutConfig:
                                      "the policy sees what it was trained on.")
     checkpoint: str = doc("best", help="Which checkpoint of each run is deployed: best (lowest validation "
                                       "loss) or last (the end of training).")
+    server: Optional[str] = doc(None, help="ws://HOST:PORT of an `rcmact serve` of RUN: every trial queries "
+                                          "that server (policy, buffer and calibration there) instead of "
+                                          "loading the policy in this process.")
 
     def __post_init__(self):
         if self.trials < 1:
@@ -134,6 +138,21 @@ def read_run(run: Path, checkpoint: str = "best") -> dict[str, Any]:
     return info
 
 
+def episode_calibration(run_info: dict[str, Any], touches: dict[int, np.ndarray], n_fiducials: Optional[int],
+                        name: str) -> tuple[Optional[tuple[np.ndarray, np.ndarray]], Optional[dict]]:
+    """(R, d) of one episode from its robot-frame fiducial touches {id: (3,) mm}, solved against the
+    run's C0 reference as `rcmact calibrate` solves it, and the record of it; (None, None) for a run
+    trained without calibration. `n_fiducials` None: as the run's training episodes were calibrated."""
+    from rcmact_cli.stages.calibrate import calibrate_points
+
+    if not run_info["calibrated"]:
+        return None, None
+    n_fid = n_fiducials or run_info["fiducials"] or 3
+    fit = calibrate_points(run_info["reference"], touches, n_fid, Path(name))
+    return (fit["R"], fit["d"]), {"R": fit["R"], "d": fit["d"], "fre_rms_mm": fit["fre_rms_mm"],
+                                  "fiducials": n_fid}
+
+
 def _video_writer(path: Path, w: int, h: int, fps: float):
     import cv2
 
@@ -144,30 +163,33 @@ def _video_writer(path: Path, w: int, h: int, fps: float):
 def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[str, Any]:
     """One closed-loop trial; returns its rollouts.json row (never raises for a crash)."""
     from rcmact_cli.policy.runtime import Policy
+    from rcmact_cli.policy.wire import PolicyClient
     from rcmact_cli.sim.env import EnvConfig, EyeSimEnv
     from rcmact_cli.sim.recorder import Recorder
-    from rcmact_cli.stages.calibrate import calibrate_points
 
     seed = [int(cfg.seed), int(trial)]
     row: dict[str, Any] = {"trial": trial, "seed": seed, "file": None, "crashed": False,
                            "reason": None, "outcome": {"success": False}}
+    stack = contextlib.ExitStack()
     try:
         env_cfg = EnvConfig() if cfg.image_size is None else EnvConfig(
             image_width=cfg.image_size[0], image_height=cfg.image_size[1])
         env = EyeSimEnv(env_cfg)
-        policy = Policy.load(run_info["checkpoint"], cfg.runtime)
+        if cfg.server:  # the policy, its buffer and the episode's calibration live in `rcmact serve`
+            policy = stack.enter_context(PolicyClient(cfg.server))
+        else:
+            policy = Policy.load(run_info["checkpoint"], cfg.runtime)
         rng = np.random.default_rng(seed)
         env.reset(rng, drift=cfg.drift)
         fids = env.touch_fiducials(rng, cfg.fiducial_noise_mm)
-        transform = None
-        if run_info["calibrated"]:
-            n_fid = cfg.fiducials or run_info["fiducials"] or 3
-            fit = calibrate_points(run_info["reference"], {i: p for i, (p, _) in fids.items()},
-                                   n_fid, Path(f"trial {trial}"))
-            transform = (fit["R"], fit["d"])
-            row["calibration"] = {"R": fit["R"], "d": fit["d"], "fre_rms_mm": fit["fre_rms_mm"],
-                                  "fiducials": n_fid}
-        policy.reset(transform)
+        touches = {i: p for i, (p, _) in fids.items()}
+        if cfg.server:
+            calibration = policy.reset(fiducials=touches, n_fiducials=cfg.fiducials)
+        else:
+            transform, calibration = episode_calibration(run_info, touches, cfg.fiducials, f"trial {trial}")
+            policy.reset(transform)
+        if calibration is not None:
+            row["calibration"] = calibration
         rec = Recorder(jpeg_quality=cfg.jpeg_quality)
         rec.start(env, fids)
         obs, info = env.step(env.qpos_robot())  # one step at rest: the first observation
@@ -217,6 +239,8 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
     except Exception as e:  # noqa: BLE001 - a crashed trial is a recorded failure
         row.update(crashed=True, reason=f"{type(e).__name__}: {e}",
                    traceback=traceback.format_exc(limit=5))
+    finally:
+        stack.close()
     return to_jsonable(row)
 
 
@@ -229,11 +253,31 @@ def _worker(args) -> dict:
     return run_trial(cfg, run_info, trial)
 
 
+def check_server(cfg: RolloutConfig, run_info: dict[str, Any]) -> None:
+    """Refuse a server that serves another checkpoint, or deploys it with another runtime than
+    `cfg.runtime` (the trials' records name cfg's; the control rate alone is the client's)."""
+    from rcmact_cli.policy.wire import PolicyClient
+
+    with PolicyClient(cfg.server) as client:
+        hello = client.hello
+    if hello["checkpoint"]["sha256"] != run_info["checkpoint_record"]["sha256"]:
+        raise InputError(f"the server at {cfg.server} serves {hello['checkpoint']['path']}, not "
+                         f"{run_info['checkpoint']} (SHA-256 differs)", field="--server")
+    ours = to_jsonable(cfg.runtime)
+    differ = [f"{k} {v!r} (here {ours[k]!r})" for k, v in hello["runtime"].items()
+              if k not in ("control_hz", "name") and v != ours.get(k)]
+    if differ:
+        raise InputError(f"the server runs {', '.join(differ)}; start it with the same runtime",
+                         field="--server")
+
+
 def run(cfg: RolloutConfig, progress: Optional[ProgressFn] = None) -> RolloutResult:
     """Run every trial and write rollouts.json."""
     progress = progress_or_default(progress)
     run_info = read_run(cfg.run, cfg.checkpoint)
     run_info["checkpoint_record"] = F.input_record(run_info["checkpoint"])
+    if cfg.server:
+        check_server(cfg, run_info)
     if (cfg.out / INDEX).exists() and any(cfg.out.glob("trial_*.h5")):
         old = F.read_json(cfg.out / INDEX, "rollouts index")
         if old.get("phantom_id") not in (None, run_info["phantom_id"]) and run_info["phantom_id"]:
