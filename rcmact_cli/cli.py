@@ -598,7 +598,7 @@ def serve(
     cfg = SVC(run=run, host=host, port=port, checkpoint=deploy.checkpoint, runtime=deploy.runtime)
     try:
         serve_stage.run(cfg, lambda url: console.print(f"serving {run} ({cfg.runtime.label()}) on {url} "
-                                                       "(Ctrl-C stops)"))
+                                                       "(Ctrl-C stops)", soft_wrap=True))
     except KeyboardInterrupt:
         console.print("stopped")
 

@@ -120,6 +120,18 @@ def test_all_rows_and_file_rollover(tmp_path, calibrated):
             assert np.abs(frames.astype(int) - src[k]).mean() < 4
 
 
+def test_synced_episodes_export_in_the_robot_frame(tmp_path, calibrated):
+    synced = calibrated.parent / "synced"
+    res = export.run(export.ExportConfig(episodes=synced, out=tmp_path / "ds"))
+    data = pq.read_table(tmp_path / "ds/data/chunk-000/file-000.parquet").to_pydict()
+    rec = res.episodes[1]
+    src = source_rows(synced / rec["file"], rec["first_row"])
+    first = sum(r["frames"] for r in res.episodes[:1])
+    np.testing.assert_array_equal(np.array(data["observation.state"][first:first + rec["frames"]]),
+                                  src["qpos"].astype(np.float32))
+    assert "the robot frame of each episode" in (tmp_path / "ds/README.md").read_text()
+
+
 def test_reexport_replaces_an_earlier_export_only(tmp_path, calibrated):
     out = tmp_path / "ds"
     export.run(export.ExportConfig(episodes=calibrated, out=out, task="first"))
