@@ -186,3 +186,23 @@ def test_cli_export_lerobot(tmp_path, calibrated):
     assert len(r.output.strip().splitlines()) == 1
     r = runner.invoke(app, ["export", "lerobot", str(calibrated), "--repo-id", "a b"])
     assert r.exit_code == 2 and "--repo-id" in r.output
+
+
+def test_stats_pool_like_the_whole_and_subsample_large_frames():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(30, 5)), rng.normal(2.0, 3.0, size=(50, 5))
+    pooled = L.aggregate_stats([{"x": L.vector_stats(a)}, {"x": L.vector_stats(b)}])["x"]
+    both = np.concatenate([a, b])
+    np.testing.assert_allclose(pooled["mean"], both.mean(0), rtol=1e-12)
+    np.testing.assert_allclose(pooled["std"], both.std(0), rtol=1e-12)  # pooled population variance
+    np.testing.assert_array_equal(pooled["min"], both.min(0))
+    assert pooled["count"].tolist() == [80]
+    np.testing.assert_allclose(L.vector_stats(both)["q50"], np.median(both, 0))
+    assert L.stats_frame(np.zeros((480, 640, 3))).shape == (120, 160, 3)  # every 4th pixel, as lerobot
+    assert L.stats_frame(np.zeros((96, 128, 3))).shape == (96, 128, 3)
+    img = np.zeros((4, 6, 8, 3), np.uint8)
+    img[..., 0] = 255
+    s = L.image_stats(img)
+    assert s["mean"].shape == (3, 1, 1) and s["mean"].ravel().tolist() == [1.0, 0.0, 0.0]
+    assert s["count"].tolist() == [4]
+    assert len(L.sample_indices(50)) == 50 and len(L.sample_indices(1000)) == 177  # lerobot's counts

@@ -111,14 +111,19 @@ def sample_indices(n: int) -> np.ndarray:
     return np.round(np.linspace(0, n - 1, k)).astype(int)
 
 
-def image_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-channel stats of (N, H, W, 3) uint8 frames in [0, 1], shape (3, 1, 1); count N.
+def stats_frame(img: np.ndarray) -> np.ndarray:
+    """A (H, W, 3) frame as lerobot's image stats see it: every k-th pixel of frames 300 px or
+    larger, so about 150 px remain."""
+    h, w = img.shape[:2]
+    if max(h, w) < 300:
+        return img
+    step = int(max(h, w) / 150)
+    return img[::step, ::step]
 
-    Frames 300 px or larger are subsampled to about 150 px first, as lerobot does."""
-    h, w = frames.shape[1:3]
-    if max(h, w) >= 300:
-        step = int(max(h, w) / 150)
-        frames = frames[:, ::step, ::step]
+
+def image_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-channel stats of (N, h, w, 3) uint8 frames (each through `stats_frame`) in [0, 1],
+    shape (3, 1, 1); count N."""
     px = frames.reshape(-1, 3).astype(np.float64) / 255.0  # (N·h·w, 3)
     out = {"min": px.min(0), "max": px.max(0), "mean": px.mean(0), "std": px.std(0)}
     for name, q in zip(STAT_NAMES[5:], QUANTILES):

@@ -124,7 +124,8 @@ def export_episode(info: EpisodeInfo, index: int, first_frame: int, cfg: ExportC
             for s in range(0, n, BLOCK_FRAMES):
                 videos[cam].write(ds[start + s:start + min(n, s + BLOCK_FRAMES)])
                 progress(task, ci * n + min(n, s + BLOCK_FRAMES), len(info.cameras) * n)
-            stats[L.video_key(cam)] = L.image_stats(ds[start + want])
+            # one sampled frame at a time, each subsampled first: memory stays small at any size
+            stats[L.video_key(cam)] = L.image_stats(np.stack([L.stats_frame(ds[start + i]) for i in want]))
     frame_index = np.arange(n, dtype=np.int64)
     columns = {L.OBS_STATE: qpos, L.ACTION: action, L.TIMESTAMP: frame_index / fps,
                L.FRAME_INDEX: frame_index, L.EPISODE_INDEX: np.full(n, index, np.int64),
