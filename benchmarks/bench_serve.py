@@ -9,9 +9,9 @@ budget is 80 ms for inference plus communication.
 
     python benchmarks/bench_serve.py [--run RUN] [--calls 600] [--threads 1]
 
-Without --run, a run of the recipe's policy (`cpu` preset, 96x72 model input) is trained for
-one step on synthetic 128x96 episodes (the simulator's frame size): its weights do not matter
-for timing.
+Without --run, a run of the recipe (`rcmact train`'s defaults: the `cpu` preset, 96x72 model
+input) is trained for one step on synthetic 128x96 episodes (the simulator's frame size): its
+weights do not matter for timing. Both sides deploy it with the recipe's runtime (`rcmact`).
 """
 
 from __future__ import annotations
@@ -27,7 +27,6 @@ from pathlib import Path
 import numpy as np
 
 from rcmact_cli.io.synthetic import SyntheticSpec, write_synthetic_episode
-from rcmact_cli.policy.configuration import preset
 from rcmact_cli.policy.runtime import Policy
 from rcmact_cli.policy.wire import PolicyClient
 from rcmact_cli.stages import calibrate, ingest, sync, train
@@ -45,8 +44,7 @@ def make_run(root: Path) -> Path:
     ingest.run(ingest.IngestConfig(inputs=(raw,), out=root / "ing"))
     sync.run(sync.SyncConfig(episodes=root / "ing", out=root / "syn"))
     calibrate.run(calibrate.CalibrateConfig(episodes=root / "syn", out=root / "cal"))
-    train.run(train.TrainConfig(episodes=root / "cal", out=root / "run", policy=preset("cpu"), steps=1,
-                                eval_every=1, threads=1))
+    train.run(train.TrainConfig(episodes=root / "cal", out=root / "run", steps=1, eval_every=1, threads=1))
     return root / "run"
 
 
@@ -86,7 +84,7 @@ def main() -> None:
     info = read_run(run)
     fid = {i: p for i, p in info["reference"].items()}
 
-    policy = Policy.load(info["checkpoint"], inference_delay_s=0.08)
+    policy = Policy.load(info["checkpoint"])  # the recipe's runtime (rcmact), as the server's default
     policy.reset(None)
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "COLUMNS": "200"}
     proc = subprocess.Popen([sys.executable, "-m", "rcmact_cli", "serve", str(run), "--port", "0"],

@@ -588,7 +588,7 @@ def serve(
     host: str = typer.Option("127.0.0.1", "--host", help=fh(SVC, "host")),
     port: int = typer.Option(8765, "--port", help=fh(SVC, "port")),
     config_file: Optional[Path] = typer.Option(None, "--config", metavar="FILE.toml",
-                                               help="Its [runtime] table, as for simulate rollout."),
+                                               help="A TOML file whose runtime table overrides the preset, as for simulate rollout."),
     runtime: Optional[str] = typer.Option(None, "--runtime", help="Deployment runtime preset: rcmact (the "
                                           "reproduction's, default) or paper (Sec. III-D); docs/policy.md."),
     checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help=fh(SVC, "checkpoint") + " Default: best."),
