@@ -76,7 +76,7 @@ class PolicyService:
         return Policy(self.data, self.cfg.runtime)
 
 
-class Session:
+class Connection:
     """One connection: one episode at a time, its calibration and its action buffer."""
 
     def __init__(self, service: PolicyService):
@@ -134,11 +134,11 @@ def handler(service: PolicyService) -> Callable:
 
     def serve_connection(ws) -> None:
         ws.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # small replies go out at once
-        session = Session(service)
+        conn = Connection(service)
         ws.send(W.pack(service.hello))
         for data in ws:
             try:
-                reply = session.handle(W.unpack(data) if isinstance(data, bytes) else {"type": None})
+                reply = conn.handle(W.unpack(data) if isinstance(data, bytes) else {"type": None})
             except Exception as e:  # noqa: BLE001 - undecodable bytes, or a bug: report it, keep serving
                 log.debug("request failed", exc_info=True)
                 reply = {"type": W.ERROR, "error": f"{type(e).__name__}: {e}"}
