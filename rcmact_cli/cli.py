@@ -238,10 +238,6 @@ def simulate_demos(
     rcm_rotation: Optional[float] = typer.Option(None, "--rcm-rotation", help=fh(SIM_DC, "rcm_rotation_deg", True)),
     drift: Optional[bool] = typer.Option(None, "--drift/--no-drift", help=fh(SIM_DC, "drift", True)),
     dart_noise: Optional[float] = typer.Option(None, "--dart-noise", help=fh(SIM_DC, "dart_noise_mm", True)),
-    dart_roll: Optional[float] = typer.Option(None, "--dart-roll", help=fh(SIM_DC, "dart_roll_deg", True)),
-    roll_follow: Optional[bool] = typer.Option(None, "--roll-follow/--roll-fixed", help=fh(SIM_DC, "roll_follow", True)),
-    rim_follow: Optional[bool] = typer.Option(None, "--rim-follow/--rim-fixed", help=fh(SIM_DC, "rim_follow", True)),
-    grasp_spread: Optional[float] = typer.Option(None, "--grasp-spread", help=fh(SIM_DC, "grasp_spread_deg", True)),
     config_file: Optional[Path] = typer.Option(None, "--config", metavar="FILE.toml", help=CONFIG_HELP),
     json_out: bool = JSON_OPT,
 ) -> None:
@@ -251,8 +247,7 @@ def simulate_demos(
                         first_index=first_index, workers=workers, image_width=size and size[0],
                         image_height=size and size[1], encoding=encoding, jpeg_quality=jpeg_quality,
                         camera_hz=camera_hz, rcm_translation_mm=rcm_translation, rcm_rotation_deg=rcm_rotation,
-                        drift=drift, dart_noise_mm=dart_noise, dart_roll_deg=dart_roll, roll_follow=roll_follow,
-                        rim_follow=rim_follow, grasp_spread_deg=grasp_spread)
+                        drift=drift, dart_noise_mm=dart_noise)
     with progress_bar(not json_out) as bar:
         res = simulate_stage.run(cfg, bar)
     if json_out:

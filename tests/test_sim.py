@@ -327,27 +327,17 @@ def test_cli_simulate_demos(tmp_path):
 
     out = tmp_path / "raw"
     r = CliRunner().invoke(app, ["simulate", "demos", "--episodes", "1", "--seed", "1", "--out", str(out),
-                                 "--image-size", "32x24", "--camera-hz", "10", "--dart-noise", "0.2",
-                                 "--roll-follow", "--grasp-spread", "5", "--json"])
+                                 "--image-size", "32x24", "--camera-hz", "10", "--json"])
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
     assert d["episodes"][0]["success"] and (out / "ep_000.h5").exists() and (out / "phantom.json").exists()
     with h5py.File(out / "ep_000.h5") as f:
         rec = F.read_provenance(f)["config"]
-    assert rec["dart_noise_mm"] == 0.2 and rec["roll_follow"] is True  # the options are on record
-    assert rec["grasp_spread_deg"] == 5.0
-    rim = CliRunner().invoke(app, ["simulate", "demos", "--episodes", "1", "--seed", "1", "--out", str(tmp_path / "rim"),
-                                   "--image-size", "32x24", "--camera-hz", "10", "--dart-noise", "0.2",
-                                   "--rim-follow", "--json"])
-    assert rim.exit_code == 0 and json.loads(rim.stdout)["episodes"][0]["success"], rim.output
-    with h5py.File(tmp_path / "rim" / "ep_000.h5") as f:
-        assert F.read_provenance(f)["config"]["rim_follow"] is True
-    both = CliRunner().invoke(app, ["simulate", "demos", "--rim-follow", "--roll-follow", "--out", str(tmp_path / "y")])
-    assert both.exit_code == 2 and "--roll-follow" in both.output and not (tmp_path / "y").exists()
+    assert rec["dart_noise_mm"] == 0.3  # the recipe's demonstrations are the default, on record
     bad = CliRunner().invoke(app, ["simulate", "demos", "--episodes", "0", "--out", str(out)])
     assert bad.exit_code == 2 and "--episodes" in bad.output
-    bad = CliRunner().invoke(app, ["simulate", "demos", "--grasp-spread", "95", "--out", str(tmp_path / "x")])
-    assert bad.exit_code == 2 and "grasp" in bad.output and not (tmp_path / "x").exists()
+    bad = CliRunner().invoke(app, ["simulate", "demos", "--dart-noise", "2", "--out", str(tmp_path / "x")])
+    assert bad.exit_code == 2 and "--dart-noise" in bad.output and not (tmp_path / "x").exists()
 
 
 @pytest.mark.parametrize("spread", [0.0, 5.0, 20.0])
@@ -433,138 +423,3 @@ def test_dart_demo_succeeds_and_records_the_intended_target(env):
     assert np.allclose(np.asarray(clean.command_q), np.asarray(dart.command_q))  # same intended plan
     gap = np.linalg.norm(np.asarray(dart.proprio_q)[:, :3] - np.asarray(clean.proprio_q)[:, :3], axis=1)
     assert gap.max() > 0.2  # ... executed off-plan
-    rec = Recorder()
-    res = run_expert_episode(env, [7, 0], ExpertConfig(dart_noise_mm=0.3, dart_roll_deg=5.0), recorder=rec,
-                             render=False)
-    assert res["outcome"].success, res["outcome"]
-    assert np.allclose(np.asarray(rec.command_q), np.asarray(clean.command_q))  # roll noise: intent kept
-    q_roll, q_pos = np.asarray(rec.proprio_q)[:, 3], np.asarray(rec.proprio_q)[:, :3]
-    assert np.degrees(np.abs(q_roll - np.asarray(dart.proprio_q)[:, 3]).max()) > 2.0  # roll executed off-plan
-    assert np.allclose(q_pos, np.asarray(dart.proprio_q)[:, :3], atol=0.05)  # own stream: position noise as before
-
-
-def test_roll_follow_turns_the_jaws_radial_at_the_executed_tip(env):
-    """With the tip pushed along the rim, the followed roll makes a radial (secure) grasp there."""
-    from rcmact_cli.sim.controller import rcm_fk, rcm_ik
-    from rcmact_cli.sim.expert import ExpertConfig, follow_roll, grasp_plan
-    from rcmact_cli.sim.grasp import PhantomGeometry
-
-    env.reset(np.random.default_rng(11))
-    plan = grasp_plan(env, np.random.default_rng(0), ExpertConfig(roll_noise_deg=0.0))
-    G, bc, r = plan["grasp_point"], env.ring_pose("black")[0], env.g.black.centre_radius
-    n = 40
-    traj = np.tile(np.r_[G, plan["theta"], 0.0], (n, 1))
-    traj[30:, 4] = 1.0  # the gripper closes from row 30 on
-    off = np.zeros((n, 3))
-    shifted = []
-    for i, dphi in zip(range(10, 20), np.radians(np.linspace(-25, 25, 10))):
-        P = bc + r * np.array([np.cos(plan["phi"] + dphi), np.sin(plan["phi"] + dphi), 0.0])
-        off[i, :2] = P[:2] - G[:2]  # the executed tip: on the rim, `dphi` along it
-        shifted.append(i)
-    off[20, :2] = bc[:2] - G[:2]  # over the ring's centre: azimuth meaningless
-    off[32, :2] = off[15, :2]  # gripper closed: no following
-    corr = follow_roll(env, traj, off, plan, bc)
-    assert np.all(corr[:10] == 0) and corr[20] == 0 and corr[32] == 0
-    ring_R = np.eye(3)
-    for i in shifted:
-        tip = G + off[i]
-        pitch, yaw, depth = rcm_ik(env.port, env.R_nom, tip)
-        yaws = []
-        for th in (plan["theta"], plan["theta"] + corr[i]):
-            p, R = rcm_fk(env.port, env.R_nom, pitch, yaw, depth, th)
-            yaws.append(check_closure(PhantomGeometry(), env.g.black, bc, ring_R, p, R, 1.0, GraspRules()).yaw_deg)
-        assert yaws[1] < 1.0, (i, yaws)  # radial at the executed tip
-        if abs(i - 14.5) > 3:
-            assert yaws[0] > 10.0  # ... where the planned roll would slip
-    assert np.degrees(np.abs(corr).max()) <= 30.0 + 1e-9
-
-
-def _expert_commands(env, seed, **cfg) -> tuple[dict, np.ndarray]:
-    """A physics-only expert episode that must succeed: its result and recorded commands."""
-    from rcmact_cli.sim.expert import ExpertConfig
-    from rcmact_cli.sim.recorder import Recorder
-
-    rec = Recorder()
-    res = run_expert_episode(env, seed, ExpertConfig(**cfg), recorder=rec, render=False)
-    assert res["outcome"].success, (seed, cfg, res["outcome"])
-    return res, np.asarray(rec.command_q)
-
-
-def test_roll_follow_demo_succeeds_and_is_unchanged_without_dart(env):
-    recs = {(noise, follow): _expert_commands(env, [7, 0], dart_noise_mm=noise, roll_follow=follow)[1]
-            for noise, follow in ((0.0, False), (0.0, True), (0.3, False), (0.3, True))}
-    assert np.array_equal(recs[0.0, False], recs[0.0, True])  # on plan: nothing to follow
-    d = np.degrees(recs[0.3, True][:, 3] - recs[0.3, False][:, 3])
-    assert np.abs(d).max() > 3.0  # the intended roll follows the DART-pushed tip ...
-    closing = int(np.argmax(recs[0.3, True][:, 4] > 0))
-    assert np.all(d[closing - 5:] == 0)  # ... and is the plan's again at and after the closure
-    assert np.allclose(recs[0.3, True][:, [0, 1, 2, 4]], recs[0.3, False][:, [0, 1, 2, 4]])
-
-
-def test_rim_follow_moves_the_grasp_to_where_the_push_put_the_tip(env):
-    """A push along the rim before the DART fade becomes the grasp point; the executed path is kept."""
-    from rcmact_cli.sim.expert import ExpertConfig, follow_rim, grasp_plan, rim_grasp
-
-    env.reset(np.random.default_rng(11))
-    plan = grasp_plan(env, np.random.default_rng(0), ExpertConfig(roll_noise_deg=0.0))
-    G, bc, r, dt = plan["grasp_point"], env.ring_pose("black")[0], env.g.black.centre_radius, env.dt_ctrl
-    n, c0 = 200, 150
-    traj = np.tile(np.r_[G, plan["theta"], 0.0], (n, 1))
-    traj[c0:, 4] = 1.0  # closes at row c0
-    traj[c0 + 20:, :2] += [2.0, 1.0]  # then carries the ring away
-    i_f = c0 - int(round(1.0 / dt))
-    dphi = np.radians(15.0)
-    P = bc + r * np.array([np.cos(plan["phi"] + dphi), np.sin(plan["phi"] + dphi), 0.0])
-    off = np.zeros((n, 3))
-    off[:c0, :2] = P[:2] - G[:2]  # the push: 15 deg along the rim, held, faded only by DART's gate below
-    t_left = (c0 - np.arange(c0)) * dt
-    off[:c0] *= np.clip((t_left - 0.3) / 0.7, 0.0, 1.0)[:, None]
-    new, off2, s = follow_rim(env, traj, off, plan, bc, dt)
-    assert np.degrees(s) == pytest.approx(15.0, abs=1e-6)
-    G2, th2 = rim_grasp(env, bc, plan["phi"] + dphi, G[2])
-    assert np.allclose(new[c0, :2], G2[:2])  # the grasp there, with the roll radial there (jaws: period pi)
-    assert (new[c0, 3] - th2 + np.pi / 2) % np.pi - np.pi / 2 == pytest.approx(0.0, abs=1e-9)
-    assert np.allclose(new[-1, :2] - traj[-1, :2], G2[:2] - G[:2])  # the carry and drop move with it
-    ex_old, ex_new = traj[:, :3] + off, new[:, :3] + off2
-    assert np.allclose(ex_new[:i_f + 1], ex_old[:i_f + 1])  # the executed path is what DART made it ...
-    assert np.allclose(off2[c0 - 5:c0], 0.0, atol=1e-12)  # ... and meets the new grasp point without a push left
-    assert np.abs(np.diff(ex_new[:c0 + 1, :2], axis=0)).max() < 0.05  # no jump anywhere on the way
-    # no push: nothing changes; a push over the ring's centre: no azimuth to follow
-    same, off3, s0 = follow_rim(env, traj, np.zeros((n, 3)), plan, bc, dt)
-    assert s0 == 0.0 and np.array_equal(same, traj) and not off3.any()
-    centre = np.zeros((n, 3))
-    centre[:c0, :2] = bc[:2] - G[:2]
-    assert follow_rim(env, traj, centre, plan, bc, dt)[2] == 0.0
-    # a push far along the rim is held at the bound from the nominal point
-    P = bc + r * np.array([np.cos(plan["phi"] + 2.0), np.sin(plan["phi"] + 2.0), 0.0])
-    far = np.zeros((n, 3))
-    far[:c0, :2] = P[:2] - G[:2]
-    _, _, s_far = follow_rim(env, traj, far, plan, bc, dt, max_deg=45.0)
-    nominal = np.arctan2(bc[1] - env.port[1], bc[0] - env.port[0]) + np.pi / 2
-    total = np.degrees((plan["phi"] + s_far - nominal + np.pi) % (2 * np.pi) - np.pi)
-    assert total == pytest.approx(45.0, abs=1e-6)
-
-
-def test_rim_follow_demos_succeed_grasp_on_the_rim_and_change_nothing_without_dart(env):
-    recs = {(noise, follow): _expert_commands(env, [7, 0], dart_noise_mm=noise, rim_follow=follow)[1]
-            for noise, follow in ((0.0, False), (0.0, True), (0.3, True))}
-    assert np.array_equal(recs[0.0, False], recs[0.0, True])  # on plan: nothing to follow
-    moved = []
-    r = env.g.black.centre_radius
-    for i in range(1, 6):  # DART episodes: the expert grasps on the rim wherever it was pushed
-        res, q = _expert_commands(env, [7, i], dart_noise_mm=0.3, rim_follow=True)
-        c = int(np.argmax(q[:, 4] > 0))
-        G = (q[c, :3] - env.d0) @ env.R0  # the commanded grasp point, C0
-        plan = res["plan"]  # the plan before following: the ring's centre is r inward of its grasp point
-        bc = plan["grasp_point"] - r * np.array([np.cos(plan["phi"]), np.sin(plan["phi"]), 0.0])
-        assert np.linalg.norm(G[:2] - bc[:2]) == pytest.approx(r, abs=0.02)  # on the wire's centreline
-        moved.append(res["plan"]["rim_follow_deg"])
-    assert max(abs(m) for m in moved) > 3.0  # the pushes along the rim were taken up
-
-
-def test_rim_follow_and_roll_follow_do_not_combine(tmp_path):
-    from rcmact_cli.core.errors import ConfigError
-    from rcmact_cli.stages.simulate import DemosConfig
-
-    with pytest.raises(ConfigError, match="--rim-follow: cannot be combined with --roll-follow"):
-        DemosConfig(out=tmp_path, rim_follow=True, roll_follow=True)

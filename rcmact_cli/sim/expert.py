@@ -40,18 +40,6 @@ class ExpertConfig:
                                     "executed tip position, not to the recorded action, so the demos show "
                                     "the expert correcting from off-plan states; faded out before the "
                                     "closure and off while the gripper is closed. 0 = off.")
-    dart_roll_deg: float = doc(0.0, "DART noise on the roll: std of an OU offset added to the executed roll, "
-                                    "gated like the position offset (deg); 0 = off.")
-    roll_follow: bool = doc(False, "Align the jaws with the rim under the executed tip while approaching the "
-                                   "grasp (as a surgeon does by eye): the recorded and executed roll is the "
-                                   "one that closes radially at the tip's own azimuth around the ring, so "
-                                   "with DART the demos show roll as a function of where the tip is. It "
-                                   "equals the planned roll wherever the tip is on plan.")
-    rim_follow: bool = doc(False, "Grasp where DART's push has put the tip along the rim (as a surgeon takes "
-                                  "any rim point the jaws can close on radially): near the grasp the intended "
-                                  "tip turns about the ring to the pushed grasp point's azimuth and the roll turns "
-                                  "with it; only the push across the rim and in depth is corrected, and the "
-                                  "drop point moves with the grasp point. Needs DART noise to change anything.")
     dart_tau_s: float = doc(0.5, "Correlation time of the DART offset (s; an Ornstein-Uhlenbeck process).")
 
 
@@ -70,17 +58,6 @@ def min_jerk_path(points: Sequence[np.ndarray], durations: Sequence[float], dt: 
 def wrap_angle(x: float) -> float:
     """x (rad) wrapped to [-pi, pi)."""
     return (x + np.pi) % (2 * np.pi) - np.pi
-
-
-def jaw_angle(x: float) -> float:
-    """A roll difference (rad) wrapped to [-pi/2, pi/2): the jaws close along +-c, period pi."""
-    return (x + np.pi / 2) % np.pi - np.pi / 2
-
-
-def rim_azimuth_weight(p: np.ndarray, rim: float) -> float:
-    """1 where p (x-y from the ring's centre) is at least 3/4 of the rim radius out, 0 inside
-    half of it: near the centre an azimuth means nothing."""
-    return float(np.clip((np.linalg.norm(p) / rim - 0.5) / 0.25, 0.0, 1.0))
 
 
 def dart_fade(t_close, t):
@@ -114,95 +91,6 @@ def rim_grasp(env, centre: np.ndarray, phi: float, z: float) -> tuple[np.ndarray
     c = np.cross(s, np.cross([0.0, 0.0, 1.0], radial))
     c /= np.linalg.norm(c)
     return G, roll_for_closing_axis(env.port, env.R_nom, G, c, near=0.0)
-
-
-def follow_roll(env, traj_c0: np.ndarray, offsets_c0: np.ndarray, plan: dict[str, Any],
-                centre: np.ndarray, ramp_mm: float = 0.5, max_deg: float = 30.0) -> np.ndarray:
-    """(n,) roll corrections (rad) that turn the planned roll to the rim point under the
-    grasp point pushed by the executed offset, during the approach to the grasp; `centre` is the black
-    ring's centre (C0) the plan was made for.
-
-    The weight is 1 where the planned tip is over the grasp point, falls linearly to 0 at
-    `ramp_mm` away from it (xy), and is 0 from the first gripper closure on; it also fades
-    out as the executed tip nears the ring's centre (under half the rim radius), where its
-    azimuth means nothing, and the correction is clipped to +-`max_deg`. With no offset
-    the correction is 0, so an on-plan expert is unchanged.
-    """
-    G, bc = plan["grasp_point"], centre
-    _, th_plan = rim_grasp(env, bc, plan["phi"], G[2])  # the plan's roll without its noise
-    closed = np.flatnonzero(traj_c0[:, 4] > 0)
-    pre = np.arange(len(traj_c0)) < (closed[0] if len(closed) else len(traj_c0))
-    w = np.clip(1.0 - np.linalg.norm(traj_c0[:, :2] - G[:2], axis=1) / ramp_mm, 0.0, 1.0) * pre
-    rim = env.g.black.centre_radius
-    out = np.zeros(len(traj_c0))
-    for i in np.flatnonzero(w > 0):
-        p = G[:2] + offsets_c0[i, :2] - bc[:2]  # the offset only: tremor is not followed
-        _, th = rim_grasp(env, bc, float(np.arctan2(p[1], p[0])), G[2])
-        dth = jaw_angle(th - th_plan)
-        near = rim_azimuth_weight(p, rim)
-        out[i] = w[i] * near * np.clip(dth, -np.radians(max_deg), np.radians(max_deg))
-    return out
-
-
-def follow_rim(env, traj_c0: np.ndarray, offsets_c0: np.ndarray, plan: dict[str, Any],
-               centre: np.ndarray, dt: float, ramp_mm: float = 1.0,
-               max_deg: float = 45.0) -> tuple[np.ndarray, np.ndarray, float]:
-    """Grasp where the DART push has put the tip along the rim: (traj, offsets, s), the target
-    trajectory (n, 5) and executed offsets (n, 3), both C0, rewritten, and the grasp point's
-    final move along the rim s (rad).
-
-    While the planned tip nears the grasp point (weight 1 over it, 0 at `ramp_mm` away in x-y),
-    the intended tip is turned about the ring's `centre` to the azimuth of the grasp point plus
-    the executed offset (tremor is not followed), and the roll with it, to the one that closes
-    the jaws radially there; the executed path stays what
-    it was, so the offset left is the push across the rim and in depth, which the expert still
-    corrects. The turn is held from 1 s before the closure (where DART starts to fade), and
-    everything after, grasp, carry and drop, moves with the grasp point, so the ring is still
-    set down centred in the orange one. The grasp point stays within +-`max_deg` of the
-    nominal one (the rim point radial across the shaft). With no offset nothing changes.
-    """
-    traj, off = traj_c0.copy(), offsets_c0.copy()
-    closed = np.flatnonzero(traj[:, 4] > 0)
-    if len(closed) == 0:
-        return traj, off, 0.0
-    c0 = int(closed[0])
-    i_f = max(0, c0 - int(round(1.0 / dt)))  # the DART gate starts to fall here
-    G, phi = plan["grasp_point"], float(plan["phi"])
-    psi = np.arctan2(centre[1] - env.port[1], centre[0] - env.port[0])
-    dphi0 = wrap_angle(phi - psi - np.pi / 2)  # the plan's own spread
-    lo, hi = -np.radians(max_deg) - dphi0, np.radians(max_deg) - dphi0
-    rim = env.g.black.centre_radius
-    _, th_plan = rim_grasp(env, centre, phi, G[2])
-
-    def turn(s: float) -> tuple[np.ndarray, float]:
-        """(2x2 rotation, roll change) for a move of s along the rim."""
-        _, th = rim_grasp(env, centre, phi + s, G[2])
-        return np.array([[np.cos(s), -np.sin(s)], [np.sin(s), np.cos(s)]]), jaw_angle(th - th_plan)
-
-    s = np.zeros(c0 + 1)
-    for i in range(i_f + 1):
-        w = np.clip(1.0 - np.linalg.norm(traj_c0[i, :2] - G[:2]) / ramp_mm, 0.0, 1.0)
-        p = G[:2] + offsets_c0[i, :2] - centre[:2]  # the push from the ring's centre (tremor is not followed)
-        near = rim_azimuth_weight(p, rim)
-        if w * near > 0:
-            a = wrap_angle(np.arctan2(p[1], p[0]) - phi)
-            s[i] = w * near * np.clip(a, lo, hi)
-    s_f = float(s[i_f])
-    for i in range(i_f):
-        if s[i] != 0:
-            Rz, dth = turn(s[i])
-            new = centre[:2] + Rz @ (traj_c0[i, :2] - centre[:2])
-            off[i, :2] -= new - traj_c0[i, :2]  # executed tip unchanged
-            traj[i, :2], traj[i, 3] = new, traj_c0[i, 3] + dth
-    Rz, dth = turn(s_f)
-    dG = centre[:2] + Rz @ (G[:2] - centre[:2]) - G[:2]
-    traj[i_f:, :2] += dG
-    traj[i_f:, 3] += dth
-    # DART's own gate over the fade (dart_offsets): the push along the rim, now part of the plan,
-    # leaves the offset as the gate takes the rest of it away, so the executed tip is continuous.
-    for i in range(i_f, c0):
-        off[i, :2] -= dG * dart_fade(c0 * dt, i * dt)
-    return traj, off, s_f
 
 
 def plan_task(env, rng: np.random.Generator, cfg: ExpertConfig) -> tuple[np.ndarray, dict[str, Any]]:
@@ -240,23 +128,21 @@ def plan_task(env, rng: np.random.Generator, cfg: ExpertConfig) -> tuple[np.ndar
     return traj, plan
 
 
-def dart_offsets(traj: np.ndarray, dt: float, cfg: ExpertConfig, rng: np.random.Generator,
-                 std: float | None = None, dims: int = 3) -> np.ndarray:
-    """(n, dims) executed-minus-intended offsets for a target trajectory (n, 5): tip position
-    (mm, std = dart_noise_mm by default) or, with std and dims=1, the roll (rad).
+def dart_offsets(traj: np.ndarray, dt: float, cfg: ExpertConfig, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) executed-minus-intended tip offsets (mm) for a target trajectory (n, 5).
 
-    An Ornstein-Uhlenbeck process of that std per axis, scaled by a gate that is 1
+    An Ornstein-Uhlenbeck process of std dart_noise_mm per axis, scaled by a gate that is 1
     while the gripper target is open, falls linearly to 0 over the 1 s before the gripper
     starts to close (0 from 0.3 s before), and stays 0 while the target is closed, so the
     expert's own grasp and release are executed as planned.
     """
     n = len(traj)
-    sd = cfg.dart_noise_mm if std is None else std
+    sd = cfg.dart_noise_mm
     a = np.exp(-dt / cfg.dart_tau_s)
-    eps = np.zeros((n, dims))
-    e = rng.normal(size=dims) * sd
+    eps = np.zeros((n, 3))
+    e = rng.normal(size=3) * sd
     for i in range(n):
-        e = a * e + np.sqrt(1 - a * a) * sd * rng.normal(size=dims)
+        e = a * e + np.sqrt(1 - a * a) * sd * rng.normal(size=3)
         eps[i] = e
     t = np.arange(n) * dt
     gate = (traj[:, 4] <= 0).astype(float)
@@ -290,29 +176,11 @@ def run_expert_episode(env, seed, cfg: ExpertConfig | None = None, recorder=None
     # DART offsets come from their own stream, so dart_noise_mm = 0 leaves every episode as before.
     offsets = (dart_offsets(traj, env.dt_ctrl, cfg, np.random.default_rng([*np.atleast_1d(seed), 7]))
                if cfg.dart_noise_mm > 0 else np.zeros((len(traj), 3)))
-    # The roll offset has a stream of its own too: position-only DART episodes stay as they were.
-    roll = (dart_offsets(traj, env.dt_ctrl, cfg, np.random.default_rng([*np.atleast_1d(seed), 8]),
-                         std=np.radians(cfg.dart_roll_deg), dims=1)[:, 0]
-            if cfg.dart_roll_deg > 0 else np.zeros(len(traj)))
-    if cfg.roll_follow:  # the intended roll itself follows the executed tip (task part; the hold is after the grasp)
-        n = len(traj_c0)
-        traj[:n, 3] += follow_roll(env, traj_c0, offsets[:n] @ env.R0, plan, env.ring_pose("black")[0])
-    if cfg.rim_follow:  # the plan itself moves along the rim to where the push put the tip
-        q_c0 = traj.copy()
-        q_c0[:, :3] = (traj[:, :3] - env.d0) @ env.R0
-        off_c0 = offsets @ env.R0
-        new, new_off, s_f = follow_rim(env, q_c0, off_c0, plan, env.ring_pose("black")[0], env.dt_ctrl)
-        # the changes only, back in the robot frame: rows left alone stay bit for bit as they were
-        traj[:, :3] += (new[:, :3] - q_c0[:, :3]) @ env.R0.T
-        traj[:, 3] += new[:, 3] - q_c0[:, 3]
-        offsets = offsets + (new_off - off_c0) @ env.R0.T
-        plan.update(rim_follow_deg=float(np.degrees(s_f)))
     if recorder is not None:
         recorder.start(env, fids)
-    for target, off, droll in zip(traj, offsets, roll):
+    for target, off in zip(traj, offsets):
         executed = target.copy()
         executed[:3] += off
-        executed[3] += droll
         obs, info = env.step(executed, render=render)
         if recorder is not None:
             hand = np.concatenate([(target[:3] - hand0) / env.motion_scale, target[3:]])

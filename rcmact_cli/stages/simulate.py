@@ -38,17 +38,9 @@ class DemosConfig:
     rcm_translation_mm: float = doc(1.0, "Scale of the random per-episode robot/eye translation (mm).")
     rcm_rotation_deg: float = doc(3.0, "Largest random per-episode robot/eye rotation (deg).")
     drift: bool = doc(False, "Add slow mid-episode RCM drift (a random walk).")
-    dart_noise_mm: float = doc(0.0, "DART noise: std of a smooth offset added to the executed tip position "
-                                    "but not to the recorded action (mm; faded out at the grasp); 0 = off.")
-    dart_roll_deg: float = doc(0.0, "DART noise on the roll: std of the executed-roll offset (deg); 0 = off.")
-    grasp_spread_deg: float = doc(20.0, "The expert's grasp point on the rim is drawn uniformly within "
-                                        "+- this of the nominal point (deg of azimuth).")
-    roll_follow: bool = doc(False, "The expert turns the jaws to the rim point under the executed tip while "
-                                   "approaching the grasp (roll as a function of where the tip is; "
-                                   "matters with DART noise).")
-    rim_follow: bool = doc(False, "The expert grasps where DART's push has put the tip along the rim, with the "
-                                  "roll that closes radially there, and corrects only the push across the rim "
-                                  "and in depth (matters with DART noise).")
+    dart_noise_mm: float = doc(0.3, "DART noise: std of a smooth offset added to the executed tip position "
+                                    "but not to the recorded action (mm; faded out at the grasp); 0 = off. "
+                                    "0.3 is the recipe's (docs/results.md).")
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -68,13 +60,6 @@ class DemosConfig:
             raise ConfigError("camera_hz", self.camera_hz, "must be positive")
         if not 0 <= self.dart_noise_mm <= 1.0:
             raise ConfigError("dart_noise_mm", self.dart_noise_mm, "must be in 0..1 mm")
-        if not 0 <= self.dart_roll_deg <= 45:
-            raise ConfigError("dart_roll_deg", self.dart_roll_deg, "must be in 0..45 deg")
-        if not 0 <= self.grasp_spread_deg <= 90:
-            raise ConfigError("grasp_spread_deg", self.grasp_spread_deg, "must be in 0..90 deg")
-        if self.rim_follow and self.roll_follow:
-            raise ConfigError("rim_follow", self.rim_follow, "cannot be combined with --roll-follow "
-                              "(rim following turns the roll itself)")
         if self.rcm_translation_mm < 0 or self.rcm_rotation_deg < 0:
             raise ConfigError("rcm_translation_mm", (self.rcm_translation_mm, self.rcm_rotation_deg),
                               "offsets must be >= 0")
@@ -108,11 +93,7 @@ def simulate_episode(cfg: DemosConfig, index: int, env=None) -> dict[str, Any]:
 
     env = env or EyeSimEnv(env_config(cfg))
     rec = Recorder(cfg.encoding, cfg.jpeg_quality)
-    res = run_expert_episode(env, [cfg.seed, index], ExpertConfig(dart_noise_mm=cfg.dart_noise_mm,
-                                                                  dart_roll_deg=cfg.dart_roll_deg,
-                                                                  grasp_spread_deg=cfg.grasp_spread_deg,
-                                                                  roll_follow=cfg.roll_follow,
-                                                                  rim_follow=cfg.rim_follow),
+    res = run_expert_episode(env, [cfg.seed, index], ExpertConfig(dart_noise_mm=cfg.dart_noise_mm),
                              recorder=rec, drift=cfg.drift)
     out = res["outcome"]
     path = cfg.out / f"ep_{index:03d}.h5"
