@@ -178,13 +178,16 @@ def sync(
     rows = []
     for e in res.episodes:
         te = e["time_error_ms"]
+        so = e["stream_offsets"]
         rows.append([e["episode_id"], e["rows"], sum(e["rejected_rows"].values()),
                      sum(e["source_frame_gaps"].values()), te["left"]["p50"], te["left"]["p95"],
-                     te["right"]["p95"], te["left-right"]["p95"]])
+                     te["right"]["p95"], te["left-right"]["p95"], so["left_minus_right_ms"],
+                     max(st["longest_drop_run"] for st in so["streams"].values())])
     console.print(table(f"synced {len(res.episodes)} episode(s) into {res.out} "
                         f"({'resampled at %g Hz' % cfg.rate if cfg.resample else 'paired by index'})",
                         ["episode", "rows", "rejected", "source gaps", "left p50 ms",
-                         "left p95 ms", "right p95 ms", "L-R p95 ms"], rows))
+                         "left p95 ms", "right p95 ms", "L-R p95 ms", "L-R offset ms",
+                         "longest drop run"], rows))
 
 
 @app.command()
@@ -214,6 +217,12 @@ def print_calibration(res) -> None:
                         ["episode", "offset mm", "offset deg", "FRE rms um", "LOO max mm",
                          "dist mismatch um", "vs truth mm"], rows))
     console.print(f"[dim]{res.note}[/]")
+    hold = [[n, h["episodes"], h.get("median"), h.get("p95"), h["paper_median"], h["paper_p95"],
+             h.get("median_mm"), h.get("p95_mm")] for n, h in res.holdout.items() if h["episodes"]]
+    if hold:
+        console.print(table("hold-out residual, fraction of the marker baseline (paper: Table II)",
+                            ["fiducials", "episodes", "median", "p95", "paper median", "paper p95",
+                             "median mm", "p95 mm"], hold))
 
 # ==== simulate =======================================================================
 # (simulator commands)
@@ -234,6 +243,7 @@ def simulate_demos(
     encoding: Optional[str] = typer.Option(None, "--encoding", help=fh(SIM_DC, "encoding", True)),
     jpeg_quality: Optional[int] = typer.Option(None, "--jpeg-quality", help=fh(SIM_DC, "jpeg_quality", True)),
     camera_hz: Optional[float] = typer.Option(None, "--camera-hz", help=fh(SIM_DC, "camera_hz", True)),
+    rig: Optional[str] = typer.Option(None, "--rig", help=fh(SIM_DC, "rig", True)),
     rcm_translation: Optional[float] = typer.Option(None, "--rcm-translation", help=fh(SIM_DC, "rcm_translation_mm", True)),
     rcm_rotation: Optional[float] = typer.Option(None, "--rcm-rotation", help=fh(SIM_DC, "rcm_rotation_deg", True)),
     drift: Optional[bool] = typer.Option(None, "--drift/--no-drift", help=fh(SIM_DC, "drift", True)),
@@ -246,7 +256,7 @@ def simulate_demos(
     cfg = replace_given(load_overrides(SIM_DC(), config_file), out=out, episodes=episodes, seed=seed,
                         first_index=first_index, workers=workers, image_width=size and size[0],
                         image_height=size and size[1], encoding=encoding, jpeg_quality=jpeg_quality,
-                        camera_hz=camera_hz, rcm_translation_mm=rcm_translation, rcm_rotation_deg=rcm_rotation,
+                        camera_hz=camera_hz, rig=rig, rcm_translation_mm=rcm_translation, rcm_rotation_deg=rcm_rotation,
                         drift=drift, dart_noise_mm=dart_noise)
     with progress_bar(not json_out) as bar:
         res = simulate_stage.run(cfg, bar)
@@ -322,6 +332,7 @@ def simulate_rollout(
     trials: Optional[int] = typer.Option(None, "--trials", "-n", help=fh(RC, "trials") + " Default: 20."),
     seed: Optional[int] = typer.Option(None, "--seed", help=fh(RC, "seed") + " Default: 1000."),
     workers: Optional[int] = typer.Option(None, "--workers", "-j", help=fh(RC, "workers") + " Default: 1."),
+    rig: Optional[str] = typer.Option(None, "--rig", help=fh(RC, "rig") + " Default: paper."),
     drift: Optional[bool] = typer.Option(None, "--drift/--no-drift", help=fh(RC, "drift")),
     time_limit: Optional[float] = typer.Option(None, "--time-limit", help=fh(RC, "time_limit_s") + " Default: 25."),
     fiducials: Optional[int] = typer.Option(None, "--fiducials", help=fh(RC, "fiducials")),
@@ -335,7 +346,7 @@ def simulate_rollout(
     Runtime settings (buffer m and N, gripper thresholds, rates) and the rest of RolloutConfig
     are set through --config FILE.toml, e.g. a [runtime] table with m = 0.6."""
     cfg = rollout_stage.resolve_config(run, config_file, runtime, out=out, trials=trials, seed=seed,
-                                       workers=workers, drift=drift, time_limit_s=time_limit,
+                                       workers=workers, rig=rig, drift=drift, time_limit_s=time_limit,
                                        fiducials=fiducials, checkpoint=checkpoint, video=video,
                                        server=server)
     with progress_bar(not json_out) as bar:

@@ -24,8 +24,11 @@ from rcmact_cli.sim.env import EnvConfig, EyeSimEnv
 from rcmact_cli.sim.expert import ExpertConfig, min_jerk_path
 from rcmact_cli.sim.expert import grasp_plan
 from rcmact_cli.sim.recorder import Recorder
+from rcmact_cli.sim.rig import IDEAL
 
-SMALL = EnvConfig(image_width=32, image_height=24)
+# The scripted trials test the classifier, not the rig: the ideal rig keeps them as scripted
+# (its random-walk drift gives the drifted trial its > 0.2 mm).
+SMALL = EnvConfig(image_width=32, image_height=24, rig=IDEAL)
 
 
 def scripted_targets(env: EyeSimEnv, rng: np.random.Generator, mode: str, **kw) -> np.ndarray:
@@ -67,7 +70,7 @@ def write_scripted_rollout(env: EyeSimEnv, path: Path, seed: int, mode: str, dri
     """Run one scripted trial and write it as a rollout file; returns its rollouts.json row."""
     rng = np.random.default_rng([seed, 0])
     env.reset(rng, drift=drift)
-    fids = env.touch_fiducials(rng, 0.01)
+    fids = env.touch_fiducials(rng)
     traj = scripted_targets(env, rng, mode, **kw)
     traj[:, :3] = traj[:, :3] @ env.R0.T + env.d0  # steered in the start frame, as the policy is
     rec = Recorder()

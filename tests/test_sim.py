@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from pathlib import Path
@@ -19,6 +18,7 @@ from rcmact_cli.core.geometry import fit_rigid  # noqa: E402
 from rcmact_cli.sim.env import EnvConfig, EyeSimEnv  # noqa: E402
 from rcmact_cli.sim.expert import run_expert_episode  # noqa: E402
 from rcmact_cli.sim.grasp import GraspRules, check_closure  # noqa: E402
+from sim_helpers import digest as _digest  # noqa: E402
 
 SMALL = dict(image_width=32, image_height=24)
 
@@ -55,9 +55,12 @@ def test_expert_demo_succeeds_with_zero_rcm_error_and_no_warnings(demo):
     assert 15.0 <= res["task_duration_s"] <= 25.0
 
 
-def test_fiducial_touches_recover_the_true_offset(demo, env):
-    res, _, _ = demo
-    fids = res["fiducials"]
+def test_fiducial_touches_recover_the_true_offset_on_the_ideal_rig():
+    from rcmact_cli.sim.rig import IDEAL
+
+    env = EyeSimEnv(EnvConfig(render=False, rig=IDEAL))
+    env.reset([7, 0])
+    fids = env.touch_fiducials(np.random.default_rng(0))
     ref = env.g.fiducials()
     ids = sorted(fids)
     R, d = fit_rigid(np.array([ref[i] for i in ids]), np.array([fids[i][0] for i in ids]))
@@ -211,29 +214,6 @@ def _demos(tmp: Path, workers: int = 1, seed: int = 3, n: int = 1):
                            image_height=24, camera_hz=10.0))
 
 
-def _digest(path: Path) -> str:
-    """Hash of every dataset and attribute (HDF5 bytes themselves are not compared)."""
-    h = hashlib.sha256()
-    with h5py.File(path, "r") as f:
-        def visit(name, obj):
-            h.update(name.encode())
-            for k in sorted(obj.attrs):
-                if name == "/" and k == F.A_CONFIG:
-                    continue  # holds the output directory, which differs on purpose
-                v = obj.attrs[k]
-                h.update(k.encode() + (v.encode() if isinstance(v, str) else np.asarray(v).tobytes()))
-            if isinstance(obj, h5py.Dataset):
-                data = obj[()]
-                if obj.dtype.kind == "O":
-                    for x in data:
-                        h.update(np.asarray(x).tobytes())
-                else:
-                    h.update(np.ascontiguousarray(data).tobytes())
-        visit("/", f)
-        f.visititems(visit)
-    return h.hexdigest()
-
-
 @pytest.fixture(scope="module")
 def demo_files(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("demos")
@@ -365,11 +345,20 @@ def test_env_renders_stereo_images_that_differ():
     assert L.min() < 40  # the black ring is visible against the floor
 
 
-def test_drift_moves_the_robot_rcm_off_the_port(env):
+@pytest.mark.parametrize("rig", ["ideal", "paper"])
+def test_drift_moves_the_robot_rcm_off_the_port(rig):
+    from rcmact_cli.sim.rig import rig_profile
+
+    env = EyeSimEnv(EnvConfig(render=False, rig=rig_profile(rig)))
     env.reset([8, 8], drift=True)
     hold = env.qpos_robot()
     errs = [env.step(hold, render=False)[1].rcm_error_mm for _ in range(300)]
-    assert errs[-1] > 1e-3 and not np.allclose(env.R, env.R0)
+    assert errs[-1] > 1e-3
+    if rig == "ideal":  # a random walk of the whole transform
+        assert not np.allclose(env.R, env.R0)
+    else:  # a creep: constant velocity, no rotation
+        assert np.allclose(env.R, env.R0) and np.linalg.norm(env.drift_rate) > 0
+        assert np.allclose(env.d - env.d0, env.drift_rate * env.t)
     env.reset([8, 8], drift=False)
     assert max(env.step(hold, render=False)[1].rcm_error_mm for _ in range(30)) < 1e-6
 

@@ -64,6 +64,10 @@ FRAMES = "frames"
 FID_IDS = "fiducials/ids"
 FID_P = "fiducials/p"
 FID_T = "fiducials/t_ns"
+# Optional: touches made after the calibration and held out of it (the hold-out residual).
+FID_CHECK_IDS = "fiducials/check_ids"
+FID_CHECK_P = "fiducials/check_p"
+FID_CHECK_T = "fiducials/check_t_ns"
 PHANTOM_REF = "phantom/fiducials_ref"
 Q_DIM = 5
 Q_LABELS = ("x", "y", "z", "theta", "gripper")  # mm, mm, mm, rad, 0 open .. 1 closed

@@ -20,11 +20,15 @@ from rcmact_cli.core.config import doc
 from rcmact_cli.core.geometry import random_rotation, so3_exp, so3_log
 from rcmact_cli.sim import scene as S
 from rcmact_cli.sim.controller import ControllerLimits, RcmController, rcm_fk
+from rcmact_cli.sim.expert import min_jerk_path
 from rcmact_cli.sim.grasp import GraspCheck, GraspRules, check_closure, quat_to_mat
+from rcmact_cli.sim.rig import PAPER, RigProfile
 
 HOME_C0 = np.array([-1.0, 0.0, 3.0])  # tip rest point in C0 between phases (mm)
 EPOCH_NS = 1_700_000_000_000_000_000  # recordings start near this wall-clock time
 PHANTOM_STIFFNESS = 50.0  # mN/mm, contact force model of the phantom surfaces
+MANUFACTURING_SEED = 20240  # the simulated phantom's own dimple errors: one draw, fixed
+CHECK_FIDUCIAL = 3  # the fiducial touched again after the calibration (the held-out touch)
 
 
 @dataclass(frozen=True)
@@ -37,15 +41,9 @@ class EnvConfig:
     control_hz: float = doc(60.0, "Control and proprioception rate (Hz).")
     substeps: int = doc(12, "Physics steps per control period (dt = 1 / (control_hz * substeps)).")
     camera_hz: float = doc(30.0, "Camera frame rate (Hz).")
-    camera_jitter_ms: float = doc(1.5, "Std of each camera's timestamp jitter (ms).")
-    camera_drop_prob: float = doc(0.01, "Probability that a camera drops a frame.")
-    proprio_jitter_ms: float = doc(0.8, "Std of proprioception timestamp jitter (ms).")
-    rcm_translation_mm: float = doc(1.0, "Scale of the random per-episode robot/eye translation (mm).")
-    rcm_rotation_deg: float = doc(3.0, "Largest random per-episode robot/eye rotation (deg).")
-    drift_mm_per_sqrt_s: float = doc(0.06, "Random-walk scale of mid-episode RCM drift (mm/sqrt(s)).")
-    drift_deg_per_sqrt_s: float = doc(0.1, "Random-walk scale of the drift's rotation (deg/sqrt(s)).")
     ring_min_gap_mm: float = doc(0.8, "Least clearance between the rings' outer edges at reset (mm).")
     geometry: S.PhantomGeometry = field(default_factory=S.PhantomGeometry)
+    rig: RigProfile = field(default_factory=lambda: PAPER)
     limits: ControllerLimits = field(default_factory=ControllerLimits)
     rules: GraspRules = field(default_factory=GraspRules)
 
@@ -58,8 +56,6 @@ class EnvConfig:
         for name in ("control_hz", "camera_hz"):
             if getattr(self, name) <= 0:
                 raise ConfigError(name, getattr(self, name), "must be positive")
-        if not 0 <= self.camera_drop_prob < 1:
-            raise ConfigError("camera_drop_prob", self.camera_drop_prob, "must be in [0, 1)")
 
 
 @dataclass
@@ -99,6 +95,10 @@ class EyeSimEnv:
         self.mj = mujoco
         self.config = cfg = config or EnvConfig()
         self.g = cfg.geometry
+        self.rig = cfg.rig
+        # Each dimple's offset from its design position (fixed for the phantom, in C0).
+        self.fiducial_errors = {i: np.random.default_rng([MANUFACTURING_SEED, i]).normal(size=3)
+                                * self.rig.fiducial_manufacturing_mm for i in self.g.fiducials()}
         self.dt_ctrl = 1.0 / cfg.control_hz
         xml = S.build_mjcf(self.g, cfg.image_width, cfg.image_height, self.dt_ctrl / cfg.substeps)
         self.model = m = mujoco.MjModel.from_xml_string(xml)
@@ -131,9 +131,12 @@ class EyeSimEnv:
                         "black": (b, float(rng.uniform(0, 2 * np.pi)))}
 
     def sample_offset(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """A random robot/eye transform: rotation up to rcm_rotation_deg, |d| ~ rcm_translation_mm."""
-        c = self.config
-        R = random_rotation(rng, c.rcm_rotation_deg)
+        """A random robot/eye transform as the rig profile draws it (rotation, |d| ~ rcm_translation_mm)."""
+        c = self.rig
+        if c.rcm_rotation_gaussian:
+            R = so3_exp(rng.normal(size=3) * np.radians(c.rcm_rotation_deg))
+        else:
+            R = random_rotation(rng, c.rcm_rotation_deg)
         v = rng.normal(size=3)
         d = v / np.linalg.norm(v) * c.rcm_translation_mm * rng.uniform(0.5, 1.0)
         return R, d
@@ -176,11 +179,22 @@ class EyeSimEnv:
         self.events: list[dict[str, Any]] = []
         self.max_lift = 0.0
         self.fiducials_measured: dict[int, tuple[np.ndarray, int]] = {}
+        self.fiducial_checks: dict[int, tuple[np.ndarray, int]] = {}
         self.motion_scale = 1 / 30  # set by whoever drives the episode through a hand device
         self.model.body_gravcomp[[self._ring_body[r] for r in S.RINGS]] = 1e-12
         self._cam_next = {c: float(rng.uniform(0, 1 / cfg.camera_hz)) for c in self.g.cameras}
+        if self.rig.cameras_triggered:  # one trigger: both cameras expose at the same instants
+            self._cam_next = dict.fromkeys(self.g.cameras, self._cam_next[self.g.cameras[0]])
         self._cam_k = {c: 0 for c in self.g.cameras}
         self._latest: dict[str, np.ndarray] = {}
+        self._pending: dict[str, list[tuple[float, np.ndarray]]] = {c: [] for c in self.g.cameras}
+        self._dropping = dict.fromkeys(self.g.cameras, False)
+        # The rig's per-episode draws have a stream of their own (spawning does not advance
+        # `rng`), so they leave the scene and every other draw where the ideal rig has them.
+        rr = self._rig_rng = rng.spawn(1)[0]
+        self.timing = self._sample_timing(rr)
+        self.drift_rate = (self._sample_creep(rr) if drift and self.rig.drift_model == "creep"
+                           else np.zeros(3))
         mj.mj_forward(m, d_)
         # Let the rings settle onto the floor before anything is observed.
         for _ in range(int(0.3 * cfg.control_hz)):
@@ -189,6 +203,21 @@ class EyeSimEnv:
         self._update_rest()
         mj.mj_forward(m, d_)
         return self._observe(render_all=True)
+
+    def _sample_timing(self, rng: np.random.Generator) -> dict[str, Any]:
+        """Per-episode stamp offsets (ms): each camera's capture-to-stamp latency and the camera
+        computer's clock offset from the robot computer's."""
+        r = self.rig
+        lat = {c: float(max(0.0, r.camera_latency_ms + rng.normal() * r.camera_latency_sd_ms))
+               for c in self.g.cameras}
+        return {"latency_ms": lat, "clock_offset_ms": float(rng.normal() * r.clock_offset_sd_ms)}
+
+    def _sample_creep(self, rng: np.random.Generator) -> np.ndarray:
+        """A trial's creep velocity (mm/s, robot frame): exponential size over the reference time,
+        uniformly random direction."""
+        r = self.rig
+        u = rng.normal(size=3)
+        return u / np.linalg.norm(u) * rng.exponential(r.drift_creep_mean_mm) / r.drift_creep_ref_s
 
     # --- frames ----------------------------------------------------------------------
     def to_robot(self, p: np.ndarray) -> np.ndarray:
@@ -299,7 +328,12 @@ class EyeSimEnv:
                         self.data.qvel[self._ring_v[r]:self._ring_v[r] + 6] = 0.0
 
     def _advance_drift(self) -> None:
-        c, rng, dt = self.config, self.rng, self.dt_ctrl
+        c, rng, dt = self.rig, self.rng, self.dt_ctrl
+        if c.drift_model == "creep":
+            self._drift_t = self._drift_t + self.drift_rate * dt
+            self.d = self.d0 + self._drift_t
+            self._place_rcm()
+            return
         self._drift_t = self._drift_t + rng.normal(size=3) * c.drift_mm_per_sqrt_s * np.sqrt(dt)
         self._drift_w = self._drift_w + rng.normal(size=3) * np.radians(c.drift_deg_per_sqrt_s) * np.sqrt(dt)
         self.R = so3_exp(self._drift_w) @ self.R0
@@ -435,30 +469,54 @@ class EyeSimEnv:
         return np.concatenate([self.to_robot(tip), [self._joints[3], grip]])
 
     def _observe(self, render_all: bool, render: bool = True) -> Observation:
-        cfg = self.config
-        jit = int(self.rng.normal() * cfg.proprio_jitter_ms * 1e6)
+        cfg, rig = self.config, self.rig
+        jit = int(self.rng.normal() * rig.proprio_jitter_ms * 1e6)
         t_ns = self.t0_ns + int(round(self.t * 1e9)) + jit
         new: dict[str, tuple[int, np.ndarray]] = {}
         if render and cfg.render:
             for cam in self.g.cameras:
                 if render_all or self.t >= self._cam_next[cam]:
-                    t_cap = self._cam_next[cam]
-                    self._cam_k[cam] += 1
-                    self._cam_next[cam] = t_cap + 1.0 / cfg.camera_hz
-                    if render_all:
-                        self._latest[cam] = self._render(cam)
-                        continue
-                    if self.rng.random() < cfg.camera_drop_prob:
-                        continue  # dropped frame: the stream has a gap
-                    img = self._render(cam)
-                    self._latest[cam] = img
-                    cj = int(self.rng.normal() * cfg.camera_jitter_ms * 1e6)
-                    new[cam] = (self.t0_ns + int(round(t_cap * 1e9)) + cj, img)
+                    self._capture(cam, render_all, new)
+                # A frame reaches the policy once its latency has passed.
+                pend = self._pending[cam]
+                while pend and pend[0][0] <= self.t:
+                    self._latest[cam] = pend.pop(0)[1]
         else:
             for cam in self.g.cameras:  # cameras keep running while nobody records them
                 while self.t >= self._cam_next[cam]:
                     self._cam_next[cam] += 1.0 / cfg.camera_hz
         return Observation(self.t, t_ns, self.qpos_robot(), dict(self._latest), new)
+
+    def _capture(self, cam: str, render_all: bool, new: dict[str, tuple[int, np.ndarray]]) -> None:
+        """Expose `cam` now: render it, and unless the frame is dropped, stamp it into `new`."""
+        t_cap = self._cam_next[cam]
+        self._cam_k[cam] += 1
+        self._cam_next[cam] = t_cap + 1.0 / self.config.camera_hz
+        if render_all:
+            self._latest[cam] = self._render(cam)
+            return
+        if self._dropped(cam):
+            return  # dropped frame: the stream has a gap
+        img = self._render(cam)
+        lat = self.timing["latency_ms"][cam]
+        self._pending[cam].append((t_cap + lat / 1000.0, img))
+        cj = int(self.rng.normal() * self.rig.camera_jitter_ms * 1e6)
+        # Stamped on the camera computer's clock, latency after the exposure.
+        shift = int(round((lat + self.timing["clock_offset_ms"]) * 1e6))
+        new[cam] = (self.t0_ns + int(round(t_cap * 1e9)) + cj + shift, img)
+
+    def _dropped(self, cam: str) -> bool:
+        """Whether this frame of `cam` is lost: independent drops, or runs of drops (a two-state
+        chain whose dropped state lasts camera_drop_burst frames on average)."""
+        r = self.rig
+        if r.camera_drop_burst <= 1:
+            return bool(self.rng.random() < r.camera_drop_prob)
+        if self._dropping[cam]:
+            self._dropping[cam] = bool(self._rig_rng.random() < 1.0 - 1.0 / r.camera_drop_burst)
+        else:  # entry rate that makes the stationary dropped fraction camera_drop_prob
+            p_in = r.camera_drop_prob / (r.camera_drop_burst * (1.0 - r.camera_drop_prob))
+            self._dropping[cam] = bool(self._rig_rng.random() < p_in)
+        return self._dropping[cam]
 
     def _render(self, cam: str) -> np.ndarray:
         if self._renderer is None:
@@ -486,36 +544,68 @@ class EyeSimEnv:
                             self.grasp is not None, self.max_lift)
 
     # --- the scripted episode-start calibration --------------------------------------
-    def touch_fiducials(self, rng: np.random.Generator, noise_mm: float = 0.01,
+    def touch_fiducials(self, rng: np.random.Generator, noise_mm: float | None = None,
                         speed: float = 1.0) -> dict[int, tuple[np.ndarray, int]]:
         """Touch each fiducial under the RCM and return {id: (p robot frame (3,), t_ns)}.
 
         The same motion the expert makes: approach 1 mm off the wall along the inward
         normal, touch, dwell, back off, then return home. The measured point is the
-        tip's forward kinematics plus N(0, noise_mm) per axis (touch repeatability).
+        tip's forward kinematics plus N(0, noise_mm) per axis (the rig's
+        fiducial_noise_mm by default), plus the rig's touch errors (`touch_error`). With
+        the rig's check_touch, fiducial CHECK_FIDUCIAL is touched once more after the
+        three: `self.fiducial_checks` (held out of the calibration).
         """
-        from rcmact_cli.sim.expert import min_jerk_path
-
+        noise_mm = self.rig.fiducial_noise_mm if noise_mm is None else noise_mm
         out: dict[int, tuple[np.ndarray, int]] = {}
         theta = float(self.ctrl.cmd[3])
-        for fid, p in self.g.fiducials().items():
-            inward = self.g.eye_centre - p
-            inward /= np.linalg.norm(inward)
-            a = p + 1.0 * inward
-            cur = self.to_c0(self.ctrl.cmd[:3])
-            self._follow(min_jerk_path([cur, a], [2.0 / speed], self.dt_ctrl), theta)
-            self._follow(min_jerk_path([a, p], [0.8 / speed], self.dt_ctrl), theta)
-            self._follow(min_jerk_path([p, p], [0.2], self.dt_ctrl), theta)
-            meas = self.qpos_robot()[:3] + rng.normal(size=3) * noise_mm
-            t_ns = self.t0_ns + int(round(self.t * 1e9))
-            self._follow(min_jerk_path([p, p], [0.2], self.dt_ctrl), theta)
-            self._follow(min_jerk_path([p, a], [0.6 / speed], self.dt_ctrl), theta)
-            out[fid] = (meas, t_ns)
+        fids = self.g.fiducials()
+        for fid, p in fids.items():
+            out[fid] = self._touch(fid, p, rng, noise_mm, speed, theta)
+        self.fiducial_checks = {}
+        if self.rig.check_touch:
+            fid = CHECK_FIDUCIAL
+            self.fiducial_checks[fid] = self._touch(fid, fids[fid], rng, noise_mm, speed, theta)
         cur = self.to_c0(self.ctrl.cmd[:3])
         self._follow(min_jerk_path([cur, HOME_C0], [2.0 / speed], self.dt_ctrl), theta)
         self._follow(min_jerk_path([HOME_C0, HOME_C0], [0.3], self.dt_ctrl), theta)
         self.fiducials_measured = out
         return out
+
+    def _touch(self, fid: int, p: np.ndarray, rng: np.random.Generator, noise_mm: float,
+               speed: float, theta: float) -> tuple[np.ndarray, int]:
+        """One touch of the dimple at p (C0): the measured point (robot frame) and its stamp."""
+        inward = self.g.eye_centre - p
+        inward /= np.linalg.norm(inward)
+        a = p + 1.0 * inward
+        cur = self.to_c0(self.ctrl.cmd[:3])
+        self._follow(min_jerk_path([cur, a], [2.0 / speed], self.dt_ctrl), theta)
+        self._follow(min_jerk_path([a, p], [0.8 / speed], self.dt_ctrl), theta)
+        self._follow(min_jerk_path([p, p], [0.2], self.dt_ctrl), theta)
+        meas = self.qpos_robot()[:3] + rng.normal(size=3) * noise_mm
+        r = self.rig
+        if r.touch_lateral_mm or r.touch_compliance_mm or r.fiducial_manufacturing_mm:
+            meas = meas + self.R @ self.touch_error(fid, p, rng)
+        t_ns = self.t0_ns + int(round(self.t * 1e9))
+        self._follow(min_jerk_path([p, p], [0.2], self.dt_ctrl), theta)
+        self._follow(min_jerk_path([p, a], [0.6 / speed], self.dt_ctrl), theta)
+        return meas, t_ns
+
+    def touch_error(self, fid: int, p: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Where a touch of dimple `fid` (design position p, C0) reads off the design point (C0 mm).
+
+        The dimple's manufacturing offset (fixed), plus where the teleoperated tip ends up in
+        it, N(0, touch_lateral_mm) along the two tangent directions of the wall, plus how far
+        it presses into the compliant wall, |N(0, touch_compliance_mm)| outward.
+        """
+        r = self.rig
+        n = p - self.g.eye_centre
+        n /= np.linalg.norm(n)  # outward wall normal
+        t1 = np.cross(n, [0.0, 0.0, 1.0])
+        t1 /= np.linalg.norm(t1)
+        t2 = np.cross(n, t1)
+        a, b, c = rng.normal(size=3)
+        return (self.fiducial_errors[fid] + r.touch_lateral_mm * (a * t1 + b * t2)
+                + r.touch_compliance_mm * abs(c) * n)
 
     def _follow(self, path, theta: float) -> None:
         for p in path:

@@ -35,7 +35,6 @@ class ExpertConfig:
     hover_height_mm: float = doc(2.5, "Tip height for approach, lift and carry (mm above the floor).")
     grasp_clearance_mm: float = doc(0.15, "Tip height above the wire centre at the grasp (mm); mid-window of the pad-length rule, pads clear of the floor.")
     release_height_mm: float = doc(0.1, "Tip height above the grasp height at release; the ring is set down on the floor first (mm).")
-    fiducial_noise_mm: float = doc(0.01, "Std of the fiducial touch measurement per axis (mm).")
     dart_noise_mm: float = doc(0.0, "DART (Laskey et al. 2017): std of a smooth random offset added to the "
                                     "executed tip position, not to the recorded action, so the demos show "
                                     "the expert correcting from off-plan states; faded out before the "
@@ -164,7 +163,7 @@ def run_expert_episode(env, seed, cfg: ExpertConfig | None = None, recorder=None
     rng = np.random.default_rng(seed)
     env.reset(rng, rcm_offset=rcm_offset, drift=drift)
     env.motion_scale = float(rng.uniform(cfg.motion_scale_min, cfg.motion_scale_max))
-    fids = env.touch_fiducials(rng, cfg.fiducial_noise_mm)
+    fids = env.touch_fiducials(rng)  # with the rig's touch errors
     traj_c0, plan = plan_task(env, rng, cfg)
     # The surgeon steers by what they see; the instrument moves in the robot frame of the
     # episode's start (drift, when on, is not compensated).

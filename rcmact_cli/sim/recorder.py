@@ -113,6 +113,11 @@ class Recorder:
             _ds(f, F.FID_IDS, np.asarray(ids, np.int64))
             _ds(f, F.FID_P, np.asarray([self.fiducials[i][0] for i in ids], np.float64))
             _ds(f, F.FID_T, np.asarray([self.fiducials[i][1] for i in ids], np.int64))
+            if env.fiducial_checks:
+                cids = sorted(env.fiducial_checks)
+                _ds(f, F.FID_CHECK_IDS, np.asarray(cids, np.int64))
+                _ds(f, F.FID_CHECK_P, np.asarray([env.fiducial_checks[i][0] for i in cids], np.float64))
+                _ds(f, F.FID_CHECK_T, np.asarray([env.fiducial_checks[i][1] for i in cids], np.int64))
             ref = g.fiducials()
             _ds(f, F.PHANTOM_REF, np.asarray([ref[i] for i in ids], np.float64))
             f[F.PHANTOM].attrs["phantom_id"] = F.phantom_id(phantom_geometry_dict(g))
@@ -138,6 +143,13 @@ class Recorder:
         tr.attrs["R0"] = env.R0
         tr.attrs["d0"] = env.d0
         tr.attrs["drift"] = bool(env.drift)
+        if env.drift:  # how far the retina centre moved in the robot frame over the recording
+            d = np.asarray(T["d"], np.float64)
+            tr.attrs["drift_mm"] = float(np.linalg.norm(d - d[0], axis=1).max()) if len(d) else 0.0
+            tr.attrs["drift_rate_mm_s"] = np.asarray(env.drift_rate, np.float64)
+        if env.rig.name != "ideal":  # the ideal rig's files stay those of the original simulator
+            tr.attrs["rig"] = json.dumps(env.rig.to_dict(), sort_keys=True)
+            tr.attrs["timing"] = json.dumps(env.timing, sort_keys=True)
         tr.attrs["outcome"] = json.dumps(to_jsonable(outcome), sort_keys=True)
         tr.attrs["events"] = json.dumps(to_jsonable(env.events), sort_keys=True)
         for k, v in extra.items():

@@ -61,7 +61,14 @@ class CalibrateResult:
     reference: str  # where C0 came from
     note: str  # what the chosen fiducial count can identify
     episodes: list[dict] = field(default_factory=list)
+    holdout: dict = field(default_factory=dict)  # fiducial count -> hold-out residual statistics
 
+
+# Table II / Fig. 3b: hold-out residual median and 95th percentile (px) for 1, 2, 3 fiducials;
+# the 95th percentile of 3 is "~20.7 % of the marker baseline", which puts the baseline at
+# 82.4 / 0.207 = 398 px and makes every row a fraction of it (docs/pipeline.md).
+PAPER_HOLDOUT_PX = {1: (138.6, 271.4), 2: (76.3, 154.9), 3: (41.7, 82.4)}
+PAPER_BASELINE_PX = 82.4 / 0.207
 
 NOTES = {
     1: "1 fiducial: translation only; rotation assumed equal to the reference (identity)",
@@ -121,6 +128,74 @@ def calibrate_points(ref: dict[int, np.ndarray], meas: dict[int, np.ndarray], n:
     return out
 
 
+def holdout_residual(ref: dict[int, np.ndarray], meas: dict[int, np.ndarray],
+                     checks: dict[int, np.ndarray]) -> Optional[dict]:
+    """The hold-out residual of one episode for 1, 2 and 3 fiducials (docs/pipeline.md).
+
+    The held-out fiducial h is the one touched again after the calibration (`checks`), else
+    the last shared id. The transform is fitted from the first N shared ids with the model
+    `--fiducials N` uses, and the residual is the distance between where it puts h's
+    reference point and a touch of h not in the fit: the check touch, or, without one, h's
+    calibration touch (then N = 3 has no held-out touch and is left out). Fractions are of
+    the marker baseline, the mean distance between the reference fiducials.
+    """
+    ids = sorted(set(ref) & set(meas))
+    if len(ids) < 3:
+        return None
+    ids = ids[:3]
+    held = next((i for i in sorted(checks) if i in ids), None)
+    h = ids[-1] if held is None else held
+    m_h = meas[h] if held is None else checks[held]
+    x = np.stack([ref[i] for i in ids])
+    baseline = float(np.mean([np.linalg.norm(x[i] - x[j]) for i in range(3) for j in range(i + 1, 3)]))
+    out = {"fiducial": h, "held_out_touch": "check" if held is not None else "calibration",
+           "baseline_mm": baseline, "residual_mm": {}, "fraction": {}}
+    for n in (1, 2, 3):
+        used = ids[:n]
+        if held is None and h in used:
+            continue
+        try:
+            R, d = G.fit_rigid(x[:n], np.stack([meas[i] for i in used]))
+        except GeometryError:
+            continue
+        r = float(np.linalg.norm(G.apply(R, d, ref[h]) - m_h))
+        out["residual_mm"][str(n)] = r
+        out["fraction"][str(n)] = r / baseline
+    return out
+
+
+def holdout_summary(episodes: list[dict], exclude: Optional[str] = None) -> dict:
+    """Median and 95th percentile of the hold-out residual per fiducial count over frames: each
+    episode counts once per synced row, as the paper's statistic runs over frames; the
+    reference episode (`exclude`) is left out. With the paper's rows beside them."""
+    rows = {}
+    for n in ("1", "2", "3"):
+        frac, mm, w = [], [], []
+        for e in episodes:
+            h = e.get("holdout")
+            if e["episode_id"] == exclude or not h or n not in h["fraction"]:
+                continue
+            frac.append(h["fraction"][n])
+            mm.append(h["residual_mm"][n])
+            w.append(e["rows"])
+        paper = PAPER_HOLDOUT_PX[int(n)]
+        row = {"episodes": len(frac), "frames": int(sum(w)),
+               "paper_median": paper[0] / PAPER_BASELINE_PX, "paper_p95": paper[1] / PAPER_BASELINE_PX}
+        if frac:
+            f_rep, mm_rep = np.repeat(frac, w), np.repeat(mm, w)
+            row.update(median=float(np.median(f_rep)), p95=float(np.percentile(f_rep, 95)),
+                       median_mm=float(np.median(mm_rep)), p95_mm=float(np.percentile(mm_rep, 95)))
+        rows[n] = row
+    return rows
+
+
+def load_checks(f) -> dict[int, np.ndarray]:
+    """The touches held out of the calibration (/fiducials/check_*), if the file has them."""
+    if F.FID_CHECK_IDS not in f:
+        return {}
+    return {int(i): p for i, p in zip(f[F.FID_CHECK_IDS][()], f[F.FID_CHECK_P][()])}
+
+
 def _truth_error(f, R: np.ndarray, d: np.ndarray) -> Optional[dict]:
     """Recovered vs true episode-start transform, where the simulator recorded the truth."""
     attrs = f[F.TRUTH].attrs if F.TRUTH in f else {}
@@ -139,6 +214,7 @@ def calibrate_episode(src: Path, dst: Path, ref: dict, ref_source: str, cfg: Cal
     with F.open_h5(src, [F.SYNCED_FORMAT]) as f:
         fit = calibrate_points(ref, load_fiducials(f, src), cfg.fiducials, src)
         R, d = fit["R"], fit["d"]
+        holdout = holdout_residual(ref, load_fiducials(f, src), load_checks(f))
         qpos, action = f[F.S_QPOS][()], f[F.S_ACTION][()]
         with F.create_h5(dst) as g:
             for k, v in f.attrs.items():
@@ -164,6 +240,8 @@ def calibrate_episode(src: Path, dst: Path, ref: dict, ref_source: str, cfg: Cal
             c.attrs["n_fiducials"] = cfg.fiducials
             c.attrs["note"] = NOTES[cfg.fiducials]
             c.attrs["fre_rms_mm"] = fit["fre_rms_mm"]
+            if holdout:
+                c.attrs["holdout"] = json.dumps(holdout, sort_keys=True)
             truth = _truth_error(f, R, d)
             if truth:
                 c.attrs["truth_error"] = json.dumps(truth)
@@ -174,7 +252,7 @@ def calibrate_episode(src: Path, dst: Path, ref: dict, ref_source: str, cfg: Cal
                 "offset_mm": fit["offset_mm"], "offset_deg": fit["offset_deg"],
                 "fre_rms_mm": fit["fre_rms_mm"], "loo_mm": fit["loo_mm"],
                 "distance_mismatch_mm": fit["distance_mismatch_mm"], "R": R, "d": d,
-                "truth_error": truth}
+                "truth_error": truth, "holdout": holdout, "rows": int(len(qpos))}
 
 
 def run(cfg: CalibrateConfig, progress: Optional[ProgressFn] = None) -> CalibrateResult:
@@ -194,6 +272,8 @@ def run(cfg: CalibrateConfig, progress: Optional[ProgressFn] = None) -> Calibrat
         result.episodes.append(calibrate_episode(p, cfg.out / p.name, ref, ref_source, cfg,
                                                  config_json))
     progress("calibrate", len(files), len(files))
+    ref_episode = ref_source[len("episode "):] if ref_source.startswith("episode ") else None
+    result.holdout = holdout_summary(result.episodes, exclude=ref_episode)
     ph = cfg.episodes / PHANTOM_FILE
     if ph.is_file():
         with F.atomic_path(cfg.out / PHANTOM_FILE) as tmp:
@@ -201,5 +281,5 @@ def run(cfg: CalibrateConfig, progress: Optional[ProgressFn] = None) -> Calibrat
     F.write_json(cfg.out / SUMMARY, {F.A_FORMAT: "rcmact-calibration", F.A_VERSION: F.FORMAT_VERSION,
                                      F.A_STAGE: STAGE, F.A_CONFIG: config_json, "note": result.note,
                                      "reference_fiducials": {str(k): v for k, v in ref.items()},
-                                     "episodes": result.episodes})
+                                     "holdout": result.holdout, "episodes": result.episodes})
     return result

@@ -29,6 +29,7 @@ from rcmact_cli.core.config import ProgressFn, apply_overrides, doc, progress_or
 from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.core.images import decode, encode_jpeg
 from rcmact_cli.policy.runtime import RUNTIMES, RuntimeConfig
+from rcmact_cli.sim.rig import rig_profile
 
 STAGE = "rollout"
 INDEX = "rollouts.json"
@@ -40,13 +41,15 @@ class RolloutConfig:
     trials: int = doc(20, help="Closed-loop trials (paper: 20).")
     seed: int = doc(1000, help="Seed of the first trial's scene; trial i uses the seed pair (seed, i).")
     workers: int = doc(1, help="Trials run in parallel processes.")
-    drift: bool = doc(False, help="Mid-episode RCM drift (stress trials).")
+    rig: str = doc("paper", help="Rig profile the trials run on: 'paper' or 'ideal' (docs/simulator.md).")
+    drift: Optional[bool] = doc(None, help="Mid-episode RCM drift (default: the rig's; on for 'paper').")
     time_limit_s: float = doc(25.0, help="Trial time limit after calibration (s).")
     runtime: RuntimeConfig = doc(RUNTIMES["rcmact"], help="How the policy is deployed: a preset of "
                                  "policy/runtime.py RUNTIMES (paper, rcmact) with overrides.")
     fiducials: Optional[int] = doc(None, help="Fiducials used at calibration (default: as the "
                                               "run's training episodes were calibrated).")
-    fiducial_noise_mm: float = doc(0.01, help="Std of each fiducial touch measurement per axis (mm).")
+    fiducial_noise_mm: Optional[float] = doc(None, help="Std of each fiducial touch's kinematic reading per "
+                                                       "axis (mm; default: the rig's).")
     image_size: Optional[tuple[int, int]] = doc(None, help="Rendered WxH (default: the simulator's).")
     video: bool = doc(False, help="Also write an MP4 of the stereo views per trial.")
     jpeg_quality: int = doc(90, help="The rig's camera JPEG quality; live frames pass through it so "
@@ -57,6 +60,11 @@ class RolloutConfig:
                                           "that server (policy, buffer and calibration there) instead of "
                                           "loading the policy in this process.")
 
+    @property
+    def drift_on(self) -> bool:
+        """Whether trials drift: as given, else the rig's deployment default."""
+        return rig_profile(self.rig).drift_in_deployment if self.drift is None else bool(self.drift)
+
     def __post_init__(self):
         if self.trials < 1:
             raise ConfigError("trials", self.trials, "need at least one trial")
@@ -66,6 +74,7 @@ class RolloutConfig:
             raise ConfigError("time_limit_s", self.time_limit_s, "must be positive")
         if self.checkpoint not in CHECKPOINTS:
             raise ConfigError("checkpoint", self.checkpoint, f"use one of {', '.join(CHECKPOINTS)}")
+        rig_profile(self.rig)  # the name must be known
         if self.fiducials not in (None, 1, 2, 3):
             raise ConfigError("fiducials", self.fiducials, "use 1, 2 or 3 fiducials")
 
@@ -172,15 +181,16 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
                            "reason": None, "outcome": {"success": False}}
     stack = contextlib.ExitStack()
     try:
-        env_cfg = EnvConfig() if cfg.image_size is None else EnvConfig(
-            image_width=cfg.image_size[0], image_height=cfg.image_size[1])
+        rig = rig_profile(cfg.rig)
+        env_cfg = EnvConfig(rig=rig) if cfg.image_size is None else EnvConfig(
+            image_width=cfg.image_size[0], image_height=cfg.image_size[1], rig=rig)
         env = EyeSimEnv(env_cfg)
         if cfg.server:  # the policy, its buffer and the episode's calibration live in `rcmact serve`
             policy = stack.enter_context(PolicyClient(cfg.server))
         else:
             policy = Policy.load(run_info["checkpoint"], cfg.runtime)
         rng = np.random.default_rng(seed)
-        env.reset(rng, drift=cfg.drift)
+        env.reset(rng, drift=cfg.drift_on)
         fids = env.touch_fiducials(rng, cfg.fiducial_noise_mm)
         touches = {i: p for i, (p, _) in fids.items()}
         if cfg.server:
@@ -311,7 +321,7 @@ def run(cfg: RolloutConfig, progress: Optional[ProgressFn] = None) -> RolloutRes
     F.write_json(cfg.out / INDEX, {
         F.A_FORMAT: ROLLOUTS_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
         F.A_RCMACT_VERSION: F.Provenance("", "", {}, []).rcmact_version,
-        F.A_CONFIG: to_jsonable(replace(cfg, out=cfg.out)), "run": str(cfg.run),
+        F.A_CONFIG: to_jsonable(replace(cfg, out=cfg.out, drift=cfg.drift_on)), "run": str(cfg.run),
         "method": res.method, "checkpoint": run_info["checkpoint_record"], "runtime": cfg.runtime.label(),
         "phantom_id": phantom, "trials": rows})
     return res

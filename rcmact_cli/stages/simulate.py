@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Optional
 
 from rcmact_cli.core import formats as F
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default, to_jsonable
 from rcmact_cli.core.errors import ConfigError
+from rcmact_cli.sim.rig import rig_profile
 
 STAGE = "simulate demos"
 PHANTOM_FILE = "phantom.json"
@@ -35,9 +36,13 @@ class DemosConfig:
     encoding: str = doc("jpeg", "Frame storage: 'jpeg' (vlen bytes) or 'raw' (uint8 arrays).")
     jpeg_quality: int = doc(90, "JPEG quality (1-100).")
     camera_hz: float = doc(30.0, "Camera frame rate (Hz).")
-    rcm_translation_mm: float = doc(1.0, "Scale of the random per-episode robot/eye translation (mm).")
-    rcm_rotation_deg: float = doc(3.0, "Largest random per-episode robot/eye rotation (deg).")
-    drift: bool = doc(False, "Add slow mid-episode RCM drift (a random walk).")
+    rig: str = doc("paper", "Rig profile: 'paper' (calibration error, timing and drift as on the paper's "
+                            "rig) or 'ideal' (the original simulator's values); docs/simulator.md.")
+    rcm_translation_mm: Optional[float] = doc(None, "Scale of the random per-episode robot/eye translation "
+                                                    "(mm; default: the rig's).")
+    rcm_rotation_deg: Optional[float] = doc(None, "Size of the random per-episode robot/eye rotation (deg; "
+                                                  "default: the rig's).")
+    drift: bool = doc(False, "Add mid-episode RCM drift (the rig's drift model).")
     dart_noise_mm: float = doc(0.3, "DART noise: std of a smooth offset added to the executed tip position "
                                     "but not to the recorded action (mm; faded out at the grasp); 0 = off. "
                                     "0.3 is the recipe's (docs/results.md).")
@@ -60,9 +65,17 @@ class DemosConfig:
             raise ConfigError("camera_hz", self.camera_hz, "must be positive")
         if not 0 <= self.dart_noise_mm <= 1.0:
             raise ConfigError("dart_noise_mm", self.dart_noise_mm, "must be in 0..1 mm")
-        if self.rcm_translation_mm < 0 or self.rcm_rotation_deg < 0:
-            raise ConfigError("rcm_translation_mm", (self.rcm_translation_mm, self.rcm_rotation_deg),
-                              "offsets must be >= 0")
+        for name in ("rcm_translation_mm", "rcm_rotation_deg"):
+            if getattr(self, name) is not None and getattr(self, name) < 0:
+                raise ConfigError(name, getattr(self, name), "must be >= 0")
+        rig_profile(self.rig)  # the name must be known
+
+    @property
+    def rig_profile(self):
+        """The rig profile with this config's overrides applied."""
+        over = {k: getattr(self, k) for k in ("rcm_translation_mm", "rcm_rotation_deg")
+                if getattr(self, k) is not None}
+        return replace(rig_profile(self.rig), **over)
 
 
 @dataclass
@@ -77,8 +90,7 @@ def env_config(cfg: DemosConfig):
     from rcmact_cli.sim.env import EnvConfig
 
     return EnvConfig(image_width=cfg.image_width, image_height=cfg.image_height,
-                     camera_hz=cfg.camera_hz, rcm_translation_mm=cfg.rcm_translation_mm,
-                     rcm_rotation_deg=cfg.rcm_rotation_deg)
+                     camera_hz=cfg.camera_hz, rig=cfg.rig_profile)
 
 
 def episode_id(cfg: DemosConfig, index: int) -> str:

@@ -101,6 +101,43 @@ def percentiles_ms(err_ns: np.ndarray) -> dict[str, float]:
             "max": float(a.max())}
 
 
+def stream_timing(t: np.ndarray) -> dict[str, float]:
+    """One stream's clock as its stamps show it: rate and jitter from a line fitted to the stamps
+    against their sample numbers (missing samples counted), and its drops.
+
+    The sample numbers come from the line itself, fitted on a span that doubles each round:
+    a period estimated once would be off by enough, with jitter of a tenth of a period, to
+    slip whole samples over a long stream.
+    """
+    x = (t.astype(np.int64) - int(t[0])).astype(np.float64)
+    slope, icpt = float(np.median(np.diff(x))), 0.0
+    n = min(len(x), 16)
+    while True:
+        k = np.round((x - icpt) / slope)
+        slope, icpt = np.polyfit(k[:n], x[:n], 1) if n > 2 else (slope, icpt)
+        if n == len(x):
+            break
+        n = min(len(x), 2 * n)
+    k = np.round((x - icpt) / slope)
+    missing = np.diff(k) - 1
+    return {"rate_hz": 1e9 / slope, "jitter_ms": float(np.std(x - (icpt + slope * k)) / 1e6),
+            "dropped": int(missing.sum()), "longest_drop_run": int(missing.max()) if len(missing) else 0}
+
+
+def measured_offsets(tp: np.ndarray, tc: dict[str, np.ndarray]) -> dict:
+    """The measured inter-stream offsets (ms): left minus right stamp of each left frame and its
+    nearest right frame (the cameras' latency difference when they share a trigger; with
+    free-running cameras it also holds their phase), each camera's first stamp after the
+    first proprio stamp, and every stream's rate, jitter and drops."""
+    left, right = tc[F.CAMERAS[0]], tc[F.CAMERAS[1]]
+    dlr = (left - right[nearest_index(right, left)]) / 1e6
+    med = float(np.median(dlr))
+    return {"left_minus_right_ms": med,
+            "left_minus_right_p95_dev_ms": float(np.percentile(np.abs(dlr - med), 95)),
+            "camera_start_after_proprio_ms": {c: float((tc[c][0] - tp[0]) / 1e6) for c in F.CAMERAS},
+            "streams": {"proprio": stream_timing(tp), **{c: stream_timing(tc[c]) for c in F.CAMERAS}}}
+
+
 @dataclass
 class Plan:
     """Which source sample feeds each output row."""
@@ -249,6 +286,8 @@ def sync_episode(src_path: Path, dst_path: Path, cfg: SyncConfig, config_json: d
                 "source_frame_gaps": {c: stream_stats(f[F.camera_key(c, F.T_NS)][()]).gaps
                                       for c in F.CAMERAS},
                 "time_error_ms": {k: percentiles_ms(v) for k, v in plan.errors.items()},
+                "stream_offsets": measured_offsets(f[f"{F.PROPRIO}/{F.T_NS}"][()],
+                                                   {c: f[F.camera_key(c, F.T_NS)][()] for c in F.CAMERAS}),
                 "task_start_index": int(g.attrs[F.A_TASK_START]),
                 "image_size": list(sizes["left"]),
             }

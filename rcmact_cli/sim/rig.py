@@ -1,0 +1,109 @@
+"""Rig profiles: how far the simulated rig departs from an ideal one, in one frozen set of values.
+
+`IDEAL` keeps the simulator's original values (near-perfect calibration, gentle timing, no
+drift in deployment): files recorded with it are bit for bit what the simulator recorded
+before profiles existed. `PAPER` sets each property to what the paper reports or implies;
+the source of every value is beside it here and in docs/simulator.md ("Rig profiles").
+`simulate demos --rig NAME` and `simulate rollout --rig NAME` pick one (default: paper).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from rcmact_cli.core.config import doc
+from rcmact_cli.core.errors import ConfigError
+
+DRIFT_MODELS = ("walk", "creep")
+
+
+@dataclass(frozen=True)
+class RigProfile:
+    """Every rig property the simulator draws per episode (mm, deg, ms)."""
+
+    name: str = doc("paper", "Profile name, recorded with every file.")
+    # --- episode-start robot/eye transform (paper Sec. III-B, Fig. 3a) ---------------------
+    rcm_translation_mm: float = doc(1.0, "Scale of the per-episode robot/eye translation: random "
+                                         "direction, length 0.5-1 x this (mm).")
+    rcm_rotation_deg: float = doc(18.0, "Per-episode robot/eye rotation: with rcm_rotation_gaussian the "
+                                        "std of each rotation-vector component, else the largest angle "
+                                        "(uniform, random axis) (deg).")
+    rcm_rotation_gaussian: bool = doc(True, "Draw the rotation vector N(0, rcm_rotation_deg^2) per axis "
+                                            "instead of a uniform angle about a random axis.")
+    # --- fiducial touches (Sec. III-B; Fig. 3b and Table II fix their size) ------------------
+    fiducial_noise_mm: float = doc(0.01, "Std of the touch's kinematic reading per axis (mm): encoder "
+                                         "and forward-kinematics repeatability.")
+    touch_lateral_mm: float = doc(0.9, "Std, per axis of the wall's tangent plane, of where the "
+                                       "teleoperated tip ends up in the dimple (mm).")
+    touch_compliance_mm: float = doc(0.3, "Scale of how far the tip presses into the compliant wall: "
+                                          "|N(0, this)| along the wall's normal (mm).")
+    fiducial_manufacturing_mm: float = doc(0.15, "Std per axis of each dimple's offset from its design "
+                                                 "position, fixed for the phantom (mm); phantom.json "
+                                                 "keeps the design positions.")
+    check_touch: bool = doc(True, "After the three calibration touches, touch fiducial 3 again: the "
+                                  "held-out touch of the hold-out residual (/fiducials/check_*).")
+    # --- mid-episode drift of the robot/eye transform (Sec. IV-B) -----------------------------
+    drift_in_deployment: bool = doc(True, "Drift is on by default in closed-loop rollouts "
+                                          "(demonstrations stay drift-free unless asked).")
+    drift_model: str = doc("creep", "'walk': a random walk at drift_mm_per_sqrt_s / drift_deg_per_sqrt_s; "
+                                    "'creep': a constant-velocity translation, its size over "
+                                    "drift_creep_ref_s drawn per trial from an exponential distribution.")
+    drift_mm_per_sqrt_s: float = doc(0.06, "Random-walk scale of the drift's translation (mm/sqrt(s)).")
+    drift_deg_per_sqrt_s: float = doc(0.1, "Random-walk scale of the drift's rotation (deg/sqrt(s)).")
+    drift_creep_mean_mm: float = doc(0.105, "Mean creep over drift_creep_ref_s (mm): exp(-0.2/0.105) = 0.15, "
+                                            "3 of 20 trials beyond 0.2 mm.")
+    drift_creep_ref_s: float = doc(20.0, "Time over which the creep's drawn size is reached (s).")
+    # --- ROS-like timing (Table I's resampling) ---------------------------------------------
+    camera_jitter_ms: float = doc(2.0, "Std of each camera stamp's jitter (ms).")
+    camera_latency_ms: float = doc(40.0, "Mean capture-to-stamp latency of a camera (ms).")
+    camera_latency_sd_ms: float = doc(10.0, "Std of the latency between cameras and episodes; constant "
+                                            "within an episode (ms).")
+    camera_drop_prob: float = doc(0.03, "Fraction of camera frames dropped.")
+    camera_drop_burst: float = doc(3.0, "Mean length of a run of dropped frames (frames; 1 = "
+                                        "independent drops).")
+    cameras_triggered: bool = doc(True, "Both cameras expose at the same instants (one trigger); else "
+                                        "each runs on its own phase.")
+    proprio_jitter_ms: float = doc(2.0, "Std of the proprioception stamps' jitter (ms).")
+    clock_offset_sd_ms: float = doc(5.0, "Std of the camera computer's clock offset from the robot "
+                                         "computer's, per episode (ms).")
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, float) and v < 0:
+                raise ConfigError(f.name, v, "must be >= 0")
+        if self.drift_model not in DRIFT_MODELS:
+            raise ConfigError("drift_model", self.drift_model, f"use one of {', '.join(DRIFT_MODELS)}")
+        if not 0 <= self.camera_drop_prob < 1:
+            raise ConfigError("camera_drop_prob", self.camera_drop_prob, "must be in [0, 1)")
+        if self.camera_drop_burst < 1:
+            raise ConfigError("camera_drop_burst", self.camera_drop_burst, "must be >= 1 frame")
+        if self.drift_creep_ref_s <= 0:
+            raise ConfigError("drift_creep_ref_s", self.drift_creep_ref_s, "must be positive")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# The simulator's original values: kept so that earlier files and results stay reproducible.
+IDEAL = RigProfile(
+    name="ideal", rcm_translation_mm=1.0, rcm_rotation_deg=3.0, rcm_rotation_gaussian=False,
+    fiducial_noise_mm=0.01, touch_lateral_mm=0.0, touch_compliance_mm=0.0,
+    fiducial_manufacturing_mm=0.0, check_touch=False,
+    drift_in_deployment=False, drift_model="walk",
+    camera_jitter_ms=1.5, camera_latency_ms=0.0, camera_latency_sd_ms=0.0, camera_drop_prob=0.01,
+    camera_drop_burst=1.0, cameras_triggered=False, proprio_jitter_ms=0.8, clock_offset_sd_ms=0.0)
+
+# As on the paper's rig; the defaults above are these values.
+PAPER = RigProfile()
+
+RIGS = {r.name: r for r in (IDEAL, PAPER)}
+
+
+def rig_profile(name: str) -> RigProfile:
+    """The named profile ('paper' or 'ideal')."""
+    if name not in RIGS:
+        raise ConfigError("rig", name, f"use one of {', '.join(RIGS)}")
+    return RIGS[name]

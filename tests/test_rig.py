@@ -1,0 +1,177 @@
+"""Rig profiles: the ideal rig is the original simulator bit for bit; each property of the paper
+rig is measured from what the simulator records (docs/simulator.md, "Rig profiles")."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import h5py  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from typer.testing import CliRunner  # noqa: E402
+
+from rcmact_cli.core import formats as F  # noqa: E402
+from rcmact_cli.core.errors import ConfigError  # noqa: E402
+from rcmact_cli.sim.env import EnvConfig, EyeSimEnv  # noqa: E402
+from rcmact_cli.sim.rig import IDEAL, PAPER, RigProfile, rig_profile  # noqa: E402
+from rcmact_cli.stages import calibrate, ingest, sync  # noqa: E402
+from rcmact_cli.stages.simulate import DemosConfig, run  # noqa: E402
+from sim_helpers import digest  # noqa: E402
+
+# digest() of `simulate demos --episodes 1 --seed 3 --image-size 32x24 --camera-hz 10` as the
+# simulator recorded it before rig profiles existed (DART 0.3 mm; this machine's CPU and
+# llvmpipe: physics differs by ~1e-14 mm across CPUs, so regenerate it on another machine).
+ORIGINAL_EPISODE_SHA256 = "b108d08bed312cbe86ee41f7d94af440167000dcaff1ba08b51d76dda211f018"
+
+
+def _demos(out: Path, rig: str, n: int = 1, seed: int = 3) -> object:
+    return run(DemosConfig(out=out, episodes=n, seed=seed, image_width=32, image_height=24,
+                           camera_hz=10.0, rig=rig))
+
+
+def test_ideal_rig_reproduces_the_original_simulator_bit_for_bit(tmp_path):
+    res = _demos(tmp_path / "ideal", "ideal")
+    assert digest(Path(res.episodes[0]["path"])) == ORIGINAL_EPISODE_SHA256
+    with h5py.File(res.episodes[0]["path"]) as f:
+        assert F.read_provenance(f)["config"]["rig"] == "ideal" and F.FID_CHECK_IDS not in f
+    paper = _demos(tmp_path / "paper", "paper")
+    assert digest(Path(paper.episodes[0]["path"])) != ORIGINAL_EPISODE_SHA256
+
+
+def test_profiles_are_checked_and_named():
+    assert rig_profile("paper") is PAPER and rig_profile("ideal") is IDEAL
+    assert PAPER == RigProfile()  # the defaults are the paper's
+    with pytest.raises(ConfigError, match="--rig"):
+        rig_profile("lab")
+    with pytest.raises(ConfigError, match="--camera-drop-burst"):
+        dataclasses.replace(PAPER, camera_drop_burst=0.5)
+    with pytest.raises(ConfigError, match="--touch-lateral-mm"):
+        dataclasses.replace(PAPER, touch_lateral_mm=-1.0)
+    r = CliRunner().invoke(__import__("rcmact_cli.cli", fromlist=["app"]).app,
+                           ["simulate", "demos", "--rig", "lab", "--out", "x"])
+    assert r.exit_code == 2 and "--rig" in r.output
+
+
+def _touch_model(env: EyeSimEnv, rng: np.random.Generator) -> tuple[dict, dict]:
+    """An episode's calibration and check touches as env.touch_fiducials measures them, without
+    the motion (the tip reaches each dimple: test_sim): robot-frame design point + R touch_error
+    + the kinematic reading's noise."""
+    R, d = env.sample_offset(rng)
+    ref = env.g.fiducials()
+
+    def touch(k):
+        p = ref[k]
+        return R @ (p + env.touch_error(k, p, rng)) + d + rng.normal(size=3) * env.rig.fiducial_noise_mm
+
+    meas = {k: touch(k) for k in ref}
+    return meas, {3: touch(3)}
+
+
+def test_holdout_residual_per_fiducial_count_matches_table_ii():
+    """The hold-out residual as a fraction of the marker baseline over 1000 episodes, against
+    Table II (px / 398 px): 1 and 3 fiducials within 20 %; 2 fiducials is what the dimple layout
+    gives (docs/simulator.md: about 20 % / 35 % above the paper)."""
+    env = EyeSimEnv(EnvConfig(render=False))
+    ref = env.g.fiducials()
+    rng = np.random.default_rng(11)
+    eps = [{"episode_id": str(i), "rows": 600, "holdout": calibrate.holdout_residual(ref, *_touch_model(env, rng))}
+           for i in range(1000)]
+    rows = calibrate.holdout_summary(eps)
+    for n in ("1", "3"):
+        assert rows[n]["median"] == pytest.approx(rows[n]["paper_median"], rel=0.2), rows[n]
+        assert rows[n]["p95"] == pytest.approx(rows[n]["paper_p95"], rel=0.2), rows[n]
+    assert rows["1"]["median"] > rows["2"]["median"] > rows["3"]["median"]  # each marker helps
+    assert rows["2"]["median"] == pytest.approx(rows["2"]["paper_median"], rel=0.3)
+    # the environment's own touches (with the motion) on 10 episodes: the same model
+    env_eps = []
+    for i in range(10):
+        r = np.random.default_rng([11, i])
+        env.reset(r)
+        touched = env.touch_fiducials(r)
+        env_eps.append({"episode_id": str(i), "rows": 1, "holdout": calibrate.holdout_residual(
+            ref, {k: p for k, (p, _) in touched.items()}, {k: p for k, (p, _) in env.fiducial_checks.items()})})
+    env_rows = calibrate.holdout_summary(env_eps)
+    assert env_rows["3"]["median"] == pytest.approx(rows["3"]["median"], rel=0.5)
+    # the ideal rig: under 2 % of the baseline with one fiducial, no held-out touch for three
+    env = EyeSimEnv(EnvConfig(render=False, rig=IDEAL))
+    rng = np.random.default_rng([11, 0])
+    env.reset(rng)
+    touched = env.touch_fiducials(rng)
+    h = calibrate.holdout_residual(ref, {k: p for k, (p, _) in touched.items()}, {})
+    assert h["held_out_touch"] == "calibration" and set(h["fraction"]) == {"1", "2"}
+    assert h["fraction"]["1"] < 0.02
+
+
+def test_drift_is_on_in_deployment_and_3_in_20_trials_pass_0_2_mm():
+    from rcmact_cli.stages.rollout import RolloutConfig
+
+    assert RolloutConfig(run=Path("r")).drift is True  # the paper rig's default
+    assert RolloutConfig(run=Path("r"), rig="ideal").drift is False
+    env = EyeSimEnv(EnvConfig(render=False))
+    over = []
+    for i in range(100):  # the creep is linear (test_sim): its size over 20 s is |rate| 20 s
+        env.reset(np.random.default_rng([1000, i]), drift=True)
+        over.append(np.linalg.norm(env.drift_rate) * PAPER.drift_creep_ref_s > 0.2)
+    assert 0.08 <= np.mean(over) <= 0.25  # paper: 3 of 20
+    env.reset(np.random.default_rng([1000, 0]), drift=False)
+    assert not env.drift_rate.any()
+
+
+@pytest.fixture(scope="module")
+def paper_chain(tmp_path_factory):
+    """Two paper-rig demos, ingested, synced at 10 Hz and calibrated."""
+    tmp = tmp_path_factory.mktemp("paper")
+    res = _demos(tmp / "raw", "paper", n=2)
+    ingest.run(ingest.IngestConfig(inputs=(res.out,), out=tmp / "ing", strict=True))
+    syn = sync.run(sync.SyncConfig(episodes=tmp / "ing", out=tmp / "syn", rate=10.0))
+    cal = calibrate.run(calibrate.CalibrateConfig(episodes=tmp / "syn", out=tmp / "cal"))
+    return tmp, res, syn, cal
+
+
+def test_sync_measures_the_cameras_latency_offset_drops_and_jitter(paper_chain):
+    tmp, res, syn, _ = paper_chain
+    runs = []
+    for row, rep in zip(res.episodes, syn.episodes):
+        with h5py.File(row["path"]) as f:
+            timing = json.loads(f[F.TRUTH].attrs["timing"])
+        lat = timing["latency_ms"]
+        so = rep["stream_offsets"]
+        # one trigger: the stamp offset between the cameras is their latency difference
+        assert so["left_minus_right_ms"] == pytest.approx(lat["left"] - lat["right"], abs=1.0)
+        assert so["streams"]["proprio"]["jitter_ms"] == pytest.approx(PAPER.proprio_jitter_ms, rel=0.2)
+        assert so["streams"]["proprio"]["rate_hz"] == pytest.approx(60.0, rel=1e-3)
+        for cam in F.CAMERAS:
+            st = so["streams"][cam]
+            assert st["rate_hz"] == pytest.approx(10.0, rel=1e-3)
+            assert st["jitter_ms"] == pytest.approx(PAPER.camera_jitter_ms, rel=0.35)
+            runs.append(st["longest_drop_run"])
+            frames = row["frames"][cam]
+            assert 0 < st["dropped"] < 0.1 * (frames + st["dropped"])
+    assert max(runs) >= 2  # drops come in runs
+    report = json.loads((tmp / "syn" / sync.REPORT).read_text())
+    assert "stream_offsets" in report["episodes"][0]
+
+
+def test_calibrate_reports_the_holdout_residual_from_the_check_touch(paper_chain):
+    tmp, res, _, cal = paper_chain
+    with h5py.File(res.episodes[0]["path"]) as f:
+        assert list(f[F.FID_CHECK_IDS][()]) == [3]
+        check = f[F.FID_CHECK_P][0]
+        meas = {int(i): p for i, p in zip(f[F.FID_IDS][()], f[F.FID_P][()])}
+        ref = {i: p for i, p in enumerate(f[F.PHANTOM_REF][()], start=1)}
+    e = cal.episodes[0]
+    h = e["holdout"]
+    assert h["held_out_touch"] == "check" and set(h["fraction"]) == {"1", "2", "3"}
+    R, d = calibrate.G.fit_rigid(np.stack([ref[i] for i in (1, 2, 3)]), np.stack([meas[i] for i in (1, 2, 3)]))
+    assert h["residual_mm"]["3"] == pytest.approx(np.linalg.norm(R @ ref[3] + d - check), abs=1e-9)
+    assert cal.holdout["3"]["frames"] == sum(x["rows"] for x in cal.episodes)
+    assert cal.holdout["3"]["paper_p95"] == pytest.approx(0.207)
+    summary = json.loads((tmp / "cal" / calibrate.SUMMARY).read_text())
+    assert summary["holdout"]["1"]["episodes"] == 2
+    with h5py.File(tmp / "cal" / Path(e["file"]).name) as f:
+        assert json.loads(f[F.S_CALIB].attrs["holdout"])["fiducial"] == 3
