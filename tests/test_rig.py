@@ -18,7 +18,9 @@ from typer.testing import CliRunner  # noqa: E402
 from rcmact_cli.core import formats as F  # noqa: E402
 from rcmact_cli.core.errors import ConfigError  # noqa: E402
 from rcmact_cli.sim.env import EnvConfig, EyeSimEnv  # noqa: E402
+from rcmact_cli.sim.grasp import quat_to_mat  # noqa: E402
 from rcmact_cli.sim.rig import IDEAL, PAPER, RigProfile, rig_profile  # noqa: E402
+from rcmact_cli.sim.scene import PhantomGeometry  # noqa: E402
 from rcmact_cli.stages import calibrate, ingest, sync  # noqa: E402
 from rcmact_cli.stages.simulate import DemosConfig, run  # noqa: E402
 from sim_helpers import digest  # noqa: E402
@@ -175,3 +177,69 @@ def test_calibrate_reports_the_holdout_residual_from_the_check_touch(paper_chain
     assert summary["holdout"]["1"]["episodes"] == 2
     with h5py.File(tmp / "cal" / Path(e["file"]).name) as f:
         assert json.loads(f[F.S_CALIB].attrs["holdout"])["fiducial"] == 3
+
+
+def test_rings_rest_on_a_curved_retina_whose_height_varies_between_episodes():
+    env = EyeSimEnv(EnvConfig(render=False))
+    heights, tilts, seats = [], [], []
+    for i in range(20):
+        env.reset(np.random.default_rng([5, i]))
+        assert env.retina.curved and env.warnings() == {}
+        for name, spec in (("black", env.g.black), ("orange", env.g.orange)):
+            pos, quat = env.ring_pose(name)
+            n = quat_to_mat(quat)[:, 2]
+            tilts.append(np.degrees(np.arccos(n @ env.retina.normal(*pos[:2]))))
+            seats.append(float(env.surface_clearance(pos)) - spec.wire_diameter / 2 - env.ring_sag(spec))
+            heights.append(pos[2])
+    assert max(tilts) < 2.0  # lying on the bowl, tilted with it
+    assert np.abs(seats).max() < 0.02  # resting on it (soft contact: a few um in)
+    assert np.ptp(heights) > 0.5 and np.std(heights) > 0.15  # the grasp height is not one number
+    slope = max(np.degrees(np.arccos(env.retina.normal(x, y)[2])) for x in (-3, 3) for y in (-2, 2))
+    assert slope > 10.0  # the rings lie tilted where the bowl slopes
+
+
+def test_expert_succeeds_on_the_curved_retina_and_the_file_records_it(paper_chain):
+    from rcmact_cli.sim.grasp import retina_from_truth, task_outcome
+    from rcmact_cli.sim.recorder import read_truth
+
+    _, res, _, _ = paper_chain
+    for row in res.episodes:
+        assert row["success"], row
+        with h5py.File(row["path"]) as f:
+            tr = read_truth(f)
+        ret = retina_from_truth(tr)
+        assert ret.curved and ret.radius == PAPER.retina_radius_mm
+        out = task_outcome(PhantomGeometry(), tr["events"], tr["rings/black/pos"][-1], tr["rings/black/quat"][-1],
+                           tr["rings/orange/pos"][-1], bool(tr["grasped"][-1]), 1.0, ret)
+        assert out.success  # recomputable from the file, on its own retina
+
+
+def test_frames_look_like_a_microscope_and_vary_with_the_lamp(paper_chain):
+    """Measured on rendered frames: vessels (dark red pixels) on the retina, light falling off
+    toward the edges, brightness following each episode's lamp; the ideal rig has none of it."""
+    from rcmact_cli.core.images import frames_encoding, read_frame
+
+    _, res, _, _ = paper_chain
+    for row in res.episodes:
+        with h5py.File(row["path"]) as f:
+            ds = f[F.camera_key("left", F.FRAMES)]
+            img = read_frame(ds, 0, frames_encoding(ds)).astype(float)
+            assert json.loads(f[F.TRUTH].attrs["lighting"])["brightness"] > 0
+        red = img[..., 0] / np.maximum(img[..., 1], 1.0)
+        assert (red > 2.6).mean() > 0.01  # vessels
+    looks = {}
+    for rig in ("paper", "ideal"):
+        env = EyeSimEnv(EnvConfig(image_width=64, image_height=48, rig=rig_profile(rig)))
+        means, lamps, falloff = [], [], []
+        for i in range(6):
+            obs = env.reset([4, i])
+            g = obs.images["left"].astype(float).mean(-1)  # (H, W)
+            means.append(g.mean())
+            lamps.append(env.lighting["brightness"])
+            falloff.append(g[18:30, 26:38].mean() / np.mean([g[:6, :6].mean(), g[:6, -6:].mean(),
+                                                             g[-6:, :6].mean(), g[-6:, -6:].mean()]))
+        looks[rig] = (np.std(means) / np.mean(means), np.corrcoef(means, lamps)[0, 1] if np.std(lamps) else 0.0,
+                      float(np.median(falloff)))
+    spread, corr, fall = looks["paper"]
+    assert spread > 0.03 and corr > 0.8 and fall > 1.15
+    assert looks["ideal"][0] < 0.03 and looks["ideal"][2] < 1.1

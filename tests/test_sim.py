@@ -43,7 +43,7 @@ def test_model_compiles_and_steps_without_warnings(env):
     for k in range(120):
         env.step(np.concatenate([env.to_robot(np.array([0.5, 0.5, 1.0])), [0.3, k / 120]]))
     assert env.warnings() == {}
-    assert env.model.nu == 0 and env.model.nmocap == 1
+    assert env.model.nu == 0 and env.model.nmocap == 2  # the RCM and the curved retina
 
 
 def test_expert_demo_succeeds_with_zero_rcm_error_and_no_warnings(demo):
@@ -364,7 +364,7 @@ def test_drift_moves_the_robot_rcm_off_the_port(rig):
 
 
 def test_outcome_is_recomputable_from_recorded_truth(demo_files):
-    from rcmact_cli.sim.grasp import task_outcome
+    from rcmact_cli.sim.grasp import retina_from_truth, task_outcome
     from rcmact_cli.sim.recorder import read_truth
     from rcmact_cli.sim.scene import PhantomGeometry
 
@@ -374,7 +374,7 @@ def test_outcome_is_recomputable_from_recorded_truth(demo_files):
     lift = float((tr["rings/black/pos"][:, 2] - tr["rings/black/pos"][0, 2]).max())
     out = task_outcome(PhantomGeometry(), tr["events"], tr["rings/black/pos"][-1],
                        tr["rings/black/quat"][-1], tr["rings/orange/pos"][-1],
-                       bool(tr["grasped"][-1]), lift)
+                       bool(tr["grasped"][-1]), lift, retina_from_truth(tr))
     assert out.success == tr["outcome"]["success"] and out.cause == tr["outcome"]["cause"]
     assert tr["grasped"].any() and tr["contacts/floor_count"].dtype == np.int32
 

@@ -17,7 +17,7 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 from rcmact_cli.core.config import doc
-from rcmact_cli.core.geometry import random_rotation, so3_exp, so3_log
+from rcmact_cli.core.geometry import random_rotation, rotation_between, so3_exp, so3_log
 from rcmact_cli.sim import scene as S
 from rcmact_cli.sim.controller import ControllerLimits, RcmController, rcm_fk
 from rcmact_cli.sim.expert import min_jerk_path
@@ -100,8 +100,9 @@ class EyeSimEnv:
         self.fiducial_errors = {i: np.random.default_rng([MANUFACTURING_SEED, i]).normal(size=3)
                                 * self.rig.fiducial_manufacturing_mm for i in self.g.fiducials()}
         self.dt_ctrl = 1.0 / cfg.control_hz
-        xml = S.build_mjcf(self.g, cfg.image_width, cfg.image_height, self.dt_ctrl / cfg.substeps)
-        self.model = m = mujoco.MjModel.from_xml_string(xml)
+        xml = S.build_mjcf(self.g, cfg.image_width, cfg.image_height, self.dt_ctrl / cfg.substeps,
+                           retina_radius=self.rig.retina_radius_mm, looks=self.rig.microscope_looks)
+        self.model = m = mujoco.MjModel.from_xml_string(xml, S.model_assets(self.rig.microscope_looks))
         self.data = mujoco.MjData(m)
         self._jq = {j: int(m.jnt_qposadr[m.joint(j).id]) for j in S.JOINTS}
         self._jv = {j: int(m.jnt_dofadr[m.joint(j).id]) for j in S.JOINTS}
@@ -117,6 +118,9 @@ class EyeSimEnv:
         self._corner_coef = None
         self.port = self.g.port
         self.R_nom = self.g.rcm_rotation()
+        self.retina = S.Retina()
+        self._light0 = None
+        self.lighting = {"brightness": 1.0, "colour_shift": 0.0}
 
     # --- episode set-up --------------------------------------------------------------
     def sample_rings(self, rng: np.random.Generator) -> dict[str, tuple[np.ndarray, float]]:
@@ -151,6 +155,11 @@ class EyeSimEnv:
         self.rng = rng
         mj.mj_resetData(m, self.data)
         d_ = self.data
+        # The rig's per-episode draws have a stream of their own (spawning does not advance
+        # `rng`), so they leave the scene and every other draw where the ideal rig has them.
+        rr = self._rig_rng = rng.spawn(1)[0]
+        self._set_retina(rr)
+        self._set_lighting(rr)
         self.rings0 = rings if rings is not None else self.sample_rings(rng)
         R, d = rcm_offset if rcm_offset is not None else self.sample_offset(rng)
         self.R0, self.d0 = np.asarray(R, float).copy(), np.asarray(d, float).copy()
@@ -161,6 +170,15 @@ class EyeSimEnv:
         for name, (xy, yaw) in self.rings0.items():
             spec = self.g.black if name == "black" else self.g.orange
             q = self._ring_q[name]
+            if self.retina.curved:  # on the bowl, tilted with it, 20 um clear: physics settles it
+                n = self.retina.normal(*xy)
+                R_ring = rotation_between(np.array([0.0, 0.0, 1.0]), n) @ so3_exp(np.array([0, 0, yaw]))
+                quat = np.zeros(4)
+                mj.mju_mat2Quat(quat, R_ring.reshape(-1))
+                z = float(self.retina.height(*xy)) + self.ring_sag(spec) + spec.wire_diameter / 2 + 0.02
+                d_.qpos[q:q + 3] = [xy[0], xy[1], z]
+                d_.qpos[q + 3:q + 7] = quat
+                continue
             d_.qpos[q:q + 3] = [xy[0], xy[1], spec.wire_diameter / 2]
             d_.qpos[q + 3:q + 7] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
         # The robot registered its RCM at the port on insertion: in its own frame that is
@@ -189,9 +207,6 @@ class EyeSimEnv:
         self._latest: dict[str, np.ndarray] = {}
         self._pending: dict[str, list[tuple[float, np.ndarray]]] = {c: [] for c in self.g.cameras}
         self._dropping = dict.fromkeys(self.g.cameras, False)
-        # The rig's per-episode draws have a stream of their own (spawning does not advance
-        # `rng`), so they leave the scene and every other draw where the ideal rig has them.
-        rr = self._rig_rng = rng.spawn(1)[0]
         self.timing = self._sample_timing(rr)
         self.drift_rate = (self._sample_creep(rr) if drift and self.rig.drift_model == "creep"
                            else np.zeros(3))
@@ -203,6 +218,49 @@ class EyeSimEnv:
         self._update_rest()
         mj.mj_forward(m, d_)
         return self._observe(render_all=True)
+
+    def _set_retina(self, rng: np.random.Generator) -> None:
+        """Draw this episode's retina (its lowest point's place) and load it into the heightfield."""
+        r = self.rig
+        if r.retina_radius_mm <= 0:
+            return
+        ax, ay = rng.normal(size=2) * r.retina_shift_sd_mm
+        self.retina = S.Retina(r.retina_radius_mm, (float(ax), float(ay),
+                                                    float(rng.normal() * r.retina_height_sd_mm)))
+        self.data.mocap_pos[self.model.body_mocapid[self.model.body(S.RETINA_BODY).id]] = self.retina.apex
+        hid = self.model.hfield("retina").id
+        adr, n = self.model.hfield_adr[hid], S.HFIELD_N ** 2
+        self.model.hfield_data[adr:adr + n] = self.retina.hfield(self.g.floor_radius).ravel()
+        if self._renderer is not None:
+            self.mj.mjr_uploadHField(self.model, self._renderer._mjr_context, hid)
+
+    def _set_lighting(self, rng: np.random.Generator) -> None:
+        """This episode's light: brightness factor b and colour shift c (gains b(1+c), b, b(1-c))."""
+        r = self.rig
+        m, lid = self.model, self.model.light(S.LIGHT).id
+        if self._light0 is None:
+            self._light0 = (m.light_diffuse[lid].copy(), m.vis.headlight.diffuse.copy(),
+                            m.vis.headlight.ambient.copy())
+        b = float(max(0.2, 1.0 + rng.normal() * r.light_brightness_sd))
+        c = float(rng.normal() * r.light_colour_sd)
+        gain = b * np.array([1.0 + c, 1.0, 1.0 - c])
+        m.light_diffuse[lid] = self._light0[0] * gain
+        m.vis.headlight.diffuse = self._light0[1] * gain
+        m.vis.headlight.ambient = self._light0[2] * gain
+        self.lighting = {"brightness": b, "colour_shift": c}
+
+    def ring_sag(self, spec: S.RingSpec) -> float:
+        """How far a ring's centre sits above the retina under it beyond its wire radius: the
+        bowl's sag across the ring (mm; 0 on the flat floor)."""
+        if not self.retina.curved:
+            return 0.0
+        R = self.retina.radius
+        return float(R - np.sqrt(R * R - spec.centre_radius ** 2))
+
+    def surface_clearance(self, p: np.ndarray) -> np.ndarray:
+        """Height of C0 point(s) p (..., 3) above the retina (mm)."""
+        p = np.asarray(p, float)
+        return p[..., 2] - self.retina.height(p[..., 0], p[..., 1])
 
     def _sample_timing(self, rng: np.random.Generator) -> dict[str, Any]:
         """Per-episode stamp offsets (ms): each camera's capture-to-stamp latency and the camera
@@ -311,7 +369,7 @@ class EyeSimEnv:
         bp = self.ring_pose("black")[0]
         op = self.ring_pose("orange")[0]
         near = np.hypot(*(bp[:2] - op[:2])) < self.g.orange.outer_radius + self.g.black.outer_radius + 0.5
-        return bool(near and bp[2] < 1.0)
+        return bool(near and (bp[2] < 1.0 if not self.retina.curved else self.surface_clearance(bp) < 1.0))
 
     def _update_rest(self) -> None:
         """Count down to rest: rings slower than 0.05 mm/s and 0.05 rad/s for 0.1 s are frozen."""
@@ -350,7 +408,12 @@ class EyeSimEnv:
         # The held ring tilts with the shaft as the tip pivots about the RCM. If that would
         # push its rim into the floor, the floor wins: the ring slides up in the grip.
         spec = gr["spec"]
-        low = ra[2] - spec.centre_radius * np.sqrt(max(0.0, 1 - rRa[2, 2] ** 2)) - spec.wire_diameter / 2
+        if self.retina.curved:  # the rim's clearance above the bowl, at 16 points round it
+            ang = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+            rim = ra + spec.centre_radius * (np.outer(np.cos(ang), rRa[:, 0]) + np.outer(np.sin(ang), rRa[:, 1]))
+            low = float(self.surface_clearance(rim).min()) - spec.wire_diameter / 2
+        else:
+            low = ra[2] - spec.centre_radius * np.sqrt(max(0.0, 1 - rRa[2, 2] ** 2)) - spec.wire_diameter / 2
         if low < 0:
             ra = ra + np.array([0.0, 0.0, -low])
             gr["p_rel"] = pl = Ra.T @ (ra - pa)
@@ -450,7 +513,7 @@ class EyeSimEnv:
         corners = tip + A @ R.T
         shaft_end = tip - s * (g.pad_length / 2 + 0.05) - np.array([0, 0, g.shaft_radius])
         P = np.vstack([corners, shaft_end])  # (17, 3)
-        floor_pen = np.maximum(0.0, -P[:, 2])
+        floor_pen = np.maximum(0.0, -(self.surface_clearance(P) if self.retina.curved else P[:, 2]))
         rel = P - g.eye_centre
         wall_pen = np.maximum(0.0, np.sqrt(np.einsum("ij,ij->i", rel, rel)) - g.eye_inner_radius)
         out = {}
@@ -541,7 +604,7 @@ class EyeSimEnv:
 
         bp, bq = self.ring_pose("black")
         return task_outcome(self.g, self.events, bp, bq, self.ring_pose("orange")[0],
-                            self.grasp is not None, self.max_lift)
+                            self.grasp is not None, self.max_lift, self.retina)
 
     # --- the scripted episode-start calibration --------------------------------------
     def touch_fiducials(self, rng: np.random.Generator, noise_mm: float | None = None,

@@ -73,8 +73,14 @@ def grasp_plan(env, rng: np.random.Generator, cfg: ExpertConfig) -> dict[str, An
     # jaws can close radially with the shaft in its natural tilt.
     psi = np.arctan2(bc[1] - env.port[1], bc[0] - env.port[0])
     phi = psi + np.pi / 2 + np.radians(rng.uniform(-cfg.grasp_spread_deg, cfg.grasp_spread_deg))
-    z_g = g.black.wire_diameter / 2 + cfg.grasp_clearance_mm
-    G, theta = rim_grasp(env, bc, phi, z_g)
+    if env.retina.curved:  # the ring lies tilted on the bowl: its rim point, seen in its plane
+        from rcmact_cli.sim.grasp import quat_to_mat
+
+        G, theta = tilted_rim_grasp(env, bc, quat_to_mat(env.ring_pose("black")[1]), phi,
+                                    cfg.grasp_clearance_mm)
+    else:
+        z_g = g.black.wire_diameter / 2 + cfg.grasp_clearance_mm
+        G, theta = rim_grasp(env, bc, phi, z_g)
     theta += np.radians(rng.normal() * cfg.roll_noise_deg)
     target_xy = oc[:2] + (G[:2] - bc[:2]) + rng.normal(size=2) * cfg.place_noise_mm
     return {"grasp_point": G, "theta": float(theta), "drop_xy": target_xy, "phi": float(phi)}
@@ -92,6 +98,23 @@ def rim_grasp(env, centre: np.ndarray, phi: float, z: float) -> tuple[np.ndarray
     return G, roll_for_closing_axis(env.port, env.R_nom, G, c, near=0.0)
 
 
+def tilted_rim_grasp(env, centre: np.ndarray, R_ring: np.ndarray, phi: float,
+                     clearance: float) -> tuple[np.ndarray, float]:
+    """On a tilted ring (pose centre, R_ring): the rim point whose direction from the centre,
+    in the ring's plane, is seen from above at azimuth phi, with the tip `clearance` above the
+    wire there, and the roll that closes the jaws radially in the ring's plane."""
+    n = R_ring[:, 2]
+    h = np.array([np.cos(phi), np.sin(phi), 0.0])
+    radial = h - (h @ n) * n
+    radial /= np.linalg.norm(radial)
+    G = centre + env.g.black.centre_radius * radial + np.array([0.0, 0.0, clearance])
+    s = G - env.port
+    s /= np.linalg.norm(s)
+    c = np.cross(s, np.cross(n, radial))
+    c /= np.linalg.norm(c)
+    return G, roll_for_closing_axis(env.port, env.R_nom, G, c, near=0.0)
+
+
 def plan_task(env, rng: np.random.Generator, cfg: ExpertConfig) -> tuple[np.ndarray, dict[str, Any]]:
     """The task-part target trajectory (n, 5) in C0 (theta rad, gripper 0..1) and its plan."""
     dt = env.dt_ctrl
@@ -100,6 +123,13 @@ def plan_task(env, rng: np.random.Generator, cfg: ExpertConfig) -> tuple[np.ndar
     G, th, T = plan["grasp_point"], plan["theta"], plan["drop_xy"]
     zh, zg = cfg.hover_height_mm, G[2]
     zr = zg + cfg.release_height_mm
+    if env.retina.curved:
+        # Heights from the retina under each point: hover above the higher one; set the ring
+        # down 0.2 mm lower than the drop point's height difference says, so that it meets the
+        # bowl (which pushes it up in the grip) whatever tilt it has there, as on the flat floor.
+        hg, ht = (float(env.retina.height(*xy)) for xy in (G[:2], T))
+        zh = max(hg, ht) + cfg.hover_height_mm
+        zr = zg + (ht - hg) + cfg.release_height_mm - 0.2
     start = np.concatenate([env.to_c0(env.ctrl.cmd[:3]), env.ctrl.cmd[3:5]])
 
     def q(xy, z, theta, grip):

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from rcmact_cli.core.config import doc
-from rcmact_cli.sim.scene import PhantomGeometry, RingSpec
+from rcmact_cli.sim.scene import PhantomGeometry, Retina, RingSpec
 
 
 @dataclass(frozen=True)
@@ -107,6 +107,12 @@ def check_closure(g: PhantomGeometry, ring: RingSpec, ring_pos: np.ndarray, ring
 
 
 # --- task success --------------------------------------------------------------------
+def retina_from_truth(truth: dict[str, Any]) -> Retina:
+    """The retina a recorded episode ran on, from its decoded /truth attrs (flat if absent)."""
+    r = truth.get("retina")
+    return Retina(float(r["radius_mm"]), tuple(float(v) for v in r["apex_mm"])) if r else Retina()
+
+
 def quat_to_mat(q: np.ndarray) -> np.ndarray:
     """Rotation matrix of a unit quaternion (w, x, y, z)."""
     w, x, y, z = np.asarray(q, float) / np.linalg.norm(q)
@@ -116,17 +122,28 @@ def quat_to_mat(q: np.ndarray) -> np.ndarray:
 
 
 def placement(g: PhantomGeometry, black_pos: np.ndarray, black_quat: np.ndarray,
-              orange_pos: np.ndarray) -> dict[str, Any]:
-    """Is the black ring resting flat on the floor inside the orange ring?
+              orange_pos: np.ndarray, retina: Retina | None = None) -> dict[str, Any]:
+    """Is the black ring resting on the retina inside the orange ring?
 
     Inside: the horizontal centre distance is at most orange inner radius - black outer
     radius (the black ring fits entirely within the orange hole). Resting: its centre is
-    within 0.1 mm of the wire-radius height and it is tilted less than 10 deg.
+    within 0.1 mm of the height a ring lying on the retina has there (the wire radius on the
+    flat floor; plus the bowl's sag across the ring on a curved retina) and it is tilted less
+    than 10 deg from the retina's normal there.
     """
     dist = float(np.hypot(*(np.asarray(black_pos)[:2] - np.asarray(orange_pos)[:2])))
     limit = g.orange.inner_diameter / 2 - g.black.outer_radius
-    tilt = float(np.degrees(np.arccos(np.clip(quat_to_mat(black_quat)[2, 2], -1, 1))))
-    resting = abs(float(black_pos[2]) - g.black.wire_diameter / 2) < 0.1 and tilt < 10.0
+    n_ring = quat_to_mat(black_quat)[:, 2]
+    if retina is None or not retina.curved:
+        tilt = float(np.degrees(np.arccos(np.clip(n_ring[2], -1, 1))))
+        resting = abs(float(black_pos[2]) - g.black.wire_diameter / 2) < 0.1 and tilt < 10.0
+    else:
+        x, y, z = (float(v) for v in black_pos)
+        R = retina.radius
+        lying = float(retina.height(x, y)) + R - np.sqrt(R * R - g.black.centre_radius ** 2) \
+            + g.black.wire_diameter / 2
+        tilt = float(np.degrees(np.arccos(np.clip(n_ring @ retina.normal(x, y), -1, 1))))
+        resting = abs(z - lying) < 0.1 and tilt < 10.0
     return {"centre_distance_mm": dist, "inside_limit_mm": limit, "inside": dist <= limit,
             "resting": bool(resting), "tilt_deg": tilt}
 
@@ -149,9 +166,10 @@ class Outcome:
 
 def task_outcome(g: PhantomGeometry, events: list[dict[str, Any]], black_pos: np.ndarray,
                  black_quat: np.ndarray, orange_pos: np.ndarray, grasped_now: bool,
-                 max_lift_mm: float) -> Outcome:
-    """Full-task outcome from the grasp events and the final ring poses (C0)."""
-    pl = placement(g, black_pos, black_quat, orange_pos)
+                 max_lift_mm: float, retina: Retina | None = None) -> Outcome:
+    """Full-task outcome from the grasp events and the final ring poses (C0) on the episode's
+    retina (flat by default; /truth attr `retina` of a recorded file, `retina_from_truth`)."""
+    pl = placement(g, black_pos, black_quat, orange_pos, retina)
     closures = [e for e in events if e.get("type") == "close"]
     grasps = [e for e in closures if e.get("grasped")]
     grasped, lifted = bool(grasps), max_lift_mm > 0.5

@@ -150,6 +150,9 @@ class Recorder:
         if env.rig.name != "ideal":  # the ideal rig's files stay those of the original simulator
             tr.attrs["rig"] = json.dumps(env.rig.to_dict(), sort_keys=True)
             tr.attrs["timing"] = json.dumps(env.timing, sort_keys=True)
+            tr.attrs["lighting"] = json.dumps(env.lighting, sort_keys=True)
+            if env.retina.curved:
+                tr.attrs["retina"] = json.dumps(env.retina.to_dict(), sort_keys=True)
         tr.attrs["outcome"] = json.dumps(to_jsonable(outcome), sort_keys=True)
         tr.attrs["events"] = json.dumps(to_jsonable(env.events), sort_keys=True)
         for k, v in extra.items():

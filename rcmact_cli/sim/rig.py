@@ -44,6 +44,19 @@ class RigProfile:
                                                  "keeps the design positions.")
     check_touch: bool = doc(True, "After the three calibration touches, touch fiducial 3 again: the "
                                   "held-out touch of the hold-out residual (/fiducials/check_*).")
+    # --- the retina under the rings (issue 18; the paper's 7-DoF motion stage, Fig. 4) ---------
+    retina_radius_mm: float = doc(11.5, "Radius of the spherical retina the rings rest on (mm; an eye's "
+                                        "posterior wall, 24 mm eye); 0 = the flat floor z = 0.")
+    retina_height_sd_mm: float = doc(0.2, "Std of the retina's lowest point's height per episode (mm).")
+    retina_shift_sd_mm: float = doc(1.0, "Std per axis of the lowest point's sideways place per episode "
+                                         "(mm): the stage tilts and shifts the eye.")
+    # --- what the microscope shows (issue 18: the policy needs vision, as on the rig) ---------
+    microscope_looks: bool = doc(True, "Fundus texture with vessels, a spot light that falls off toward "
+                                       "the field's edge, a specular steel instrument.")
+    light_brightness_sd: float = doc(0.1, "Std of the light's brightness factor per episode (lamp setting "
+                                          "and ageing between sessions).")
+    light_colour_sd: float = doc(0.04, "Std of the light's colour-temperature shift per episode: red gain "
+                                       "1 + c, blue gain 1 - c (a lamp between about 3000 and 4000 K).")
     # --- mid-episode drift of the robot/eye transform (Sec. IV-B) -----------------------------
     drift_in_deployment: bool = doc(True, "Drift is on by default in closed-loop rollouts "
                                           "(demonstrations stay drift-free unless asked).")
@@ -92,6 +105,8 @@ IDEAL = RigProfile(
     name="ideal", rcm_translation_mm=1.0, rcm_rotation_deg=3.0, rcm_rotation_gaussian=False,
     fiducial_noise_mm=0.01, touch_lateral_mm=0.0, touch_compliance_mm=0.0,
     fiducial_manufacturing_mm=0.0, check_touch=False,
+    retina_radius_mm=0.0, retina_height_sd_mm=0.0, retina_shift_sd_mm=0.0,
+    microscope_looks=False, light_brightness_sd=0.0, light_colour_sd=0.0,
     drift_in_deployment=False, drift_model="walk",
     camera_jitter_ms=1.5, camera_latency_ms=0.0, camera_latency_sd_ms=0.0, camera_drop_prob=0.01,
     camera_drop_burst=1.0, cameras_triggered=False, proprio_jitter_ms=0.8, clock_offset_sd_ms=0.0)

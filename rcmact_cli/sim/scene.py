@@ -133,6 +133,124 @@ class PhantomGeometry:
         return dataclasses.asdict(self)
 
 
+HFIELD_N = 41  # retina heightfield samples per side (its look): 0.41 mm apart, 2 um off the sphere
+TILE_MM = 0.6  # collision tiles of the curved retina: 0.6 mm apart, a flat tile 4 um off the sphere
+RETINA_BODY = "retina"  # mocap body carrying the curved retina's tiles, at the bowl's lowest point
+HFIELD_Z0 = -1.0  # the heightfield's zero level (C0 z, mm), below any drawn apex
+HFIELD_ELEV = 11.0  # its elevation range (mm)
+
+
+@dataclass(frozen=True)
+class Retina:
+    """The surface the rings rest on: the flat floor z = 0 (radius 0), or a spherical bowl of
+    `radius` (mm) whose lowest point, the apex, is at `apex` (C0 mm), as the eye's posterior
+    wall is seen from inside. Heights are capped where the bowl would turn vertical."""
+
+    radius: float = 0.0
+    apex: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def curved(self) -> bool:
+        return self.radius > 0
+
+    def height(self, x, y) -> np.ndarray:
+        """Surface z (mm) under C0 point(s) (x, y)."""
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        if not self.curved:
+            return np.zeros(np.broadcast(x, y).shape)
+        R, (ax, ay, az) = self.radius, self.apex
+        r2 = np.minimum((x - ax) ** 2 + (y - ay) ** 2, 0.95 * R * R)
+        return az + R - np.sqrt(R * R - r2)
+
+    def normal(self, x: float, y: float) -> np.ndarray:
+        """Upward unit normal of the surface at (x, y)."""
+        if not self.curved:
+            return np.array([0.0, 0.0, 1.0])
+        R, (ax, ay, _) = self.radius, self.apex
+        dx, dy = x - ax, y - ay
+        root = np.sqrt(max(R * R - dx * dx - dy * dy, 0.05 * R * R))
+        n = np.array([-dx / root, -dy / root, 1.0])
+        return n / np.linalg.norm(n)
+
+    def hfield(self, half_size: float) -> np.ndarray:
+        """Heightfield data (HFIELD_N, HFIELD_N) in [0, 1] over [-half_size, half_size]^2."""
+        u = np.linspace(-half_size, half_size, HFIELD_N)
+        X, Y = np.meshgrid(u, u)  # rows run along y, as MuJoCo's hfield rows
+        return np.clip((self.height(X, Y) - HFIELD_Z0) / HFIELD_ELEV, 0.0, 1.0)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"radius_mm": self.radius, "apex_mm": list(self.apex)}
+
+
+LIGHT = "microscope"
+RETINA_TEXTURE = "retina.png"  # asset name of the fundus texture (microscope looks)
+
+
+def retina_texture(size: int = 512, seed: int = 7) -> np.ndarray:
+    """A fundus-like texture (size, size, 3) uint8 RGB, the same for every episode (the phantom's
+    print): orange-red mottled background, a pale optic disc off to one side, and vessels that
+    leave it in curving, branching, narrowing runs (darker red, 0.03-0.13 mm wide on the floor)."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    u = np.linspace(0, 2 * np.pi, size)
+    X, Y = np.meshgrid(u, u)
+    mottle = sum(rng.uniform(0.01, 0.03) * np.sin(rng.integers(2, 9) * X + rng.uniform(0, 6))
+                 * np.cos(rng.integers(2, 9) * Y + rng.uniform(0, 6)) for _ in range(6))
+    img = np.stack([0.82 + mottle, 0.42 + 0.8 * mottle, 0.30 + 0.5 * mottle], -1)  # (S, S, 3)
+    disc = np.array([0.82 * size, 0.46 * size])
+    cv2.circle(img, tuple(int(v) for v in disc), int(0.05 * size), (0.95, 0.80, 0.55), -1, cv2.LINE_AA)
+    vessel = (0.62, 0.20, 0.14)
+    stack = [(disc.copy(), a, 4.0) for a in rng.uniform(0, 2 * np.pi, 5)]
+    while stack:
+        p, ang, w = stack.pop()
+        for _ in range(int(rng.integers(12, 30))):
+            ang += rng.normal() * 0.25
+            q = p + 0.015 * size * np.array([np.cos(ang), np.sin(ang)])
+            cv2.line(img, tuple(int(v) for v in p), tuple(int(v) for v in q), vessel,
+                     max(1, int(round(w))), cv2.LINE_AA)
+            p = q
+            if w > 1.2 and rng.random() < 0.08:
+                stack.append((p.copy(), ang + rng.choice([-1, 1]) * rng.uniform(0.4, 0.9), w * 0.7))
+        w *= 0.8
+    return (np.clip(img, 0, 1) * 255).astype(np.uint8)
+
+
+def model_assets(looks: bool) -> dict[str, bytes]:
+    """Files the MJCF refers to (MjModel.from_xml_string(xml, assets)): the fundus texture."""
+    if not looks:
+        return {}
+    import cv2
+
+    ok, png = cv2.imencode(".png", retina_texture()[:, :, ::-1])
+    return {RETINA_TEXTURE: png.tobytes()}
+
+
+def _retina_tiles(radius: float, half_x: float = 8.4, half_y: float = 7.2) -> str:
+    """The curved retina's collision surface: thin boxes tangent to a bowl of `radius` whose
+    lowest point is the body origin. A heightfield collides badly with the 0.3 mm wire
+    (prisms much wider than the capsules: dropped rings bounced up or sank through, measured);
+    box-capsule contact is analytic. Stiffer than the default (solref 0.004 s, still >= 2 dt):
+    with 0.01 s a ring tilted 15-30 deg off the bowl, let go touching it at one point, sank
+    0.25 mm into the tiles as it swung down and was kicked onto its edge (4 of 15 drops,
+    measured); with 0.004 s all 15 settled flat. Invisible (group 3): the look is the
+    heightfield."""
+    bowl = Retina(radius)
+    out = []
+    k = 0
+    for x in np.arange(-half_x, half_x + 1e-9, TILE_MM):
+        for y in np.arange(-half_y, half_y + 1e-9, TILE_MM):
+            if x * x + y * y > 0.8 * radius * radius:
+                continue
+            n = bowl.normal(x, y)
+            c = np.array([x, y, float(bowl.height(x, y))]) - 0.25 * n
+            out.append(f'<geom name="tile_{k}" type="box" pos="{_f(c)}" quat="{_f(_quat(rotation_between(np.array([0.0, 0.0, 1.0]), n)))}" '
+                       f'size="{TILE_MM / 2 + 0.02:.6g} {TILE_MM / 2 + 0.02:.6g} 0.25" contype="1" conaffinity="1" '
+                       f'solref="0.004 1" group="3" rgba="0 0 0 0"/>')
+            k += 1
+    return "\n      ".join(out)
+
+
 def _f(v) -> str:
     return " ".join(f"{float(x):.6g}" for x in np.atleast_1d(v))
 
@@ -202,9 +320,47 @@ def _shell_mesh(g: PhantomGeometry, n_az: int = 48, n_el: int = 12) -> tuple[str
 
 
 def build_mjcf(g: PhantomGeometry, width: int = 128, height: int = 96,
-               timestep: float = 1.0 / 240) -> str:
-    """The MJCF text of the whole rig at a given render size and physics step (s)."""
+               timestep: float = 1.0 / 240, retina_radius: float = 0.0, looks: bool = False) -> str:
+    """The MJCF text of the whole rig at a given render size and physics step (s).
+
+    With a retina_radius (mm) the floor is a spherical bowl: tiles on a mocap body the
+    simulator puts at the episode's lowest point, and a heightfield it fills per episode for
+    the look (`Retina.hfield`); without, the flat floor plane z = 0. With looks, a
+    microscope's: the fundus texture (`model_assets`), the light a spot that falls off toward
+    the field's edge, a dimmer headlight, and a specular steel instrument.
+    """
+    curved_retina = retina_radius > 0
+    if looks:
+        texture_xml = (f'<texture name="retina" type="2d" file="{RETINA_TEXTURE}"/>\n'
+                       f'    <material name="retina" texture="retina" texrepeat="1 1" specular="0.1"/>\n'
+                       f'    <material name="steel" specular="0.9" shininess="0.9" reflectance="0.1"/>')
+        # A spot on the field's centre whose light falls to about half at the view's edge.
+        light_xml = (f'<light name="{LIGHT}" pos="0 0 60" dir="0 0 -1" castshadow="false" '
+                     f'diffuse="0.85 0.85 0.85" specular="0.6 0.6 0.6" cutoff="8" exponent="90"/>')
+        headlight_xml = '<headlight ambient="0.2 0.2 0.2" diffuse="0.15 0.15 0.15" specular="0.02 0.02 0.02"/>'
+        steel = ' material="steel"'
+    else:
+        texture_xml = ('<texture name="retina" type="2d" builtin="checker" rgb1="0.86 0.62 0.55" '
+                       'rgb2="0.84 0.60 0.53"\n             width="64" height="64"/>\n'
+                       '    <material name="retina" texture="retina" texrepeat="8 8"/>')
+        light_xml = (f'<light name="{LIGHT}" pos="0 0 60" dir="0 0 -1" castshadow="false" '
+                     f'diffuse="0.5 0.5 0.5"/>')
+        headlight_xml = '<headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5" specular="0.05 0.05 0.05"/>'
+        steel = ""
     port, Rn = g.port, g.rcm_rotation()
+    a = g.floor_radius
+    if curved_retina:
+        floor_asset = (f'<hfield name="retina" nrow="{HFIELD_N}" ncol="{HFIELD_N}" '
+                       f'size="{a:.6g} {a:.6g} {HFIELD_ELEV:.6g} 0.5"/>')
+        floor_xml = (f'<geom name="{FLOOR_GEOM}" type="hfield" hfield="retina" pos="0 0 {HFIELD_Z0:.6g}" '
+                     f'class="visual" material="retina"/>\n'
+                     f'    <body name="{RETINA_BODY}" mocap="true">\n      {_retina_tiles(retina_radius)}\n    </body>')
+    else:
+        floor_asset = ""
+        floor_xml = (f'<geom name="{FLOOR_GEOM}" type="plane" size="{a:.6g} {a:.6g} 0.1"\n'
+                     f'          contype="1" conaffinity="1" rgba="0 0 0 0" group="3"/>\n'
+                     f'    <geom name="retina" type="cylinder" pos="0 0 -0.05" size="{a:.6g} 0.05"\n'
+                     f'          class="visual" material="retina"/>')
     verts, faces = _shell_mesh(g)
     fid_xml = "\n".join(
         f'<geom name="fiducial_{i}" type="sphere" pos="{_f(p)}" size="0.25" class="visual" '
@@ -233,7 +389,7 @@ def build_mjcf(g: PhantomGeometry, width: int = 128, height: int = 96,
     <global offwidth="{width}" offheight="{height}"/>
     <quality shadowsize="0" offsamples="0"/>
     <map znear="0.01" zfar="20"/>
-    <headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5" specular="0.05 0.05 0.05"/>
+    {headlight_xml}
   </visual>
   <default>
     <geom solref="0.01 1" solimp="0.95 0.99 0.01" friction="0.6 0.005 0.0001" condim="3"/>
@@ -244,19 +400,14 @@ def build_mjcf(g: PhantomGeometry, width: int = 128, height: int = 96,
     <default class="tool"><geom contype="0" conaffinity="0" group="2" density="0.008"/></default>
   </default>
   <asset>
-    <mesh name="wall" vertex="{verts}" face="{faces}"/>
+    <mesh name="wall" vertex="{verts}" face="{faces}"/>{floor_asset}
     {_torus_mesh(g.black)}
     {_torus_mesh(g.orange, 64)}
-    <texture name="retina" type="2d" builtin="checker" rgb1="0.86 0.62 0.55" rgb2="0.84 0.60 0.53"
-             width="64" height="64"/>
-    <material name="retina" texture="retina" texrepeat="8 8"/>
+    {texture_xml}
   </asset>
   <worldbody>
-    <light name="microscope" pos="0 0 60" dir="0 0 -1" castshadow="false" diffuse="0.5 0.5 0.5"/>
-    <geom name="{FLOOR_GEOM}" type="plane" size="{g.floor_radius:.6g} {g.floor_radius:.6g} 0.1"
-          contype="1" conaffinity="1" rgba="0 0 0 0" group="3"/>
-    <geom name="retina" type="cylinder" pos="0 0 -0.05" size="{g.floor_radius:.6g} 0.05"
-          class="visual" material="retina"/>
+    {light_xml}
+    {floor_xml}
     <geom name="wall" type="mesh" mesh="wall" class="visual" rgba="0.92 0.85 0.8 1"/>
     <geom name="port" type="cylinder" pos="{_f(port)}" quat="{_f(_quat(Rn))}" size="0.45 0.3"
           class="visual" rgba="0.6 0.6 0.65 1"/>
@@ -272,7 +423,7 @@ def build_mjcf(g: PhantomGeometry, width: int = 128, height: int = 96,
           <body name="insert_link">
             <joint name="insert" type="slide" axis="0 0 1" range="1 30"/>
             <geom name="shaft" class="tool" type="capsule" fromto="0 0 -40 0 0 {-g.pad_length / 2 - 0.05:.6g}"
-                  size="{g.shaft_radius:.6g}" rgba="0.75 0.75 0.78 1"/>
+                  size="{g.shaft_radius:.6g}" rgba="0.75 0.75 0.78 1"{steel}/>
             <body name="roll_link">
               <joint name="roll" type="hinge" axis="0 0 1" range="-12.6 12.6"/>
               <inertial pos="0 0 0" mass="0.001" diaginertia="1e-5 1e-5 1e-5"/>
@@ -280,12 +431,12 @@ def build_mjcf(g: PhantomGeometry, width: int = 128, height: int = 96,
               <body name="jaw_l">
                 <joint name="jaw_l" type="slide" axis="1 0 0" range="0 {half_gap:.6g}"/>
                 <geom name="pad_l" class="tool" type="box" pos="{g.pad_thickness / 2:.6g} 0 0" {pad}
-                      rgba="0.55 0.55 0.6 1"/>
+                      rgba="0.55 0.55 0.6 1"{steel}/>
               </body>
               <body name="jaw_r">
                 <joint name="jaw_r" type="slide" axis="-1 0 0" range="0 {half_gap:.6g}"/>
                 <geom name="pad_r" class="tool" type="box" pos="{-g.pad_thickness / 2:.6g} 0 0" {pad}
-                      rgba="0.55 0.55 0.6 1"/>
+                      rgba="0.55 0.55 0.6 1"{steel}/>
               </body>
             </body>
           </body>

@@ -248,7 +248,7 @@ def closure_evidence(cfg: FailureConfig, g, trial: dict[str, Any], k: int, tips:
 
 def classify_trial(cfg: FailureConfig, g, trial: dict[str, Any]) -> dict[str, Any]:
     """Label, evidence and a one-line summary of one recorded trial."""
-    from rcmact_cli.sim.grasp import placement
+    from rcmact_cli.sim.grasp import placement, retina_from_truth
 
     tr = trial["truth"]
     t_ns, q = trial["t_ns"], trial["q"]
@@ -268,7 +268,7 @@ def classify_trial(cfg: FailureConfig, g, trial: dict[str, Any]) -> dict[str, An
         closures.append(closure_evidence(cfg, g, trial, k, tips, ti,
                                          reading_at_last_opening(q[prev:k + 1, 4]), opened_at))
     bp, bq, op = tr["rings/black/pos"][-1], tr["rings/black/quat"][-1], tr["rings/orange/pos"][-1]
-    pl = placement(g, bp, bq, op)
+    pl = placement(g, bp, bq, op, retina_from_truth(tr))
     d0 = np.asarray(tr["d0"], float)
     drift = float(np.linalg.norm(tr["d"] - d0, axis=1).max())
     ev: dict[str, Any] = {"closures": closures, "placement": pl, "drift_max_mm": drift,
