@@ -70,8 +70,9 @@ def chain(tmp_path_factory):
 
 def test_rollouts_record_every_trial_and_score(chain):
     out = chain / "roll"
+    # the ideal rig: its 10 um touches let the calibration check below be tight
     res = rollout.run(rollout.RolloutConfig(run=chain / "run", out=out, trials=2, time_limit_s=1.5,
-                                            image_size=(32, 24)))
+                                            image_size=(32, 24), rig="ideal"))
     assert len(res.trials) == 2 and not any(t["crashed"] for t in res.trials)
     index = json.loads((out / "rollouts.json").read_text())
     assert index["phantom_id"] and index["method"] == "RCM-ACT"

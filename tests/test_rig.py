@@ -243,3 +243,28 @@ def test_frames_look_like_a_microscope_and_vary_with_the_lamp(paper_chain):
     spread, corr, fall = looks["paper"]
     assert spread > 0.03 and corr > 0.8 and fall > 1.15
     assert looks["ideal"][0] < 0.03 and looks["ideal"][2] < 1.1
+
+
+def test_a_drifting_trial_records_its_drift_in_the_truth(tmp_path):
+    """What a rollout records (env -> Recorder, as rollout.run_trial): the trial's drift."""
+    from rcmact_cli.sim.recorder import Recorder, read_truth
+
+    env = EyeSimEnv(EnvConfig(image_width=32, image_height=24))
+    rng = np.random.default_rng([1000, 3])
+    env.reset(rng, drift=True)
+    fids = env.touch_fiducials(rng)
+    rec = Recorder()
+    rec.start(env, fids)
+    hold = env.qpos_robot()
+    for _ in range(600):  # 10 s
+        obs, info = env.step(hold)
+        rec.add(obs, info, hold)
+    prov = F.Provenance(format=F.RAW_FORMAT, stage="test", config={}, inputs=[])
+    path = rec.write(tmp_path / "trial_000.h5", "trial_000", prov, env.outcome().to_dict())
+    with h5py.File(path) as f:
+        tr = read_truth(f)
+    assert tr["drift"] and np.allclose(tr["drift_rate_mm_s"], env.drift_rate)
+    moved = np.linalg.norm(tr["d"] - tr["d"][0], axis=1).max()
+    assert tr["drift_mm"] == pytest.approx(moved) and moved == pytest.approx(
+        np.linalg.norm(env.drift_rate) * 599 / 60, rel=1e-6)
+    assert json.loads(json.dumps(tr["rig"]))["name"] == "paper" and "latency_ms" in tr["timing"]
