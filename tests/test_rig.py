@@ -112,8 +112,8 @@ def test_holdout_residual_per_fiducial_count_matches_table_ii():
 def test_drift_is_on_in_deployment_and_3_in_20_trials_pass_0_2_mm():
     from rcmact_cli.stages.rollout import RolloutConfig
 
-    assert RolloutConfig(run=Path("r")).drift is True  # the paper rig's default
-    assert RolloutConfig(run=Path("r"), rig="ideal").drift is False
+    assert RolloutConfig(run=Path("r")).drift_on is True  # the paper rig's default
+    assert RolloutConfig(run=Path("r"), rig="ideal").drift_on is False
     env = EyeSimEnv(EnvConfig(render=False))
     over = []
     for i in range(100):  # the creep is linear (test_sim): its size over 20 s is |rate| 20 s
