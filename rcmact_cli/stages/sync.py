@@ -126,13 +126,15 @@ def stream_timing(t: np.ndarray) -> dict[str, float]:
 
 def measured_offsets(tp: np.ndarray, tc: dict[str, np.ndarray]) -> dict:
     """The measured inter-stream offsets (ms): left minus right stamp of each left frame and its
-    nearest right frame (the cameras' latency difference when they share a trigger; with
-    free-running cameras it also holds their phase), each camera's first stamp after the
+    nearest right frame (the cameras' latency difference when they share a trigger, known only
+    modulo one frame period: a difference beyond half a period pairs neighbouring exposures;
+    with free-running cameras it also holds their phase), each camera's first stamp after the
     first proprio stamp, and every stream's rate, jitter and drops."""
     left, right = tc[F.CAMERAS[0]], tc[F.CAMERAS[1]]
     dlr = (left - right[nearest_index(right, left)]) / 1e6
     med = float(np.median(dlr))
     return {"left_minus_right_ms": med,
+            "left_minus_right_modulo_ms": float(np.median(np.diff(left)) / 1e6),
             "left_minus_right_p95_dev_ms": float(np.percentile(np.abs(dlr - med), 95)),
             "camera_start_after_proprio_ms": {c: float((tc[c][0] - tp[0]) / 1e6) for c in F.CAMERAS},
             "streams": {"proprio": stream_timing(tp), **{c: stream_timing(tc[c]) for c in F.CAMERAS}}}
