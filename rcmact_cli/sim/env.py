@@ -224,7 +224,7 @@ class EyeSimEnv:
         r = self.rig
         if r.retina_radius_mm <= 0:
             return
-        ax, ay = rng.normal(size=2) * r.retina_shift_sd_mm
+        ax, ay = np.clip(rng.normal(size=2) * r.retina_shift_sd_mm, -S.RETINA_SHIFT_MAX_MM, S.RETINA_SHIFT_MAX_MM)
         self.retina = S.Retina(r.retina_radius_mm, (float(ax), float(ay),
                                                     float(rng.normal() * r.retina_height_sd_mm)))
         self.data.mocap_pos[self.model.body_mocapid[self.model.body(S.RETINA_BODY).id]] = self.retina.apex

@@ -134,7 +134,11 @@ class PhantomGeometry:
 
 
 HFIELD_N = 41  # retina heightfield samples per side (its look): 0.41 mm apart, 2 um off the sphere
-TILE_MM = 0.6  # collision tiles of the curved retina: 0.6 mm apart, a flat tile 4 um off the sphere
+TILE_MM = 1.0  # collision tiles of the curved retina: 1 mm apart, a flat tile 11 um off the sphere
+# Where the rings can be (C0: ring centres within +-3.6 x +-2.6 mm, plus the orange ring's
+# outer radius) and how far the bowl's lowest point is moved (clipped): the tiles cover that.
+RING_REACH_MM = (4.7, 3.7)
+RETINA_SHIFT_MAX_MM = 2.5
 RETINA_BODY = "retina"  # mocap body carrying the curved retina's tiles, at the bowl's lowest point
 HFIELD_Z0 = -1.0  # the heightfield's zero level (C0 z, mm), below any drawn apex
 HFIELD_ELEV = 11.0  # its elevation range (mm)
@@ -226,11 +230,13 @@ def model_assets(looks: bool) -> dict[str, bytes]:
     return {RETINA_TEXTURE: png.tobytes()}
 
 
-def _retina_tiles(radius: float, half_x: float = 8.4, half_y: float = 7.2) -> str:
+def _retina_tiles(radius: float, half_x: float = RING_REACH_MM[0] + RETINA_SHIFT_MAX_MM,
+                  half_y: float = RING_REACH_MM[1] + RETINA_SHIFT_MAX_MM) -> str:
     """The curved retina's collision surface: thin boxes tangent to a bowl of `radius` whose
     lowest point is the body origin. A heightfield collides badly with the 0.3 mm wire
     (prisms much wider than the capsules: dropped rings bounced up or sank through, measured);
-    box-capsule contact is analytic. Stiffer than the default (solref 0.004 s, still >= 2 dt):
+    box-capsule contact is analytic. Each tile costs every physics step (MuJoCo places every
+    geom), so they are 1 mm apart and cover only where rings can be. Stiffer than the default (solref 0.004 s, still >= 2 dt):
     with 0.01 s a ring tilted 15-30 deg off the bowl, let go touching it at one point, sank
     0.25 mm into the tiles as it swung down and was kicked onto its edge (4 of 15 drops,
     measured); with 0.004 s all 15 settled flat. Invisible (group 3): the look is the
