@@ -25,8 +25,8 @@ from rcmact_cli.stages import calibrate, ingest, sync  # noqa: E402
 from rcmact_cli.stages.simulate import DemosConfig, run  # noqa: E402
 from sim_helpers import digest  # noqa: E402
 
-# digest() of `simulate demos --episodes 1 --seed 3 --image-size 32x24 --camera-hz 10` as the
-# simulator recorded it before rig profiles existed (DART 0.3 mm; this machine's CPU and
+# Golden digest() of `simulate demos --episodes 1 --seed 3 --image-size 32x24 --camera-hz 10` on
+# the original simulator, which the ideal rig is (DART 0.3 mm; this machine's CPU and
 # llvmpipe: physics differs by ~1e-14 mm across CPUs, so regenerate it on another machine).
 ORIGINAL_EPISODE_SHA256 = "b108d08bed312cbe86ee41f7d94af440167000dcaff1ba08b51d76dda211f018"
 

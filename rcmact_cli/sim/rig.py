@@ -54,7 +54,7 @@ class RigProfile:
     microscope_looks: bool = doc(True, "Fundus texture with vessels, a spot light that falls off toward "
                                        "the field's edge, a specular steel instrument.")
     light_brightness_sd: float = doc(0.1, "Std of the light's brightness factor per episode (lamp setting "
-                                          "and ageing between sessions).")
+                                          "and ageing from day to day).")
     light_colour_sd: float = doc(0.04, "Std of the light's colour-temperature shift per episode: red gain "
                                        "1 + c, blue gain 1 - c (a lamp between about 3000 and 4000 K).")
     # --- mid-episode drift of the robot/eye transform (Sec. IV-B) -----------------------------
@@ -100,7 +100,7 @@ class RigProfile:
         return dataclasses.asdict(self)
 
 
-# The simulator's original values: kept so that earlier files and results stay reproducible.
+# The simulator's original values, kept so that files and results made with them stay reproducible.
 IDEAL = RigProfile(
     name="ideal", rcm_translation_mm=1.0, rcm_rotation_deg=3.0, rcm_rotation_gaussian=False,
     fiducial_noise_mm=0.01, touch_lateral_mm=0.0, touch_compliance_mm=0.0,
