@@ -110,6 +110,8 @@ def stream_timing(t: np.ndarray) -> dict[str, float]:
     slip whole samples over a long stream.
     """
     x = (t.astype(np.int64) - int(t[0])).astype(np.float64)
+    if len(x) < 3:  # too short to fit a clock
+        return {"rate_hz": None, "jitter_ms": None, "dropped": 0, "longest_drop_run": 0}
     slope, icpt = float(np.median(np.diff(x))), 0.0
     n = min(len(x), 16)
     while True:
