@@ -17,12 +17,12 @@ from typing import Any, Callable, List, Optional
 import typer
 
 from rcmact_cli import __version__
+from rcmact_cli import demo as demo_stage
 from rcmact_cli.console import console, error, print_json, progress_bar, table, warn
 from rcmact_cli.core.config import field_help as fh, load_overrides, replace_given
 from rcmact_cli.core.errors import ConfigError, RcmactError
 from rcmact_cli.policy.configuration import PolicyConfig as PC
 from rcmact_cli.stages import calibrate as calibrate_stage
-from rcmact_cli.stages import demo as demo_stage
 from rcmact_cli.stages import evaluate as evaluate_stage
 from rcmact_cli.stages import export as export_stage
 from rcmact_cli.stages import failure_classify as failure_stage
@@ -366,12 +366,13 @@ def evaluate(
     n_chunks: int = typer.Option(3, "--buffer-n", help=fh(EC, "n_chunks")),
     all_episodes: bool = typer.Option(False, "--all-episodes", help=fh(EC, "all_episodes")),
     checkpoint: str = typer.Option("best", "--checkpoint", help=fh(EC, "checkpoint")),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help=fh(EC, "out")),
     json_out: bool = JSON_OPT,
 ) -> None:
     """Score a run offline against held-out expert episodes and/or its closed-loop rollouts."""
     cfg = EC(run=run, episodes=episodes, rollouts=rollouts, query_hz=query_hz,
              weighting=weighting, m=m, n_chunks=n_chunks, all_episodes=all_episodes,
-             checkpoint=checkpoint)
+             checkpoint=checkpoint, out=out)
     run_stage(evaluate_stage.run, cfg, json_out, print_evaluation)
 
 

@@ -60,13 +60,23 @@ def make_run(root: Path, name: str, method: str = "RCM-ACT", chunk: int = 90,
                           "grasp_deviation_z_mm": stat(offline["dev_z"]),
                           "grasping_latency_frames": stat(offline["latency"])}})
     if deployment is not None:
-        d = deployment
-        F.write_json(run / "eval" / "deployment.json", {
-            "format": "rcmact-eval-deployment", "format_version": 1, "stage": "evaluate", "run": str(run),
-            "rollouts": str(root / f"{name}_rollouts"), "fiducials": fiducials,
-            "buffer": buf if deploy_buffer is None else dict(zip(("weighting", "m", "n_chunks"), deploy_buffer)),
-            "drift": False, "n_trials": d["n"], "trials": [],
-            "totals": {"grasp": d["grasp"], "reach": d["reach"], "success": d["success"], "n": d["n"]},
-            "completion_time_s": {"median": d.get("median"), "q1": d.get("q1"), "q3": d.get("q3"),
-                                  "n": d["success"]}})
+        add_deployment(run, root / f"{name}_rollouts", deployment,
+                       buf if deploy_buffer is None else dict(zip(("weighting", "m", "n_chunks"), deploy_buffer)),
+                       fiducials)
     return run
+
+
+def add_deployment(run: Path, rollouts: Path, d: dict, buffer: dict, fiducials: Optional[int] = 3,
+                   runtime: Optional[dict] = None) -> Path:
+    """RUN/eval/deploy-<rollouts name>.json as evaluate writes it; `runtime` is the rollouts'
+    runtime record (default: a continuous-gripper runtime with `buffer`, unnamed)."""
+    runtime = runtime or {"runtime": None, "gripper": "continuous", **buffer}
+    path = run / "eval" / f"deploy-{rollouts.name}.json"
+    F.write_json(path, {
+        "format": "rcmact-eval-deployment", "format_version": 1, "stage": "evaluate", "run": str(run),
+        "rollouts": str(rollouts), "fiducials": fiducials, "runtime": runtime, "buffer": buffer,
+        "drift": False, "n_trials": d["n"], "trials": [],
+        "totals": {"grasp": d["grasp"], "reach": d["reach"], "success": d["success"], "n": d["n"]},
+        "completion_time_s": {"median": d.get("median"), "q1": d.get("q1"), "q3": d.get("q3"),
+                              "n": d["success"]}})
+    return path

@@ -20,7 +20,7 @@ def test_demo_runs_every_stage(tmp_path):
     for name in ("ep_000.h5", "ep_001.h5", "phantom.json"):
         shutil.copy(SAMPLE / name, raw / name)
     out = tmp_path / "demo"
-    from rcmact_cli.stages import demo
+    from rcmact_cli import demo
 
     res = demo.run(demo.DemoConfig(raw=raw, out=out, steps=3, trials=1, time_limit_s=1.0, workers=1))
     assert list(res.seconds) == list(demo.STAGES)
@@ -28,7 +28,7 @@ def test_demo_runs_every_stage(tmp_path):
         assert (out / sub).is_dir(), sub
     run = out / "runs" / "rcm-act"
     off = json.loads((run / "eval" / "offline.json").read_text())
-    dep = json.loads((run / "eval" / "deployment.json").read_text())
+    dep = json.loads((run / "eval" / "deploy-rollouts.json").read_text())
     assert off["in_sample"] is True  # the quick preset has no held-out split: it says so
     assert dep["n_trials"] == 1
     assert (out / "rollouts" / "failures.json").is_file()
@@ -61,7 +61,7 @@ def test_both_presets_deploy_with_the_rcmact_runtime(tmp_path):
 
 def test_full_preset_trains_five_folds_and_deploys_the_selected_one(tmp_path):
     """Model selection in the full preset (a few steps and one short trial instead of the budget)."""
-    from rcmact_cli.stages import demo
+    from rcmact_cli import demo
 
     out = tmp_path / "full"
     r = runner.invoke(app, ["demo", "--preset", "full", "--episodes", "5", "--steps", "2", "--trials", "1",
@@ -80,7 +80,7 @@ def test_full_preset_trains_five_folds_and_deploys_the_selected_one(tmp_path):
     link = out / "runs" / "rcm-act"
     assert link.is_symlink() and link.resolve() == Path(sel["selected"]).resolve()
     assert sel["candidates"][0]["run"] == sel["selected"]
-    dep = json.loads((link / "eval" / "deployment.json").read_text())
+    dep = json.loads((link / "eval" / "deploy-rollouts.json").read_text())
     assert dep["n_trials"] == 1
     assert list(demo.STAGES).index("select") == list(demo.STAGES).index("evaluate-offline") + 1
     report = json.loads((out / "report" / "report.json").read_text())

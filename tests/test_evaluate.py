@@ -85,7 +85,12 @@ def test_rollouts_record_every_trial_and_score(chain):
     d = ev.deployment
     assert d["n_trials"] == 2 and d["totals"]["n"] == 2
     assert d["totals"]["success"] == sum(t["success"] for t in d["trials"])
-    assert (chain / "run" / "eval" / "deployment.json").is_file()
+    assert ev.written == [chain / "run" / "eval" / "deploy-roll.json"]
+    assert d["runtime"] == {"runtime": None, "gripper": "continuous", "weighting": "exp", "m": 0.8,
+                            "n_chunks": 3}
+    # a second runtime on the same run is a second file beside the first, or where --out says
+    other = evaluate.run(evaluate.EvaluateConfig(run=chain / "run", rollouts=out, out=chain / "elsewhere.json"))
+    assert other.written == [chain / "elsewhere.json"] and (chain / "run" / "eval" / "deploy-roll.json").is_file()
 
 
 def test_crashed_trial_is_a_recorded_failure(chain, monkeypatch):
@@ -135,6 +140,9 @@ def test_evaluate_bad_inputs(chain, tmp_path):
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "config.json").write_text("{}")
     r = runner.invoke(app, ["evaluate", str(tmp_path / "run"), "--episodes", str(chain / "cal")])
+    assert r.exit_code == 2 and "config.json: format: format is None" in r.output
+    (tmp_path / "run" / "config.json").write_text('{"format": "rcmact-train-run", "format_version": 1}')
+    r = runner.invoke(app, ["evaluate", str(tmp_path / "run"), "--episodes", str(chain / "cal")])
     assert r.exit_code == 2 and "no checkpoint" in r.output
 
 
@@ -142,7 +150,8 @@ def test_rollouts_from_another_phantom_refused(chain, tmp_path):
     out = tmp_path / "r"
     out.mkdir()
     (out / "rollouts.json").write_text(json.dumps({"format": "rcmact-rollouts", "format_version": 1,
-                                                   "phantom_id": "deadbeef", "trials": []}))
+                                                   "phantom_id": "deadbeef",
+                                                   "trials": [{"trial": 0, "crashed": True}]}))
     r = runner.invoke(app, ["evaluate", str(chain / "run"), "--rollouts", str(out)])
     assert r.exit_code == 2 and "phantom deadbeef" in r.output.replace("\n", " "), r.output
 

@@ -18,7 +18,7 @@ from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.report.formats import cell
 from rcmact_cli.stages import calibrate
 from rcmact_cli.stages.report import ReportConfig, run
-from report_helpers import calibrated_dir, make_run
+from report_helpers import add_deployment, calibrated_dir, make_run
 
 RCM_OFF = dict(mse=0.014988, dev=0.686, dev_xy=0.12, dev_z=0.675, latency=17.5)
 RCM_DEP = dict(grasp=11, reach=15, success=11, n=20, median=18.6, q1=17.4, q3=20.1)
@@ -63,17 +63,40 @@ def test_table1_rows_carry_the_eval_numbers(runs, tmp_path):
     res = run(ReportConfig(runs=(runs["act"], runs["rcm"]), out=tmp_path, figures=False))
     t = table(res, "table1")
     assert [r[0] for r in t["rows"]] == ["ACT", "RCM-ACT"]
-    assert row(t, "RCM-ACT")[2:] == ["11/20", "15/20", "11/20", 0.014988, 0.686, 0.12, 0.675, 17.5,
+    assert row(t, "RCM-ACT")[2:] == ["continuous exp m0.8 N3", "11/20", "15/20", "11/20", 0.014988, 0.686, 0.12, 0.675, 17.5,
                                      18.6, "17.4-20.1"]
-    assert row(t, "ACT")[4] == "0/20" and row(t, "ACT")[10] is None  # no successes: no time
+    assert row(t, "ACT")[5] == "0/20" and row(t, "ACT")[11] is None  # no successes: no time
     assert {t["name"] for t in res.tables} == {"table1", "calibration"}  # nothing to ablate
+
+
+def test_one_row_per_deployment_named_by_its_runtime(runs, tmp_path):
+    """A run scored under two runtimes gets a Table I row for each, named by the preset the
+    rollouts recorded, or by a compact summary of the settings where they named none."""
+    two = make_run(runs["root"], "two", episodes_dir=runs["root"] / "calibrated3", offline=RCM_OFF,
+                   deployment=dict(grasp=6, reach=9, success=4, n=20))
+    add_deployment(two, runs["root"] / "binary15", dict(grasp=15, reach=16, success=14, n=20),
+                   {"weighting": "act", "m": 0.8, "n_chunks": 15},
+                   runtime={"runtime": "rcmact", "gripper": "binary", "weighting": "act", "m": 0.8,
+                            "n_chunks": 15})
+    add_deployment(two, runs["root"] / "unnamed", dict(grasp=1, reach=2, success=0, n=20),
+                   {"weighting": "none", "m": 0.8, "n_chunks": 1},
+                   runtime={"gripper": "binary", "weighting": "none", "m": 0.8, "n_chunks": 1})
+    res = run(ReportConfig(runs=(two,), out=tmp_path, figures=False, format="markdown"))
+    rows = table(res, "table1")["rows"]
+    assert [(r[1], r[2], r[5]) for r in rows] == [("two", "rcmact", "14/20"),
+                                                  ("two", "continuous exp m0.8 N3", "4/20"),
+                                                  ("two", "binary none m0.8 N1", "0/20")]
+    assert all(r[6] == 0.014988 for r in rows)  # the run's offline numbers on each of its rows
+    assert "| rcmact |" in res.text
+    buf = table(res, "buffer")["rows"]
+    assert ["act", 0.8, 15, "RCM-ACT [rcmact]", None, None, "14/20"] in buf
 
 
 def test_missing_eval_file_shows_a_dash(runs, tmp_path):
     res = run(ReportConfig(runs=(runs["rcm"], runs["deploy_only"]), out=tmp_path, figures=False,
                            format="markdown"))
     r = row(table(res, "table1"), "deploy_only")
-    assert r[2] == "11/20" and r[5] is None
+    assert r[3] == "11/20" and r[6] is None
     line = next(ln for ln in res.text.splitlines() if "| deploy_only |" in ln)
     assert "| – |" in line
 
@@ -202,11 +225,13 @@ def test_same_inputs_give_identical_files(runs, tmp_path):
     assert snap == first and "chunk_sensitivity.png" in snap
     doc = json.loads(snap["report.json"])
     assert doc["format"] == "rcmact-report" and doc["stage"] == "report"
-    assert {Path(i["path"]).name for i in doc["inputs"]} == {"config.json", "offline.json", "deployment.json"}
+    assert {Path(i["path"]).name for i in doc["inputs"]} == {"config.json", "offline.json",
+                                                        "deploy-rcm_rollouts.json",
+                                                        "deploy-c60_rollouts.json"}
 
 
 def test_failure_modes_table_from_failures_json(runs, tmp_path):
-    dep = json.loads((runs["rcm"] / "eval" / "deployment.json").read_text())
+    dep = json.loads((runs["rcm"] / "eval" / "deploy-rcm_rollouts.json").read_text())
     F.write_json(Path(dep["rollouts"]) / "failures.json", {
         "format": "rcmact-failures", "format_version": 1, "n_trials": 20, "n_failed": 9,
         "counts": {"success": 11, "grasp_slippage": 5, "lateral_misreach": 3, "post_grasp_drop": 1,
@@ -246,10 +271,10 @@ def test_cli(runs, tmp_path):
     assert "Table I" in r.stdout and "ACT" in r.stdout and (tmp_path / "t" / "grasp_keyframes.png").is_file()
     r = runner.invoke(app, ["report", str(runs["rcm"]), "--format", "markdown", "--out", str(tmp_path / "m"),
                             "--no-figures"])
-    assert r.exit_code == 0 and "| RCM-ACT | rcm | 11/20 |" in r.stdout
+    assert r.exit_code == 0 and "| RCM-ACT | rcm | continuous exp m0.8 N3 | 11/20 |" in r.stdout
     assert not (tmp_path / "m" / "grasp_keyframes.png").exists()
     r = runner.invoke(app, ["report", str(runs["rcm"]), "--json", "--out", str(tmp_path / "j")])
-    assert r.exit_code == 0 and json.loads(r.stdout)["tables"][0]["rows"][0][2] == "11/20"
+    assert r.exit_code == 0 and json.loads(r.stdout)["tables"][0]["rows"][0][3] == "11/20"
     r = runner.invoke(app, ["report", str(runs["offline_only"]), str(runs["deploy_only"])])
     assert r.exit_code == 2 and "no evaluation in common" in r.output
     assert len(r.output.strip().splitlines()) == 1

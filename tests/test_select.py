@@ -159,8 +159,11 @@ def test_refuses_what_cannot_be_compared(folds, tmp_path):
         select.run(select.SelectConfig(runs=tuple(runs), out=tmp_path / "s.json", link=tmp_path / "bare"))
     assert (bare / "config.json").is_file()
     # not a training run
-    with pytest.raises(InputError, match="config.json"):
+    with pytest.raises(InputError, match="run directory not found"):
         select.run(select.SelectConfig(runs=(tmp_path / "nowhere",), out=tmp_path / "s.json"))
+    (tmp_path / "plain").mkdir()
+    with pytest.raises(InputError, match="no config.json"):
+        select.run(select.SelectConfig(runs=(tmp_path / "plain",), out=tmp_path / "s.json"))
     with pytest.raises(InputError, match="--metric"):
         select.SelectConfig(runs=tuple(runs), metric="success")
     with pytest.raises(InputError, match="twice"):
@@ -213,7 +216,7 @@ def test_report_shows_the_selection(folds, tmp_path):
     saved = json.loads((tmp_path / "rep" / "report.json").read_text())
     assert F.sha256_file(tmp_path / "s.json") in {i["sha256"] for i in saved["inputs"]}
     (tmp_path / "bad.json").write_text(json.dumps({"format": "rcmact-report"}))
-    with pytest.raises(InputError, match="not a model selection"):
+    with pytest.raises(InputError, match="bad.json: format: format is 'rcmact-report', expected 'rcmact-select'"):
         report.run(report.ReportConfig(runs=tuple(runs), selection=tmp_path / "bad.json", figures=False))
     r = runner.invoke(app, ["report", *map(str, runs), "--selection", str(tmp_path / "nope.json"),
                             "--no-figures", "--out", str(tmp_path / "r2")])

@@ -31,8 +31,17 @@ EPISODE_FORMAT = "rcmact-episode"  # ingest output: validated raw layout + prove
 SYNCED_FORMAT = "rcmact-synced"  # sync output: one clock, ACT-style layout
 CALIBRATED_FORMAT = "rcmact-calibrated"  # calibrate output: synced layout in frame C0
 PHANTOM_FORMAT = "rcmact-phantom"  # phantom.json: fiducials in C0
+MANIFEST_FORMAT = "rcmact-manifest"  # manifest.json: a stage output folder's file list
+SYNC_REPORT_FORMAT = "rcmact-sync-report"  # sync_report.json: per-episode sync quality
+CALIBRATION_FORMAT = "rcmact-calibration"  # calibration.json: per-episode fits and C0
 FORMAT_VERSION = 1
 LENGTH_UNIT = "mm"
+
+# --- side files of a data folder -----------------------------------------------------
+MANIFEST = "manifest.json"
+PHANTOM_FILE = "phantom.json"
+SYNC_REPORT = "sync_report.json"
+CALIBRATION_SUMMARY = "calibration.json"
 
 # --- root attributes -----------------------------------------------------------------
 A_FORMAT = "format"

@@ -6,9 +6,12 @@ frame C0 by p(tau) = R p(0) + d. Positions in mm. Inputs are never modified.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
-from rcmact_cli.core.errors import GeometryError
+from rcmact_cli.core import formats as F
+from rcmact_cli.core.errors import GeometryError, InputError
 
 
 def apply(R: np.ndarray, d: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -190,3 +193,32 @@ def floor_mm_per_px(P: np.ndarray, wh: tuple[int, int]) -> np.ndarray:
     # d(u, v)/d(x, y) of u = h0/h2, v = h1/h2
     J = (H[:2, :2] * h[2] - np.outer(h[:2], H[2, :2])) / h[2] ** 2
     return np.linalg.inv(J)
+
+
+def calibrate_points(ref: dict[int, np.ndarray], meas: dict[int, np.ndarray], n: int,
+                     path: Path) -> dict:
+    """Fit (R, d) from the first n shared fiducial ids; residuals and diagnostics."""
+    ids = sorted(set(ref) & set(meas))
+    if len(ids) < n:
+        raise InputError(f"only {len(ids)} fiducial id(s) shared with the reference "
+                         f"({sorted(meas)} vs {sorted(ref)}), need {n}", path, "/" + F.FID_IDS)
+    ids = ids[:n]
+    x = np.stack([ref[i] for i in ids])  # C0
+    y = np.stack([meas[i] for i in ids])  # robot frame
+    try:
+        check_configuration(x)
+        check_configuration(y)
+        R, d = fit_rigid(x, y)
+    except GeometryError as e:
+        raise InputError(f"fiducials unusable for a rigid fit: {e}", path, "/" + F.FID_P) from None
+    res = residuals(R, d, x, y)
+    out = {"ids": ids, "R": R, "d": d, "residuals": res,
+           "fre_rms_mm": float(np.sqrt((res ** 2).sum(1).mean())),
+           "offset_mm": float(np.linalg.norm(d)), "offset_deg": rotation_angle_deg(R),
+           "distance_mismatch_mm": distance_mismatch(x, y).tolist(), "loo_mm": []}
+    if n == 3:  # leave one out under the 2-point reduced model
+        for k in range(3):
+            keep = [j for j in range(3) if j != k]
+            Rk, dk = fit_rigid(x[keep], y[keep])
+            out["loo_mm"].append(float(np.linalg.norm(apply(Rk, dk, x[k]) - y[k])))
+    return out

@@ -17,9 +17,8 @@ import torch
 from rcmact_cli import __version__
 from rcmact_cli.core.errors import InputError
 from rcmact_cli.core.formats import atomic_path
+from rcmact_cli.core.runs import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
 
-CHECKPOINT_FORMAT = "rcmact-policy"
-CHECKPOINT_VERSION = 1
 REQUIRED_KEYS = ("policy_config", "model", "stats", "cameras", "rate_hz", "state_dim", "action_dim")
 
 

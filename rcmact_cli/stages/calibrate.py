@@ -31,11 +31,9 @@ from rcmact_cli.core import formats as F
 from rcmact_cli.core import geometry as G
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
 from rcmact_cli.core.errors import ConfigError, GeometryError, InputError
-from rcmact_cli.stages.ingest import PHANTOM_FILE
 
 STAGE = "calibrate"
 PROVENANCE_ATTRS = (F.A_FORMAT, F.A_VERSION, F.A_STAGE, F.A_RCMACT_VERSION, F.A_CONFIG, F.A_INPUTS)
-SUMMARY = "calibration.json"
 
 
 @dataclass(frozen=True)
@@ -80,8 +78,8 @@ def load_fiducials(f, path: Path) -> dict[int, np.ndarray]:
 def resolve_reference(cfg: CalibrateConfig, files: list[Path]) -> tuple[dict[int, np.ndarray], str]:
     if cfg.reference is not None:
         return F.read_phantom(cfg.reference)["fiducials"], str(cfg.reference)
-    if cfg.reference_episode is None and (cfg.episodes / PHANTOM_FILE).is_file():
-        ph = cfg.episodes / PHANTOM_FILE
+    if cfg.reference_episode is None and (cfg.episodes / F.PHANTOM_FILE).is_file():
+        ph = cfg.episodes / F.PHANTOM_FILE
         return F.read_phantom(ph)["fiducials"], str(ph)
     for p in files:
         with F.open_h5(p) as f:
@@ -90,35 +88,6 @@ def resolve_reference(cfg: CalibrateConfig, files: list[Path]) -> tuple[dict[int
                 return load_fiducials(f, p), f"episode {eid}"
     raise InputError(f"no episode with id {cfg.reference_episode!r}", cfg.episodes,
                      "--reference-episode")
-
-
-def calibrate_points(ref: dict[int, np.ndarray], meas: dict[int, np.ndarray], n: int,
-                     path: Path) -> dict:
-    """Fit (R, d) from the first n shared fiducial ids; residuals and diagnostics."""
-    ids = sorted(set(ref) & set(meas))
-    if len(ids) < n:
-        raise InputError(f"only {len(ids)} fiducial id(s) shared with the reference "
-                         f"({sorted(meas)} vs {sorted(ref)}), need {n}", path, "/" + F.FID_IDS)
-    ids = ids[:n]
-    x = np.stack([ref[i] for i in ids])  # C0
-    y = np.stack([meas[i] for i in ids])  # robot frame
-    try:
-        G.check_configuration(x)
-        G.check_configuration(y)
-        R, d = G.fit_rigid(x, y)
-    except GeometryError as e:
-        raise InputError(f"fiducials unusable for a rigid fit: {e}", path, "/" + F.FID_P) from None
-    res = G.residuals(R, d, x, y)
-    out = {"ids": ids, "R": R, "d": d, "residuals": res,
-           "fre_rms_mm": float(np.sqrt((res ** 2).sum(1).mean())),
-           "offset_mm": float(np.linalg.norm(d)), "offset_deg": G.rotation_angle_deg(R),
-           "distance_mismatch_mm": G.distance_mismatch(x, y).tolist(), "loo_mm": []}
-    if n == 3:  # leave one out under the 2-point reduced model
-        for k in range(3):
-            keep = [j for j in range(3) if j != k]
-            Rk, dk = G.fit_rigid(x[keep], y[keep])
-            out["loo_mm"].append(float(np.linalg.norm(G.apply(Rk, dk, x[k]) - y[k])))
-    return out
 
 
 def _truth_error(f, R: np.ndarray, d: np.ndarray) -> Optional[dict]:
@@ -137,7 +106,7 @@ def calibrate_episode(src: Path, dst: Path, ref: dict, ref_source: str, cfg: Cal
                       config_json: dict) -> dict:
     digest = F.sha256_async(src)
     with F.open_h5(src, [F.SYNCED_FORMAT]) as f:
-        fit = calibrate_points(ref, load_fiducials(f, src), cfg.fiducials, src)
+        fit = G.calibrate_points(ref, load_fiducials(f, src), cfg.fiducials, src)
         R, d = fit["R"], fit["d"]
         qpos, action = f[F.S_QPOS][()], f[F.S_ACTION][()]
         with F.create_h5(dst) as g:
@@ -194,11 +163,11 @@ def run(cfg: CalibrateConfig, progress: Optional[ProgressFn] = None) -> Calibrat
         result.episodes.append(calibrate_episode(p, cfg.out / p.name, ref, ref_source, cfg,
                                                  config_json))
     progress("calibrate", len(files), len(files))
-    ph = cfg.episodes / PHANTOM_FILE
+    ph = cfg.episodes / F.PHANTOM_FILE
     if ph.is_file():
-        with F.atomic_path(cfg.out / PHANTOM_FILE) as tmp:
+        with F.atomic_path(cfg.out / F.PHANTOM_FILE) as tmp:
             shutil.copyfile(ph, tmp)
-    F.write_json(cfg.out / SUMMARY, {F.A_FORMAT: "rcmact-calibration", F.A_VERSION: F.FORMAT_VERSION,
+    F.write_json(cfg.out / F.CALIBRATION_SUMMARY, {F.A_FORMAT: F.CALIBRATION_FORMAT, F.A_VERSION: F.FORMAT_VERSION,
                                      F.A_STAGE: STAGE, F.A_CONFIG: config_json, "note": result.note,
                                      "reference_fiducials": {str(k): v for k, v in ref.items()},
                                      "episodes": result.episodes})

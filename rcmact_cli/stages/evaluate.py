@@ -11,8 +11,9 @@ deployment, and its executed action trajectory is compared with the expert's:
   grasping latency |t_policy,grasp - t_expert,grasp| in frames (eq. 7).
 Positions are compared in the frame of the episode file (C0 for calibrated episodes).
 
-Deployment (`--rollouts`): from the trial files' /truth: black-ring grasps, orange-ring
-reaches, full-task successes and completion time (median, IQR over successes).
+Deployment (`--rollouts DIR`): from the trial files' /truth: black-ring grasps, orange-ring
+reaches, full-task successes and completion time (median, IQR over successes), written to
+RUN/eval/deploy-<DIR name>.json, so one run holds a deployment per runtime it was tried under.
   reach: at some control step the tip is inside the orange ring's hole in plane
          (centre distance < inner radius) and below the hover height (z < 1.5 mm above
          the floor), with the black ring held or not (Table I caption: reach is counted
@@ -30,11 +31,12 @@ import h5py
 import numpy as np
 
 from rcmact_cli.core import formats as F
+from rcmact_cli.core import runs as RN
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
 from rcmact_cli.core.errors import ConfigError, InputError
+from rcmact_cli.core.runs import CHECKPOINTS, read_run
 from rcmact_cli.policy.data import grasp_frame
 from rcmact_cli.policy.buffer import WEIGHTINGS
-from rcmact_cli.stages.rollout import CHECKPOINTS, INDEX, ROLLOUTS_FORMAT, read_run
 
 STAGE = "evaluate"
 REACH_MAX_Z_MM = 1.5
@@ -55,6 +57,8 @@ class EvaluateConfig:
     all_episodes: bool = doc(False, help="Evaluate every episode found, not only the held-out "
                                          "ones (flagged in-sample in the output).")
     checkpoint: str = doc("best", help="Which checkpoint is evaluated offline: best or last.")
+    out: Optional[Path] = doc(None, help="Where the deployment evaluation is written (default "
+                                         "RUN/eval/deploy-<rollouts folder name>.json).")
 
     def __post_init__(self):
         if self.episodes is None and self.rollouts is None:
@@ -178,7 +182,7 @@ def evaluate_offline(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -> d
     trained = [e for e in split.get("train", []) if e in files]
     agg = {k: stats([r[k] for r in rows]) for k in METRICS + ("first_frame_endpoint_mm",)}
     probe_train = stats([first_frame_error(policy, files[e]) for e in trained])
-    return {F.A_FORMAT: "rcmact-eval-offline", F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
+    return {F.A_FORMAT: RN.OFFLINE_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
             "run": str(cfg.run), "method": run_cfg.get("method"),
             "checkpoint": F.input_record(info["checkpoint"]),
             "buffer": {"weighting": cfg.weighting, "m": cfg.m, "n_chunks": cfg.n_chunks},
@@ -221,13 +225,10 @@ def _orange_inner_radius(geometry: Optional[dict]) -> float:
 
 
 def evaluate_deployment(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -> dict[str, Any]:
-    index = F.read_json(cfg.rollouts / INDEX, "rollouts index (rollouts.json)")
-    if index.get(F.A_FORMAT) != ROLLOUTS_FORMAT:
-        raise InputError(f"format is {index.get(F.A_FORMAT)!r}, expected {ROLLOUTS_FORMAT!r}",
-                         cfg.rollouts / INDEX, F.A_FORMAT)
+    index = RN.read_rollouts(cfg.rollouts)
     if info["phantom_id"] and index.get("phantom_id") and index["phantom_id"] != info["phantom_id"]:
         raise InputError(f"rollouts come from phantom {index['phantom_id']}, the run was trained on "
-                         f"phantom {info['phantom_id']}", cfg.rollouts / INDEX, "phantom_id")
+                         f"phantom {info['phantom_id']}", cfg.rollouts / RN.ROLLOUTS_INDEX, "phantom_id")
     trials = []
     for k, t in enumerate(index["trials"]):
         progress("score rollouts", k, len(index["trials"]))
@@ -242,10 +243,10 @@ def evaluate_deployment(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -
     rconf = index.get(F.A_CONFIG, {})
     rt = rconf.get("runtime") or {}
     times = [t["completion_time_s"] for t in trials if t["success"]]
-    return {F.A_FORMAT: "rcmact-eval-deployment", F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
+    return {F.A_FORMAT: RN.DEPLOYMENT_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
             "run": str(cfg.run), "method": info["config"].get("method"), "rollouts": str(cfg.rollouts),
             "buffer": {"weighting": rt.get("weighting"), "m": rt.get("m"), "n_chunks": rt.get("n_chunks")},
-            "runtime": index.get("runtime"), "gripper": rt.get("gripper"),
+            "runtime": RN.runtime_of(index),
             "fiducials": rconf.get("fiducials") or info["fiducials"], "drift": bool(rconf.get("drift")),
             "chunk": info["config"].get("policy", {}).get("chunk"),
             "n_trials": len(trials), "trials": trials,
@@ -256,16 +257,18 @@ def evaluate_deployment(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -
 
 
 def run(cfg: EvaluateConfig, progress: Optional[ProgressFn] = None) -> EvaluateResult:
-    """Score the run offline and/or in deployment; write RUN/eval/*.json."""
+    """Score the run offline and/or in deployment; write RUN/eval/offline.json and the
+    deployment's RUN/eval/deploy-<rollouts name>.json (or cfg.out)."""
     progress = progress_or_default(progress)
     info = read_run(cfg.run, cfg.checkpoint)
     res = EvaluateResult(run=cfg.run, method=info["config"].get("method", "?"))
     if cfg.episodes is not None:
         res.offline = evaluate_offline(cfg, info, progress)
-        F.write_json(cfg.run / "eval" / "offline.json", res.offline)
-        res.written.append(cfg.run / "eval" / "offline.json")
+        F.write_json(RN.offline_path(cfg.run), res.offline)
+        res.written.append(RN.offline_path(cfg.run))
     if cfg.rollouts is not None:
         res.deployment = evaluate_deployment(cfg, info, progress)
-        F.write_json(cfg.run / "eval" / "deployment.json", res.deployment)
-        res.written.append(cfg.run / "eval" / "deployment.json")
+        path = cfg.out or RN.deployment_path(cfg.run, cfg.rollouts)
+        F.write_json(path, res.deployment)
+        res.written.append(path)
     return res

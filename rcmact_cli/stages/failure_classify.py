@@ -46,13 +46,11 @@ import numpy as np
 from rcmact_cli import __version__
 from rcmact_cli.core import formats as F
 from rcmact_cli.core import geometry as G
+from rcmact_cli.core import runs as RN
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default, to_jsonable
 from rcmact_cli.core.errors import ConfigError, InputError
 
 STAGE = "failure-classify"
-FORMAT = "rcmact-failures"
-INDEX = "rollouts.json"
-ROLLOUTS_FORMAT = "rcmact-rollouts"
 SUCCESS, SLIPPAGE, MISREACH, DROP, OTHER = ("success", "grasp_slippage", "lateral_misreach",
                                             "post_grasp_drop", "other")
 LABELS = (SUCCESS, SLIPPAGE, MISREACH, DROP, OTHER)
@@ -94,7 +92,7 @@ class FailureConfig:
 
     @property
     def out_path(self) -> Path:
-        return self.out if self.out is not None else self.rollouts / "failures.json"
+        return self.out if self.out is not None else self.rollouts / RN.FAILURES_FILE
 
 
 @dataclass
@@ -342,15 +340,10 @@ def trial_rows(cfg: FailureConfig) -> tuple[list[dict[str, Any]], Optional[dict[
     root = cfg.rollouts
     if not root.is_dir():
         raise InputError("rollout directory not found", root)
-    index_path = root / INDEX
+    index_path = root / RN.ROLLOUTS_INDEX
     if index_path.is_file():
-        index = F.read_json(index_path, "rollouts index")
-        if index.get(F.A_FORMAT) != ROLLOUTS_FORMAT:
-            raise InputError(f"format is {index.get(F.A_FORMAT)!r}, expected {ROLLOUTS_FORMAT!r}",
-                             index_path, F.A_FORMAT)
-        rows = index.get("trials")
-        if not isinstance(rows, list) or not rows:
-            raise InputError("no trials listed", index_path, "trials")
+        index = RN.read_rollouts(root)
+        rows = index["trials"]
         for r in rows:
             if not r.get("crashed") and not r.get("file"):
                 raise InputError(f"trial {r.get('trial')} has no file and did not crash", index_path,
@@ -382,11 +375,11 @@ def run(cfg: FailureConfig, progress: Optional[ProgressFn] = None) -> FailureRes
     g, known_id = known_phantom()
     if index is not None and index.get("phantom_id") not in (None, known_id):
         raise InputError(f"rollouts are from phantom {index['phantom_id']}, not the simulated phantom "
-                         f"{known_id} whose geometry the classifier measures", cfg.rollouts / INDEX,
+                         f"{known_id} whose geometry the classifier measures", cfg.rollouts / RN.ROLLOUTS_INDEX,
                          "phantom_id")
     out_rows, inputs = [], []
     if index is not None:
-        inputs.append(F.input_record(cfg.rollouts / INDEX))
+        inputs.append(F.input_record(cfg.rollouts / RN.ROLLOUTS_INDEX))
     for k, r in enumerate(sorted(rows, key=lambda r: int(r.get("trial", 0)))):
         progress("classifying trials", k, len(rows))
         path = cfg.rollouts / r["file"] if r.get("file") else None
@@ -414,18 +407,10 @@ def run(cfg: FailureConfig, progress: Optional[ProgressFn] = None) -> FailureRes
                            n_success=n_success, n_failed=len(out_rows) - n_success, counts=counts,
                            confusion=conf, trials=out_rows)
     F.write_json(cfg.out_path, {
-        F.A_FORMAT: FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
+        F.A_FORMAT: RN.FAILURES_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
         F.A_RCMACT_VERSION: __version__, F.A_CONFIG: to_jsonable(cfg), F.A_INPUTS: inputs,
         "rollouts": str(cfg.rollouts), "phantom_id": known_id, "true_class_map": TRUE_CLASS,
         "n_trials": result.n_trials, "n_success": n_success, "n_failed": result.n_failed,
         "counts": counts, "confusion": conf, "trials": out_rows})
     return result
-
-
-def load_failures(path: Path) -> dict[str, Any]:
-    """Read a failures.json back (for `rcmact report`)."""
-    d = F.read_json(path, "failures file")
-    if d.get(F.A_FORMAT) != FORMAT:
-        raise InputError(f"format is {d.get(F.A_FORMAT)!r}, expected {FORMAT!r}", path, F.A_FORMAT)
-    return d
 

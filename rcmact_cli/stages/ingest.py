@@ -22,8 +22,6 @@ from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.core.raw import RawInfo, validate_raw
 
 STAGE = "ingest"
-MANIFEST = "manifest.json"
-PHANTOM_FILE = "phantom.json"
 COPIED_GROUPS = (F.PROPRIO, F.COMMAND, F.CONTROLLER, F.CAMERA, F.FIDUCIALS, F.PHANTOM, F.TRUTH)
 COPIED_ATTRS = (F.A_EPISODE_ID, F.A_LENGTH_UNIT, F.A_MOTION_SCALE, F.A_SOURCE)
 BAG_SUFFIXES = (".bag", ".mcap")
@@ -160,8 +158,8 @@ def _ingest(cfg: IngestConfig, sources: list[Path], result: IngestResult,
             result.episodes.append(manifest_row(info, src, sha, name))
         progress("write", len(valid), len(valid))
     _carry_phantom(sources, cfg.out)
-    F.write_json(cfg.out / MANIFEST, {
-        F.A_FORMAT: "rcmact-manifest", F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
+    F.write_json(cfg.out / F.MANIFEST, {
+        F.A_FORMAT: F.MANIFEST_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
         F.A_RCMACT_VERSION: F.Provenance(F.EPISODE_FORMAT, STAGE, {}, []).rcmact_version,
         F.A_CONFIG: config_json, "episodes": result.episodes, "rejected": result.rejected})
 
@@ -169,9 +167,9 @@ def _ingest(cfg: IngestConfig, sources: list[Path], result: IngestResult,
 def _carry_phantom(sources: list[Path], out: Path) -> None:
     """Copy a phantom.json lying beside the inputs, so calibrate finds C0 downstream."""
     for d in dict.fromkeys(s.parent for s in sources):
-        ph = d / PHANTOM_FILE
-        if ph.is_file() and ph.resolve() != (out / PHANTOM_FILE).resolve():
+        ph = d / F.PHANTOM_FILE
+        if ph.is_file() and ph.resolve() != (out / F.PHANTOM_FILE).resolve():
             F.read_phantom(ph)  # refuse a malformed one here, not three stages later
-            with F.atomic_path(out / PHANTOM_FILE) as tmp:
+            with F.atomic_path(out / F.PHANTOM_FILE) as tmp:
                 shutil.copyfile(ph, tmp)
             return

@@ -1,10 +1,11 @@
 """Report: the paper's tables and figures from trained, evaluated runs (Sec. IV-B/C).
 
 For each RUN it reads RUN/config.json (method, policy.chunk, episodes), RUN/eval/offline.json
-and RUN/eval/deployment.json (`rcmact evaluate`; either may be missing, not both), the
-calibrated episodes listed in config.json and, where present, the rollouts' failures.json.
-It builds:
-  table1       one row per run: deployment counts (grasp, reach, full-task /N), offline MSE,
+and every RUN/eval/deploy-*.json (`rcmact evaluate`; either kind may be missing, not both), the
+calibrated episodes listed in config.json and, where present, each rollouts folder's failures.json.
+Each deployment is one entry, named by the runtime it ran under. It builds:
+  table1       one row per deployment (a run without one: one row): the runtime, deployment
+               counts (grasp, reach, full-task /N), offline MSE,
                grasp deviation (3-D, xy, z; mm, mean over episodes), grasping latency (frames,
                mean), completion time (median, IQR over successes)
   fiducials    when runs differ in fiducial count: residual of every touched fiducial under
@@ -31,17 +32,13 @@ import numpy as np
 from rcmact_cli import __version__
 from rcmact_cli.core import formats as F
 from rcmact_cli.core import geometry as G
+from rcmact_cli.core import runs as RN
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default, to_jsonable
 from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.policy.data import grasp_frame
 from rcmact_cli.report import formats as RF
 
 STAGE = "report"
-FORMAT = "rcmact-report"
-RUN_FORMAT = "rcmact-train-run"
-OFFLINE_FORMAT, DEPLOYMENT_FORMAT = "rcmact-eval-offline", "rcmact-eval-deployment"
-CALIBRATION_SUMMARY = "calibration.json"
-FAILURES_FILE = "failures.json"
 
 
 @dataclass(frozen=True)
@@ -83,43 +80,42 @@ class ReportResult:
 
 
 # --- reading ----------------------------------------------------------------------------
-def read_eval(path: Path, fmt: str) -> Optional[dict[str, Any]]:
-    """An evaluation JSON checked for its format; None when the file is absent."""
-    if not path.is_file():
-        return None
-    d = F.read_json(path, "evaluation file")
-    if d.get(F.A_FORMAT) != fmt:
-        raise InputError(f"format is {d.get(F.A_FORMAT)!r}, expected {fmt!r}", path, F.A_FORMAT)
-    return d
-
-
 def load_run(run: Path) -> dict[str, Any]:
-    """A run's config, evaluation results and inputs, checked."""
-    if not run.is_dir():
-        raise InputError("run directory not found", run)
-    cfg_path = run / "config.json"
-    if not cfg_path.is_file():
-        raise InputError("not a training run (no config.json)", run)
-    cfg = F.read_json(cfg_path, "run config")
-    if cfg.get(F.A_FORMAT) != RUN_FORMAT:
-        raise InputError(f"format is {cfg.get(F.A_FORMAT)!r}, expected {RUN_FORMAT!r}", cfg_path, F.A_FORMAT)
-    offline = read_eval(run / "eval" / "offline.json", OFFLINE_FORMAT)
-    deployment = read_eval(run / "eval" / "deployment.json", DEPLOYMENT_FORMAT)
-    if offline is None and deployment is None:
-        raise InputError("no evaluation results (eval/offline.json or eval/deployment.json); "
+    """A run's config, its offline evaluation and every deployment evaluation, checked."""
+    cfg = RN.read_run_config(run)
+    offline = RN.read_eval(RN.offline_path(run), RN.OFFLINE_FORMAT)
+    deployments = [RN.read_eval(p, RN.DEPLOYMENT_FORMAT) for p in RN.deployment_paths(run)]
+    if offline is None and not deployments:
+        raise InputError("no evaluation results (eval/offline.json or eval/deploy-*.json); "
                          "run `rcmact evaluate` first", run)
-    inputs = [F.input_record(p) for p in (cfg_path, run / "eval" / "offline.json",
-                                          run / "eval" / "deployment.json") if p.is_file()]
-    failures = None
-    for p in ([Path(deployment["rollouts"]) / FAILURES_FILE] if deployment and deployment.get("rollouts")
-              else []) + [run / "eval" / FAILURES_FILE]:
-        if p.is_file():
-            failures = F.read_json(p, "failures file")
-            inputs.append(F.input_record(p))
-            break
+    inputs = [F.input_record(p) for p in [run / RN.RUN_CONFIG, RN.offline_path(run),
+                                          *RN.deployment_paths(run)] if p.is_file()]
     return {"run": run, "name": run.name, "config": cfg, "offline": offline,
-            "deployment": deployment, "failures": failures, "inputs": inputs,
+            "deployments": deployments, "inputs": inputs,
             "method": cfg.get("method", "?"), "chunk": (cfg.get("policy") or {}).get("chunk")}
+
+
+def entries_of(r: dict[str, Any]) -> list[dict[str, Any]]:
+    """One report entry per deployment of a run (one without a deployment if it has none), each
+    with the runtime it ran under and the failures.json of its rollouts, where there is one."""
+    out = []
+    for dep in r["deployments"] or [None]:
+        failures, inputs = None, []
+        fpath = Path(dep["rollouts"]) / RN.FAILURES_FILE if dep and dep.get("rollouts") else None
+        if fpath is not None and fpath.is_file():
+            failures = RN.read_failures(fpath)
+            inputs.append(F.input_record(fpath))
+        out.append({**r, "deployment": dep, "failures": failures, "inputs": inputs,
+                    "runtime": RN.runtime_label((dep or {}).get("runtime"))
+                    or _legacy_runtime(dep)})
+    return out
+
+
+def _legacy_runtime(dep: Optional[dict[str, Any]]) -> Optional[str]:
+    """The runtime of a deployment evaluation without a `runtime` record: its buffer."""
+    b = (dep or {}).get("buffer")
+    return RN.runtime_label({"weighting": b.get("weighting"), "m": b.get("m"),
+                             "n_chunks": b.get("n_chunks")}) if b else None
 
 
 def read_calibrated_episode(path: Path) -> Optional[dict[str, Any]]:
@@ -156,7 +152,7 @@ def read_calibrated_episode(path: Path) -> Optional[dict[str, Any]]:
                 out["keyframe_relative_to"] = "black ring centre"
             out["grasp_keyframe"] = kf.tolist()
     loo = []
-    summary = path.parent / CALIBRATION_SUMMARY
+    summary = path.parent / F.CALIBRATION_SUMMARY
     if summary.is_file():
         for e in F.read_json(summary, "calibration summary").get("episodes", []):
             if e.get("episode_id") == out["episode_id"]:
@@ -228,39 +224,49 @@ def _pct(v: list[float], q: float, scale: float = 1.0) -> Optional[float]:
     return float(np.percentile(np.asarray(v) * scale, q)) if len(v) else None
 
 
-def labels_of(runs: list[dict[str, Any]]) -> list[str]:
+def labels_of(entries: list[dict[str, Any]]) -> list[str]:
     """Method names, with the run directory added where two runs share a method."""
-    names = [r["method"] for r in runs]
-    return [f"{n} ({r['name']})" if names.count(n) > 1 else n for n, r in zip(names, runs)]
+    runs_of = {}
+    for e in entries:
+        runs_of.setdefault(e["method"], set()).add(str(e["run"]))
+    return [f"{e['method']} ({e['name']})" if len(runs_of[e["method"]]) > 1 else e["method"] for e in entries]
+
+
+def tags_of(entries: list[dict[str, Any]]) -> list[str]:
+    """labels_of, with the runtime added where a run has several deployments."""
+    per_run = [sum(str(o["run"]) == str(e["run"]) for o in entries) for e in entries]
+    return [f"{lab} [{e['runtime']}]" if n > 1 else lab for lab, e, n in zip(labels_of(entries), entries, per_run)]
 
 
 def build_tables(runs: list[dict[str, Any]], cals: list[list[dict[str, Any]]]) -> list[dict[str, Any]]:
-    labels = labels_of(runs)
+    """The report's tables from its entries (`entries_of`: one per deployment) and their runs'
+    calibrated episodes."""
+    labels, tags = labels_of(runs), tags_of(runs)
     tables = []
     rows = []
     for lab, r in zip(labels, runs):
         ct = (r["deployment"] or {}).get("completion_time_s") or {}
         iqr = (f"{ct['q1']:.1f}-{ct['q3']:.1f}" if ct.get("q1") is not None and ct.get("q3") is not None
                else None)
-        rows.append([lab, r["name"], _count(r, "grasp"), _count(r, "reach"), _count(r, "success"),
+        rows.append([lab, r["name"], r["runtime"], _count(r, "grasp"), _count(r, "reach"), _count(r, "success"),
                      rnd(_agg(r, "mse"), 6), rnd(_agg(r, "grasp_deviation_mm"), 3),
                      rnd(_agg(r, "grasp_deviation_xy_mm"), 3), rnd(_agg(r, "grasp_deviation_z_mm"), 3),
                      rnd(_agg(r, "grasping_latency_frames"), 2), rnd(ct.get("median"), 1), iqr])
     tables.append({"name": "table1", "title": "Table I: deployment and offline evaluation",
-                   "columns": ["Method", "run", "grasp", "reach", "full-task", "MSE",
+                   "columns": ["Method", "run", "runtime", "grasp", "reach", "full-task", "MSE",
                                "grasp dev mm", "dev xy mm", "dev z mm", "latency frames",
                                "completion s", "IQR s"], "rows": rows})
     fids = [_fiducials(r, c) for r, c in zip(runs, cals)]
     if len({f for f in fids if f is not None}) > 1:
         rows = []
-        for lab, r, f, c in sorted(zip(labels, runs, fids, cals), key=lambda x: (x[2] is None, x[2] or 0)):
+        for lab, r, f, c in sorted(zip(tags, runs, fids, cals), key=lambda x: (x[2] is None, x[2] or 0)):
             res = [v for e in c for v in e["all_residual_mm"]]
             rows.append([f, lab, rnd(_pct(res, 50), 4), rnd(_pct(res, 95), 4),
                          rnd(_agg(r, "grasp_deviation_mm"), 3), _count(r, "success")])
         tables.append({"name": "fiducials", "title": "Ablation: fiducials used for the per-episode realignment",
                        "columns": ["N_fid", "Method", "residual median mm", "residual p95 mm",
                                    "grasp dev mm", "success"], "rows": rows})
-    rows = [row for lab, r in zip(labels, runs) for row in _buffer_rows(lab, r)]
+    rows = [row for lab, r in zip(tags, runs) for row in _buffer_rows(lab, r)]
     if len({tuple(row[:3]) for row in rows}) > 1:
         tables.append({"name": "buffer", "title": "Ablation: action buffer (weighting, decay m, window N)",
                        "columns": ["weighting", "m", "N", "Method", "grasp dev mm", "latency frames",
@@ -269,14 +275,16 @@ def build_tables(runs: list[dict[str, Any]], cals: list[list[dict[str, Any]]]) -
     if len({c for c in chunks if c is not None}) > 1:
         rows = sorted(([c, lab, rnd(_agg(r, "mse"), 6), rnd(_agg(r, "grasp_deviation_mm"), 3),
                         rnd(_agg(r, "grasping_latency_frames"), 2), _success_rate(r)]
-                       for lab, r, c in zip(labels, runs, chunks) if c is not None), key=lambda x: x[0])
+                       for lab, r, c in zip(tags, runs, chunks) if c is not None), key=lambda x: x[0])
         tables.append({"name": "chunk", "title": "Chunk-size sensitivity",
                        "columns": ["chunk", "Method", "MSE", "grasp dev mm", "latency frames",
                                    "success rate"], "rows": rows})
     rows = []
-    for lab, c in zip(labels, cals):
-        if not c:
+    seen_runs = set()
+    for lab, r, c in zip(labels, runs, cals):
+        if not c or str(r["run"]) in seen_runs:
             continue
+        seen_runs.add(str(r["run"]))
         off = [e["offset_mm"] for e in c]
         ang = [e["offset_deg"] for e in c]
         fre = [v for e in c for v in e["fre_mm"]]
@@ -295,7 +303,7 @@ def build_tables(runs: list[dict[str, Any]], cals: list[list[dict[str, Any]]]) -
                                    "LOO p95 um", "keyframes", "keyframe xy rms mm", "keyframe z std mm"],
                        "rows": rows})
     rows = []
-    for lab, r in zip(labels, runs):
+    for lab, r in zip(tags, runs):
         fl = r["failures"]
         if fl:
             c = fl.get("counts", {})
@@ -331,7 +339,7 @@ def check_common(runs: list[dict[str, Any]]) -> None:
     """Runs are comparable only if they share offline or deployment results."""
     if len(runs) < 2:
         return
-    if all(r["offline"] for r in runs) or all(r["deployment"] for r in runs):
+    if all(r["offline"] for r in runs) or all(r["deployments"] for r in runs):
         return
     have = "; ".join(f"{r['run']}: {'offline' if r['offline'] else 'deployment'} only" for r in runs)
     raise InputError(f"the runs have no evaluation in common ({have}); evaluate them the same way",
@@ -374,35 +382,34 @@ def draw_figures(out: Path, runs, cals, labels) -> list[Path]:
 def run(cfg: ReportConfig, progress: Optional[ProgressFn] = None) -> ReportResult:
     """Build the report tables (and figures) of cfg.runs; write them into cfg.out_dir."""
     progress = progress_or_default(progress)
-    runs = []
+    loaded = []
     for k, r in enumerate(cfg.runs):
         progress("reading runs", k, len(cfg.runs))
-        runs.append(load_run(Path(r)))
+        loaded.append(load_run(Path(r)))
     progress("reading runs", len(cfg.runs), len(cfg.runs))
-    check_common(runs)
+    check_common(loaded)
+    runs = [e for r in loaded for e in entries_of(r)]
     cache: dict[str, Any] = {}
     cals = [calibration_of_run(r, cache) for r in runs]
     tables = build_tables(runs, cals)
-    inputs = [i for r in runs for i in r["inputs"]]
+    inputs = [i for r in loaded for i in r["inputs"]] + [i for e in runs for i in e["inputs"]]
     out = cfg.out_dir
     result = ReportResult(out=out, format=cfg.format, tables=tables)
-    for r, c in zip(runs, cals):
-        if not c and r["config"].get("input_format") == F.CALIBRATED_FORMAT:
+    for r in loaded:
+        if not calibration_of_run(r, cache) and r["config"].get("input_format") == F.CALIBRATED_FORMAT:
             result.notes.append(f"{r['run']}: calibrated episodes listed in config.json not found")
     if cfg.selection is not None:
-        sel = F.read_json(cfg.selection, "model selection (select.json from rcmact select)")
-        if sel.get(F.A_FORMAT) != "rcmact-select":
-            raise InputError("not a model selection (select.json from rcmact select)", cfg.selection)
+        sel = RN.read_selection(cfg.selection)
         tables.append(selection_table(sel))
         inputs.append(F.input_record(cfg.selection))
         result.notes.extend(sel.get("notes", []))
     if cfg.figures:
         progress("drawing figures", 0, 1)
-        result.figures = draw_figures(out, runs, cals, labels_of(runs))
+        result.figures = draw_figures(out, runs, cals, tags_of(runs))
         progress("drawing figures", 1, 1)
-    docu = {F.A_FORMAT: FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
+    docu = {F.A_FORMAT: RN.REPORT_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
             F.A_RCMACT_VERSION: __version__, F.A_CONFIG: to_jsonable(cfg), F.A_INPUTS: inputs,
-            "runs": [str(r["run"]) for r in runs], "tables": tables,
+            "runs": [str(r["run"]) for r in loaded], "tables": tables,
             "figures": [p.name for p in result.figures]}
     docu = json.loads(json.dumps(to_jsonable(docu)))
     F.write_json(out / "report.json", docu)

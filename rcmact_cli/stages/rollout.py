@@ -25,14 +25,14 @@ from typing import Any, Optional
 import numpy as np
 
 from rcmact_cli.core import formats as F
+from rcmact_cli.core import runs
 from rcmact_cli.core.config import ProgressFn, apply_overrides, doc, progress_or_default, read_toml, replace_given, to_jsonable
 from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.core.images import decode, encode_jpeg
+from rcmact_cli.core.runs import CHECKPOINTS, episode_calibration, read_run
 from rcmact_cli.policy.runtime import RUNTIMES, RuntimeConfig
 
 STAGE = "rollout"
-INDEX = "rollouts.json"
-ROLLOUTS_FORMAT = "rcmact-rollouts"
 @dataclass(frozen=True)
 class RolloutConfig:
     run: Path = doc(help="Training run directory (holds config.json and checkpoints/).")
@@ -99,58 +99,6 @@ class RolloutResult:
     @property
     def successes(self) -> int:
         return sum(bool(t.get("outcome", {}).get("success")) for t in self.trials)
-
-
-CHECKPOINTS = ("best", "last")
-
-
-def read_run(run: Path, checkpoint: str = "best") -> dict[str, Any]:
-    """RUN/config.json plus the C0 reference and fiducial count of its calibrated episodes;
-    `checkpoint` picks the run's best.pt (lowest validation loss) or last.pt (end of training)."""
-    run = Path(run)
-    if not run.is_dir():
-        raise InputError("run directory not found", run)
-    if checkpoint not in CHECKPOINTS:
-        raise InputError(f"checkpoint must be one of {', '.join(CHECKPOINTS)}, got {checkpoint!r}",
-                         field="--checkpoint")
-    cfg = F.read_json(run / "config.json", "run config (config.json; is this a training run?)")
-    ckpt = run / cfg.get("checkpoints", {}).get(checkpoint, f"checkpoints/{checkpoint}.pt")
-    if not ckpt.is_file():
-        raise InputError("run has no checkpoint (train it first)", ckpt)
-    info = {"config": cfg, "checkpoint": ckpt, "calibrated": cfg.get("input_format") == F.CALIBRATED_FORMAT,
-            "reference": None, "fiducials": None, "phantom_id": None}
-    if info["calibrated"]:
-        for ep in cfg.get("episodes", []):
-            p = Path(ep["path"])
-            if not p.is_file():
-                continue
-            with F.open_h5(p, [F.CALIBRATED_FORMAT]) as f:
-                c = f[F.S_CALIB]
-                ids, ref = c["reference_ids"][()], c["reference_p"][()]
-                info["reference"] = {int(i): ref[k] for k, i in enumerate(ids)}
-                info["fiducials"] = int(c.attrs["n_fiducials"])
-                if F.PHANTOM in f and "phantom_id" in f[F.PHANTOM].attrs:
-                    info["phantom_id"] = F.attr_str(f[F.PHANTOM].attrs["phantom_id"])
-            break
-        if info["reference"] is None:
-            raise InputError("none of the run's calibrated episodes can be read to find its C0 "
-                             "reference (moved or deleted?)", run / "config.json", "episodes")
-    return info
-
-
-def episode_calibration(run_info: dict[str, Any], touches: dict[int, np.ndarray], n_fiducials: Optional[int],
-                        name: str) -> tuple[Optional[tuple[np.ndarray, np.ndarray]], Optional[dict]]:
-    """(R, d) of one episode from its robot-frame fiducial touches {id: (3,) mm}, solved against the
-    run's C0 reference as `rcmact calibrate` solves it, and the record of it; (None, None) for a run
-    trained without calibration. `n_fiducials` None: as the run's training episodes were calibrated."""
-    from rcmact_cli.stages.calibrate import calibrate_points
-
-    if not run_info["calibrated"]:
-        return None, None
-    n_fid = n_fiducials or run_info["fiducials"] or 3
-    fit = calibrate_points(run_info["reference"], touches, n_fid, Path(name))
-    return (fit["R"], fit["d"]), {"R": fit["R"], "d": fit["d"], "fre_rms_mm": fit["fre_rms_mm"],
-                                  "fiducials": n_fid}
 
 
 def _video_writer(path: Path, w: int, h: int, fps: float):
@@ -278,8 +226,8 @@ def run(cfg: RolloutConfig, progress: Optional[ProgressFn] = None) -> RolloutRes
     run_info["checkpoint_record"] = F.input_record(run_info["checkpoint"])
     if cfg.server:
         check_server(cfg, run_info)
-    if (cfg.out / INDEX).exists() and any(cfg.out.glob("trial_*.h5")):
-        old = F.read_json(cfg.out / INDEX, "rollouts index")
+    if (cfg.out / runs.ROLLOUTS_INDEX).exists() and any(cfg.out.glob("trial_*.h5")):
+        old = F.read_json(cfg.out / runs.ROLLOUTS_INDEX, "rollouts index")
         if old.get("phantom_id") not in (None, run_info["phantom_id"]) and run_info["phantom_id"]:
             raise InputError("holds rollouts from another phantom; choose another --out", cfg.out)
     cfg.out.mkdir(parents=True, exist_ok=True)
@@ -308,8 +256,8 @@ def run(cfg: RolloutConfig, progress: Optional[ProgressFn] = None) -> RolloutRes
             with F.open_h5(cfg.out / r["file"]) as f:
                 phantom = F.attr_str(f[F.PHANTOM].attrs.get("phantom_id", "")) or None
             break
-    F.write_json(cfg.out / INDEX, {
-        F.A_FORMAT: ROLLOUTS_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
+    F.write_json(cfg.out / runs.ROLLOUTS_INDEX, {
+        F.A_FORMAT: runs.ROLLOUTS_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
         F.A_RCMACT_VERSION: F.Provenance("", "", {}, []).rcmact_version,
         F.A_CONFIG: to_jsonable(replace(cfg, out=cfg.out)), "run": str(cfg.run),
         "method": res.method, "checkpoint": run_info["checkpoint_record"], "runtime": cfg.runtime.label(),

@@ -34,10 +34,9 @@ from typing import Any, Optional
 from rcmact_cli.core import formats as F
 from rcmact_cli.core.config import doc
 from rcmact_cli.core.errors import ConfigError, InputError
-from rcmact_cli.stages.report import OFFLINE_FORMAT, RUN_FORMAT, read_eval
+from rcmact_cli.core import runs as RN
 
 STAGE = "select"
-FORMAT = "rcmact-select"
 METRICS = ("grasp_deviation_mm", "mse", "grasping_latency_frames", "first_frame_endpoint_mm")
 GRASP_METRICS = ("grasp_deviation_mm", "grasping_latency_frames")  # defined only where the policy closes
 STATISTICS = ("mean", "median")
@@ -73,12 +72,9 @@ class SelectResult:
 
 
 def _candidate(run: Path, cfg: SelectConfig) -> dict[str, Any]:
-    conf = F.read_json(run / "config.json", "run config (config.json; is this a training run?)")
-    if conf.get(F.A_FORMAT) != RUN_FORMAT:
-        raise InputError("not a training run (config.json format is "
-                         f"{conf.get(F.A_FORMAT)!r})", run / "config.json")
-    path = run / "eval" / "offline.json"
-    ev = read_eval(path, OFFLINE_FORMAT)
+    conf = RN.read_run_config(run)
+    path = RN.offline_path(run)
+    ev = RN.read_eval(path, RN.OFFLINE_FORMAT)
     if ev is None:
         raise InputError(f"run has no offline evaluation: run `rcmact evaluate {run} --episodes DIR` first",
                          path)
@@ -88,7 +84,7 @@ def _candidate(run: Path, cfg: SelectConfig) -> dict[str, Any]:
     ck = ev.get("checkpoint", {})
     ck_path = Path(ck.get("path", ""))
     if not ck_path.is_absolute() and not ck_path.is_file():
-        ck_path = run / "checkpoints" / ck_path.name
+        ck_path = run / RN.CHECKPOINT_DIR / ck_path.name
     if not ck_path.is_file() or F.sha256_file(ck_path) != ck.get("sha256"):
         raise InputError("the evaluated checkpoint is gone or has changed since (re-run "
                          f"`rcmact evaluate {run} --episodes DIR`)", path)
@@ -176,7 +172,7 @@ def run(cfg: SelectConfig) -> SelectResult:
         for k in [k for k in c if k.startswith("_")]:
             del c[k]
     selected = Path(ranked[0]["run"])
-    doc_ = {F.A_FORMAT: FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
+    doc_ = {F.A_FORMAT: RN.SELECT_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
             "rule": {"metric": cfg.metric, "statistic": cfg.statistic, "minimise": True,
                      "order": (["missed_grasps"] if cfg.metric in GRASP_METRICS else [])
                      + [cfg.metric, "mse", "run"]},

@@ -23,9 +23,9 @@ from rcmact_cli import __version__
 from rcmact_cli.core import formats as F
 from rcmact_cli.core.config import doc, to_jsonable
 from rcmact_cli.core.errors import ConfigError, InputError
+from rcmact_cli.core.runs import CHECKPOINTS, episode_calibration, read_run
 from rcmact_cli.policy import wire as W
 from rcmact_cli.policy.runtime import RUNTIMES, RuntimeConfig
-from rcmact_cli.stages.rollout import CHECKPOINTS, episode_calibration, read_run
 
 log = logging.getLogger("rcmact.serve")
 

@@ -18,7 +18,6 @@ from rcmact_cli.core.config import ProgressFn, doc, progress_or_default, to_json
 from rcmact_cli.core.errors import ConfigError
 
 STAGE = "simulate demos"
-PHANTOM_FILE = "phantom.json"
 
 
 @dataclass(frozen=True)
@@ -139,7 +138,7 @@ def write_phantom_file(cfg: DemosConfig) -> Path:
     from rcmact_cli.sim.scene import PhantomGeometry
 
     g = PhantomGeometry()
-    path = cfg.out / PHANTOM_FILE
+    path = cfg.out / F.PHANTOM_FILE
     F.write_phantom(path, g.fiducials(), phantom_geometry_dict(g))
     return path
 

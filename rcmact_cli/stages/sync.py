@@ -30,10 +30,8 @@ from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
 from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.core.images import frames_encoding, read_frame, resize
 from rcmact_cli.core.raw import stream_stats
-from rcmact_cli.stages.ingest import PHANTOM_FILE
 
 STAGE = "sync"
-REPORT = "sync_report.json"
 BLOCK_BYTES = 64 << 20  # frame bytes per write block, per camera
 GRIP = 4  # index of the gripper in q
 THETA = 3
@@ -273,11 +271,11 @@ def run(cfg: SyncConfig, progress: Optional[ProgressFn] = None) -> SyncResult:
     for i, p in enumerate(files):
         result.episodes.append(sync_episode(p, cfg.out / p.name, cfg, config_json, progress,
                                             f"sync {i + 1}/{len(files)} {p.stem}"))
-    ph = cfg.episodes / PHANTOM_FILE
+    ph = cfg.episodes / F.PHANTOM_FILE
     if ph.is_file():
-        with F.atomic_path(cfg.out / PHANTOM_FILE) as tmp:
+        with F.atomic_path(cfg.out / F.PHANTOM_FILE) as tmp:
             shutil.copyfile(ph, tmp)
-    F.write_json(cfg.out / REPORT, {F.A_FORMAT: "rcmact-sync-report", F.A_VERSION: F.FORMAT_VERSION,
+    F.write_json(cfg.out / F.SYNC_REPORT, {F.A_FORMAT: F.SYNC_REPORT_FORMAT, F.A_VERSION: F.FORMAT_VERSION,
                                     F.A_STAGE: STAGE, F.A_CONFIG: config_json,
                                     "episodes": result.episodes})
     return result

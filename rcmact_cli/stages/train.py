@@ -35,6 +35,7 @@ import torch.distributed as dist
 
 from rcmact_cli import __version__
 from rcmact_cli.core import formats as F
+from rcmact_cli.core import runs as RN
 from rcmact_cli.core.config import apply_overrides, doc, read_toml, replace_given, to_jsonable
 from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.policy import data as D
@@ -42,7 +43,6 @@ from rcmact_cli.policy.checkpoint import load_checkpoint, save_checkpoint
 from rcmact_cli.policy.configuration import PRESET_STEPS, PRESETS, PolicyConfig, preset as policy_preset
 from rcmact_cli.policy.modeling import ACTModel, act_loss, count_parameters
 
-RUN_FORMAT = "rcmact-train-run"
 N_FOLDS = 5
 
 
@@ -225,11 +225,11 @@ class Setup:
 
     @property
     def last_path(self) -> Path:
-        return self.out / "checkpoints" / "last.pt"
+        return RN.checkpoint_path(self.out, "last")
 
     @property
     def best_path(self) -> Path:
-        return self.out / "checkpoints" / "best.pt"
+        return RN.checkpoint_path(self.out, "best")
 
 
 @dataclass
@@ -391,7 +391,7 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
     meta = {"policy_config": to_jsonable(d.cfg), "stats": d.stats, "cameras": list(ref.cameras),
             "rate_hz": ref.rate_hz, "state_dim": ref.state_dim, "action_dim": ref.action_dim, "method": method,
             "train_episodes": d.train_ids, "seed": config.seed}
-    metrics = s.out / "metrics.jsonl"
+    metrics = s.out / RN.METRICS
     if s.rank == 0:
         write_run_config(s.out, config, d.cfg, method, d.infos, d.train_ids, d.val_ids, d.test_ids, d.total, ref)
         trim_metrics(metrics, first)
@@ -442,15 +442,15 @@ def write_run_config(out: Path, config: TrainConfig, cfg: PolicyConfig, method: 
                      train: list[str], val: list[str], test: list[str], total: int, ref: D.EpisodeInfo) -> None:
     """RUN/config.json: what later stages (evaluate, report) read instead of re-asking for flags."""
     by_id = {e.episode_id: e for e in infos}
-    F.write_json(out / "config.json", {
-        F.A_FORMAT: RUN_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: "train", F.A_RCMACT_VERSION: __version__,
+    F.write_json(out / RN.RUN_CONFIG, {
+        F.A_FORMAT: RN.RUN_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: "train", F.A_RCMACT_VERSION: __version__,
         "method": method, "input_format": ref.format, "rate_hz": ref.rate_hz, "cameras": list(ref.cameras),
         "total_steps": total, "policy": dataclasses.asdict(cfg), "train": {**to_jsonable(config), "policy": None},
         "episodes": [{"episode_id": e.episode_id, "path": str(e.path.resolve()), "sha256": e.sha256,
                       "rows": e.rows, "task_start_index": e.task_start} for e in sorted(infos, key=lambda e: e.episode_id)],
         "split": {"fold": config.fold, "n_folds": N_FOLDS, "seed": config.effective_split_seed, "train": train, "val": val,
                   "test": test, "test_paths": [str(by_id[i].path.resolve()) for i in test]},
-        "checkpoints": {"best": "checkpoints/best.pt", "last": "checkpoints/last.pt"},
+        "checkpoints": {k: str(RN.checkpoint_path(Path(), k)) for k in RN.CHECKPOINTS},
     })
 
 

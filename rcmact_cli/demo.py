@@ -13,7 +13,9 @@
         reproduction of docs/results.md.
 
 Both presets train and deploy with the commands' defaults; they differ only in the budget.
-Every stage is called through its own `run(config)`, exactly as its command would.
+Every stage is called through its own `run(config)`, exactly as its command would. The demo
+sits above the stages, beside cli.py: it is the one module that runs others (no stage imports
+a stage).
 """
 
 from __future__ import annotations
