@@ -44,6 +44,8 @@ simulate_app = typer.Typer(no_args_is_help=True, help="Simulate the eye-phantom 
 app.add_typer(simulate_app, name="simulate")
 
 JSON_OPT = typer.Option(False, "--json", help="Print the result as JSON (for scripts).")
+FORCE_OPT = typer.Option(False, "--force", help="Replace an existing --out that is not a complete "
+                         "output of this command.")
 CONFIG_HELP = ("A TOML file of overrides applied over the preset (keys: the stage's config fields, "
                "docs/formats.md); options given on the command line apply over it.")
 
@@ -135,10 +137,11 @@ def ingest(
     out: Path = typer.Option(Path("ingested"), "--out", "-o", help=fh(IC, "out")),
     strict: bool = typer.Option(False, "--strict", help=fh(IC, "strict")),
     topic_map: Optional[Path] = typer.Option(None, "--topic-map", help=fh(IC, "topic_map")),
+    force: bool = FORCE_OPT,
     json_out: bool = JSON_OPT,
 ) -> None:
     """Validate raw recordings (HDF5 or ROS bags) and write canonical episode files."""
-    cfg = IC(inputs=tuple(inputs), out=out, strict=strict, topic_map=topic_map)
+    cfg = IC(inputs=tuple(inputs), out=out, strict=strict, topic_map=topic_map, force=force)
     with progress_bar(not json_out) as bar:
         res = ingest_stage.run(cfg, bar)
     if json_out:
@@ -166,11 +169,12 @@ def sync(
     no_resample: bool = typer.Option(False, "--no-resample", help="Pair streams by index as "
                                      "if aligned (the paper's w/o-resample ablation)."),
     slop_ms: Optional[float] = typer.Option(None, "--slop-ms", help=fh(SC, "slop_ms")),
+    force: bool = FORCE_OPT,
     json_out: bool = JSON_OPT,
 ) -> None:
     """Put all streams of every episode on one clock."""
     cfg = SC(episodes=episodes, out=out, rate=rate, image_size=parse_size(image_size),
-             resample=not no_resample, slop_ms=slop_ms)
+             resample=not no_resample, slop_ms=slop_ms, force=force)
     with progress_bar(not json_out) as bar:
         res = sync_stage.run(cfg, bar)
     if json_out:
@@ -196,11 +200,12 @@ def calibrate(
     reference_episode: Optional[str] = typer.Option(None, "--reference-episode",
                                                     help=fh(CC, "reference_episode")),
     fiducials: int = typer.Option(3, "--fiducials", help=fh(CC, "fiducials")),
+    force: bool = FORCE_OPT,
     json_out: bool = JSON_OPT,
 ) -> None:
     """Realign every episode into the common frame C0 from its fiducials."""
     cfg = CC(episodes=episodes, out=out, reference=reference,
-             reference_episode=reference_episode, fiducials=fiducials)
+             reference_episode=reference_episode, fiducials=fiducials, force=force)
     run_stage(calibrate_stage.run, cfg, json_out, print_calibration)
 
 
@@ -243,6 +248,7 @@ def simulate_demos(
     rim_follow: Optional[bool] = typer.Option(None, "--rim-follow/--rim-fixed", help=fh(SIM_DC, "rim_follow", True)),
     grasp_spread: Optional[float] = typer.Option(None, "--grasp-spread", help=fh(SIM_DC, "grasp_spread_deg", True)),
     config_file: Optional[Path] = typer.Option(None, "--config", metavar="FILE.toml", help=CONFIG_HELP),
+    force: bool = FORCE_OPT,
     json_out: bool = JSON_OPT,
 ) -> None:
     """Record scripted-expert demonstrations on the simulated eye phantom (raw format + phantom.json)."""
@@ -252,7 +258,7 @@ def simulate_demos(
                         image_height=size and size[1], encoding=encoding, jpeg_quality=jpeg_quality,
                         camera_hz=camera_hz, rcm_translation_mm=rcm_translation, rcm_rotation_deg=rcm_rotation,
                         drift=drift, dart_noise_mm=dart_noise, dart_roll_deg=dart_roll, roll_follow=roll_follow,
-                        rim_follow=rim_follow, grasp_spread_deg=grasp_spread)
+                        rim_follow=rim_follow, grasp_spread_deg=grasp_spread, force=force or None)
     with progress_bar(not json_out) as bar:
         res = simulate_stage.run(cfg, bar)
     if json_out:
@@ -333,6 +339,7 @@ def simulate_rollout(
     checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help=fh(RC, "checkpoint") + " Default: best."),
     video: Optional[bool] = typer.Option(None, "--video", help=fh(RC, "video")),
     server: Optional[str] = typer.Option(None, "--server", metavar="URL", help=fh(RC, "server")),
+    force: bool = FORCE_OPT,
     json_out: bool = JSON_OPT,
 ) -> None:
     """Deploy a trained policy in closed loop on the simulated rig, recording every trial.
@@ -342,7 +349,7 @@ def simulate_rollout(
     cfg = rollout_stage.resolve_config(run, config_file, runtime, out=out, trials=trials, seed=seed,
                                        workers=workers, drift=drift, time_limit_s=time_limit,
                                        fiducials=fiducials, checkpoint=checkpoint, video=video,
-                                       server=server)
+                                       server=server, force=force or None)
     with progress_bar(not json_out) as bar:
         res = rollout_stage.run(cfg, bar)
     if json_out:

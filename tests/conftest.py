@@ -27,3 +27,18 @@ def make_raw_dir(root: Path, n: int = 3, spec: SyntheticSpec = SyntheticSpec(), 
 def raw_dir(tmp_path: Path) -> Path:
     """Three small synthetic raw episodes (JPEG frames, commands, dropped frames)."""
     return make_raw_dir(tmp_path)
+
+
+def reseal(folder: Path) -> None:
+    """Rewrite a folder's manifest over its files as they are now: a hand-edited folder that the
+    manifest check accepts, so a test reaches the check behind it."""
+    import json
+
+    from rcmact_cli.core import folders as FD
+    from rcmact_cli.core import runs as RN
+
+    m = json.loads((folder / "manifest.json").read_text())
+    keep = {k: v for k, v in m.items() if k not in ("format", "format_version", "stage", "rcmact_version",
+                                                   "config", "inputs", "files")}
+    ignore = {RN.TRAIN_STAGE: RN.RUN_EXTRAS, RN.ROLLOUT_STAGE: (RN.FAILURES_FILE,)}.get(m["stage"], ())
+    FD.write_manifest(folder, m["stage"], m["config"], m["inputs"], ignore, **keep)

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from rcmact_cli.core import folders as FD
 from rcmact_cli.core import formats as F
 from rcmact_cli.sim.env import EnvConfig, EyeSimEnv
 from rcmact_cli.sim.expert import ExpertConfig, min_jerk_path
@@ -89,6 +90,7 @@ def write_rollouts_index(out: Path, rows: list[dict[str, Any]], phantom_id: str 
     path = out / "rollouts.json"
     F.write_json(path, {F.A_FORMAT: "rcmact-rollouts", F.A_VERSION: 1, F.A_STAGE: "rollout",
                         "run": "RUN", "phantom_id": phantom_id, "trials": rows})
+    FD.write_manifest(out, "rollout", {}, [], ignore=("failures.json",))  # the folder is complete
     return path
 
 

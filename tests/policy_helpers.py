@@ -71,10 +71,23 @@ def make_episode(path: Path, rng: np.random.Generator, episode_id: str, rows: in
 
 
 def make_episodes(directory: Path, n: int = 4, seed: int = 0, **kw) -> Path:
+    """n episodes in a complete folder (with the manifest sync or calibrate would write)."""
     directory.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     for i in range(n):
         make_episode(directory / f"ep_{i:03d}.h5", rng, f"ep_{i:03d}", **kw)
+    return seal_episodes(directory, kw.get("fmt", F.CALIBRATED_FORMAT))
+
+
+def seal_episodes(directory: Path, fmt: str = F.CALIBRATED_FORMAT) -> Path:
+    """Write the folder manifest over the episode files there now."""
+    from rcmact_cli.core import folders as FD
+
+    if fmt == F.CALIBRATED_FORMAT:
+        c0 = F.c0_record({1: np.zeros(3), 2: np.array([4.0, 0, 0]), 3: np.array([0, 4.0, 0])}, "test", "reference")
+        FD.write_manifest(directory, "calibrate", {"fiducials": 3}, [], c0=c0)
+    else:
+        FD.write_manifest(directory, "sync", {}, [])
     return directory
 
 

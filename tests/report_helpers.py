@@ -9,7 +9,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Optional
 
+from rcmact_cli.core import folders as FD
 from rcmact_cli.core import formats as F
+from rcmact_cli.core import runs as RN
 from rcmact_cli.stages import calibrate, ingest, sync
 from conftest import make_raw_dir
 
@@ -63,6 +65,7 @@ def make_run(root: Path, name: str, method: str = "RCM-ACT", chunk: int = 90,
         add_deployment(run, root / f"{name}_rollouts", deployment,
                        buf if deploy_buffer is None else dict(zip(("weighting", "m", "n_chunks"), deploy_buffer)),
                        fiducials)
+    FD.write_manifest(run, RN.TRAIN_STAGE, {}, [], RN.RUN_EXTRAS)  # a finished run
     return run
 
 

@@ -23,7 +23,7 @@ def test_default_directories_chain(tmp_path, raw_dir):
         assert r.exit_code == 0, r.output
         r = runner.invoke(app, ["calibrate"])
         assert r.exit_code == 0, r.output
-        assert "offset mm" in r.output and "C0 = episode ep000" in r.output
+        assert "offset mm" in r.output and "C0 = the episodes' /phantom/fiducials_ref" in r.output
         r = runner.invoke(app, ["calibrate", "synced", "--out", "c2", "--json"])
         res = json.loads(r.stdout)
         assert len(res["episodes"]) == 3 and res["episodes"][1]["offset_mm"] > 0

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from rcmact_cli.cli import app
 from rcmact_cli.io.synthetic import SyntheticSpec
-from tests.conftest import make_raw_dir
+from tests.conftest import make_raw_dir, reseal
 
 runner = CliRunner()
 
@@ -115,7 +115,7 @@ def test_ingest_duplicate_episode_ids(tmp_path, raw_dir):
 
 def test_sync_rejects_raw_not_ingested(tmp_path, raw_dir):
     r = runner.invoke(app, ["sync", str(raw_dir), "--out", str(tmp_path / "s")])
-    assert r.exit_code == 2 and "expected 'rcmact-episode'" in r.output
+    assert r.exit_code == 2 and "no manifest.json: not a complete output of `rcmact ingest`" in r.output
     assert not (tmp_path / "s").exists()
 
 
@@ -144,6 +144,9 @@ def test_calibrate_refuses_degenerate_fiducials(tmp_path, raw_dir, case, msg):
         else:
             p[1] = p[0] + 0.01
         f["fiducials/p"][...] = p
+    r = runner.invoke(app, ["calibrate", str(s), "--out", str(tmp_path / "c")])
+    assert r.exit_code == 2 and "ep001.h5 differs from its SHA-256 in manifest.json" in r.output
+    reseal(s)
     r = runner.invoke(app, ["calibrate", str(s), "--out", str(tmp_path / "c")])
     assert r.exit_code == 2, r.output
     out = r.output.replace("\n", "")

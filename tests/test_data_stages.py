@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Optional
 
 import h5py
 import numpy as np
@@ -16,10 +17,11 @@ from rcmact_cli.stages import calibrate, ingest, sync
 from tests.conftest import make_raw_dir
 
 
-def chain(tmp: Path, raw: Path, **sync_kw):
+def chain(tmp: Path, raw: Path, reference_episode: Optional[str] = None, **sync_kw):
     ing = ingest.run(ingest.IngestConfig(inputs=(raw,), out=tmp / "ingested"))
     syn = sync.run(sync.SyncConfig(episodes=tmp / "ingested", out=tmp / "synced", **sync_kw))
-    cal = calibrate.run(calibrate.CalibrateConfig(episodes=tmp / "synced", out=tmp / "calibrated"))
+    cal = calibrate.run(calibrate.CalibrateConfig(episodes=tmp / "synced", out=tmp / "calibrated",
+                                                  reference_episode=reference_episode))
     return ing, syn, cal
 
 
@@ -108,7 +110,7 @@ def test_sync_resizes_frames(tmp_path, raw_dir):
 def test_calibrate_recovers_transform_and_remaps(tmp_path):
     spec = SyntheticSpec(fiducial_noise_mm=0.0, offset_mm=1.5, offset_deg=5.0)
     raw = make_raw_dir(tmp_path, n=3, spec=spec)
-    _, _, cal = chain(tmp_path, raw)
+    _, _, cal = chain(tmp_path, raw, reference_episode="ep000")
     # C0 = the first episode's robot frame; every episode's remapped trajectory must then
     # coincide with ep000's robot-frame trajectory composed through the true transforms.
     with h5py.File(tmp_path / "calibrated" / "ep002.h5") as f:
@@ -162,15 +164,17 @@ def test_rerun_gives_identical_files(tmp_path, raw_dir):
     import shutil
 
     digests = []
-    for _ in range(2):
+    for k in range(3):
         work = tmp_path / "work"
-        if work.exists():
+        if work.exists() and k == 1:  # the third run replaces the second's folders in place
             shutil.rmtree(work)
         chain(work, raw_dir)
         digests.append({str(p.relative_to(work)): F.sha256_file(p)
                         for p in sorted(work.rglob("*")) if p.is_file()})
-    assert len(digests[0]) == 3 * 3 + 3  # episodes per stage + manifest/report/summary
-    assert digests[0] == digests[1]
+    # episodes per stage, a manifest per folder, the sync report and calibration summary
+    assert len(digests[0]) == 3 * 3 + 3 + 2
+    assert digests[0] == digests[1] == digests[2]
+    assert not [p for p in tmp_path.rglob(".*")]  # no build folder or temp file left
 
 
 def test_raw_uint8_and_png_frames(tmp_path):

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from conftest import reseal
 from rcmact_cli.cli import app
 from rcmact_cli.stages import calibrate, evaluate, ingest, rollout, simulate, sync, train
 from rcmact_cli.policy.data import grasp_frame
@@ -140,18 +141,15 @@ def test_evaluate_bad_inputs(chain, tmp_path):
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "config.json").write_text("{}")
     r = runner.invoke(app, ["evaluate", str(tmp_path / "run"), "--episodes", str(chain / "cal")])
-    assert r.exit_code == 2 and "config.json: format: format is None" in r.output
-    (tmp_path / "run" / "config.json").write_text('{"format": "rcmact-train-run", "format_version": 1}')
-    r = runner.invoke(app, ["evaluate", str(tmp_path / "run"), "--episodes", str(chain / "cal")])
-    assert r.exit_code == 2 and "no checkpoint" in r.output
+    assert r.exit_code == 2 and "training has not finished (no manifest.json)" in r.output
 
 
 def test_rollouts_from_another_phantom_refused(chain, tmp_path):
     out = tmp_path / "r"
-    out.mkdir()
-    (out / "rollouts.json").write_text(json.dumps({"format": "rcmact-rollouts", "format_version": 1,
-                                                   "phantom_id": "deadbeef",
-                                                   "trials": [{"trial": 0, "crashed": True}]}))
+    rollout.run(rollout.RolloutConfig(run=chain / "run", out=out, trials=1, time_limit_s=0.5, image_size=(32, 24)))
+    index = json.loads((out / "rollouts.json").read_text())
+    (out / "rollouts.json").write_text(json.dumps({**index, "phantom_id": "deadbeef"}))
+    reseal(out)
     r = runner.invoke(app, ["evaluate", str(chain / "run"), "--rollouts", str(out)])
     assert r.exit_code == 2 and "phantom deadbeef" in r.output.replace("\n", " "), r.output
 

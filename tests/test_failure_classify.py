@@ -16,6 +16,7 @@ from typer.testing import CliRunner  # noqa: E402
 
 from failure_helpers import (SMALL, phantom_of, truth_outcome, write_rollouts_index,  # noqa: E402
                              write_scripted_rollout)
+from conftest import reseal  # noqa: E402
 from rcmact_cli.cli import app  # noqa: E402
 from rcmact_cli.core.errors import ConfigError, InputError  # noqa: E402
 from rcmact_cli.sim.env import EyeSimEnv  # noqa: E402
@@ -132,6 +133,7 @@ def test_disagreement_shows_off_the_diagonal(rollouts, tmp_path):
         out = json.loads(f["truth"].attrs["outcome"])
         out["cause"] = "no_grasp:missed_wire"
         f["truth"].attrs["outcome"] = json.dumps(out)
+    reseal(tmp_path / "r")
     res = run(FailureConfig(rollouts=tmp_path / "r"))
     m = np.array(res.confusion["matrix"])
     L = list(FCS.LABELS)
@@ -164,14 +166,25 @@ def test_same_input_gives_identical_bytes(rollouts, tmp_path):
     assert (tmp_path / "1.json").read_bytes() == first
 
 
-def test_without_an_index_every_file_is_classified(rollouts, tmp_path):
+def test_trial_files_without_their_folder_manifest_are_refused(rollouts, tmp_path):
     d = tmp_path / "plain"
     d.mkdir()
     for i in (0, 3):
         shutil.copy(rollouts / f"trial_{i:03d}.h5", d)
-    res = run(FailureConfig(rollouts=d))
-    assert [t["label"] for t in res.trials] == ["grasp_slippage", "success"]
-    assert (d / "failures.json").is_file()
+    with pytest.raises(InputError, match="no manifest.json: not a complete output of `rcmact rollout`"):
+        run(FailureConfig(rollouts=d))
+    assert not (d / "failures.json").exists()
+
+
+def test_trials_of_another_checkpoint_are_refused(rollouts, tmp_path):
+    """A folder whose trial files name another checkpoint than rollouts.json mixes deployments."""
+    shutil.copytree(rollouts, tmp_path / "r")
+    idx = json.loads((tmp_path / "r" / "rollouts.json").read_text())
+    idx["checkpoint"] = {"path": "other/best.pt", "sha256": "ab" * 32}
+    (tmp_path / "r" / "rollouts.json").write_text(json.dumps(idx))
+    reseal(tmp_path / "r")
+    with pytest.raises(InputError, match="trial_000.h5: inputs: made from another checkpoint"):
+        run(FailureConfig(rollouts=tmp_path / "r"))
 
 
 def test_bad_input(rollouts, tmp_path):
@@ -181,11 +194,17 @@ def test_bad_input(rollouts, tmp_path):
     idx = json.loads((tmp_path / "r" / "rollouts.json").read_text())
     idx["phantom_id"] = "0123456789ab"
     (tmp_path / "r" / "rollouts.json").write_text(json.dumps(idx))
+    with pytest.raises(InputError, match="rollouts.json differs from its SHA-256"):
+        run(FailureConfig(rollouts=tmp_path / "r"))
+    reseal(tmp_path / "r")
     with pytest.raises(InputError, match="another phantom|from phantom"):
         run(FailureConfig(rollouts=tmp_path / "r"))
     idx["phantom_id"] = None
     (tmp_path / "r" / "trial_001.h5").unlink()
     (tmp_path / "r" / "rollouts.json").write_text(json.dumps(idx))
+    with pytest.raises(InputError, match="trial_001.h5 listed in manifest.json is missing"):
+        run(FailureConfig(rollouts=tmp_path / "r"))
+    reseal(tmp_path / "r")
     with pytest.raises(InputError, match="trial 1: file not found"):
         run(FailureConfig(rollouts=tmp_path / "r"))
     with pytest.raises(ConfigError, match="slip-max-mm"):

@@ -11,7 +11,7 @@ import torch
 import torch.multiprocessing as mp
 from typer.testing import CliRunner
 
-from policy_helpers import TINY, make_episode, make_episodes
+from policy_helpers import TINY, make_episode, make_episodes, seal_episodes
 from rcmact_cli.cli import app
 from rcmact_cli.core import formats as F
 from rcmact_cli.core.errors import InputError
@@ -134,6 +134,7 @@ def test_method_names(tmp_path):
         d.mkdir()
         for i in range(2):
             make_episode(d / f"e{i}.h5", rng, f"e{i}", fmt=fmt, resampled=resampled)
+        seal_episodes(d, fmt)
         assert T.run(cfg(d, tmp_path / f"run_{d.name}", steps=1, val_fraction=0)).method == name
 
 
@@ -143,15 +144,18 @@ def test_bad_inputs_give_one_clear_error_and_write_nothing(tmp_path):
     mixed.mkdir()
     make_episode(mixed / "a.h5", rng, "a")
     make_episode(mixed / "b.h5", rng, "b", dim=4)
+    seal_episodes(mixed)
     with pytest.raises(InputError, match="action dimension"):
         T.run(cfg(mixed, tmp_path / "r1"))
     cams = tmp_path / "cams"
     cams.mkdir()
     make_episode(cams / "a.h5", rng, "a")
     make_episode(cams / "b.h5", rng, "b", cameras=("left",))
+    seal_episodes(cams)
     with pytest.raises(InputError, match="camera set"):
         T.run(cfg(cams, tmp_path / "r2"))
     (tmp_path / "empty").mkdir()
+    seal_episodes(tmp_path / "empty")
     with pytest.raises(InputError, match="no episode files"):
         T.run(cfg(tmp_path / "empty", tmp_path / "r3"))
     with pytest.raises(InputError, match="longer than every episode"):

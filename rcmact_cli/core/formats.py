@@ -24,6 +24,7 @@ import numpy as np
 from rcmact_cli import __version__
 from rcmact_cli.core.config import to_jsonable
 from rcmact_cli.core.errors import InputError
+from rcmact_cli.core.faults import pause_point
 
 # --- format names and versions -------------------------------------------------------
 RAW_FORMAT = "rcmact-raw"  # what the rig (or the simulator) records
@@ -195,7 +196,9 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; outputs get ordinary permissions
     try:
         yield tmp
+        pause_point("file")
         os.replace(tmp, path)
+        pause_point("written")
     finally:
         if tmp.exists():
             tmp.unlink()
@@ -225,6 +228,33 @@ def read_json(path: str | Path, what: str = "JSON file") -> Any:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise InputError(f"not a valid {what}: {e.msg if hasattr(e, 'msg') else e}", path) from None
+
+
+def read_record(path: str | Path, fmt: str, what: str) -> dict[str, Any]:
+    """A JSON record of format `fmt`: refused, naming the file and key, if it is anything else."""
+    d = read_json(path, what)
+    if not isinstance(d, dict):
+        raise InputError(f"not a {what}: the top level is a JSON {type(d).__name__}", path)
+    if d.get(A_FORMAT) != fmt:
+        raise InputError(f"format is {d.get(A_FORMAT)!r}, expected {fmt!r}", path, A_FORMAT)
+    if d.get(A_VERSION) != FORMAT_VERSION:
+        raise InputError(f"format_version {d.get(A_VERSION)!r} is not supported (this rcmact "
+                         f"reads {FORMAT_VERSION})", path, A_VERSION)
+    return d
+
+
+def require(d: dict[str, Any], path: str | Path, types: dict[str, Any], prefix: str = "") -> None:
+    """Refuse, naming the file and key, a record missing a key or holding a value of the wrong type."""
+    names = {dict: "JSON object", list: "JSON list", str: "string", int: "integer", float: "number",
+             bool: "boolean"}
+    for key, t in types.items():
+        if key not in d:
+            raise InputError("missing", path, prefix + key)
+        want = t if isinstance(t, tuple) else (t,)
+        v = d[key]
+        if not isinstance(v, want) or (isinstance(v, bool) and bool not in want):
+            raise InputError(f"must be a {' or '.join(names.get(w, w.__name__) for w in want)}, got "
+                             f"{type(v).__name__} {str(v)[:40]!r}", path, prefix + key)
 
 
 # --- opening files -------------------------------------------------------------------
@@ -284,6 +314,26 @@ def new_frames_dataset(g: h5py.Group, name: str, n: int, h: int, w: int) -> h5py
                             chunks=(1, h, w, 3) if n else None)
 
 
+def camera_list(f: h5py.File, path: str | Path) -> list[str]:
+    """The camera names of a synced/calibrated file's `cameras` attribute, checked."""
+    try:
+        cams = json.loads(attr_str(f.attrs[A_CAMERAS]))
+    except (KeyError, json.JSONDecodeError):
+        raise InputError("missing or not a JSON list", path, A_CAMERAS) from None
+    if not isinstance(cams, list) or not all(isinstance(c, str) for c in cams):
+        raise InputError("must be a JSON list of camera names", path, A_CAMERAS)
+    return cams
+
+
+# --- C0: the common frame ------------------------------------------------------------
+def c0_record(ref: dict[int, np.ndarray], source: str, how: str) -> dict[str, Any]:
+    """What calibration records about its C0: the fiducials, where they came from, how they were
+    chosen, and `id`, a hash of the fiducials that later stages compare."""
+    fids = [[int(i), [float(x) for x in ref[i]]] for i in sorted(ref)]
+    return {"id": hashlib.sha256(json.dumps(fids).encode()).hexdigest()[:16], "source": source,
+            "how": how, "fiducials": fids}
+
+
 # --- phantom.json --------------------------------------------------------------------
 def write_phantom(path: str | Path, fiducials: dict[int, np.ndarray], geometry: dict[str, Any]) -> None:
     """Write phantom.json: the fiducials in C0 (mm) and the phantom geometry they belong to."""
@@ -301,13 +351,33 @@ def phantom_id(geometry: dict[str, Any]) -> str:
     return hashlib.sha256(blob).hexdigest()[:12]
 
 
+def phantom_id_of(files: Iterable[str | Path]) -> str | None:
+    """The phantom_id the episode files record (/phantom attr), refused if they disagree."""
+    found = None
+    for p in files:
+        with open_h5(p) as f:
+            pid = attr_str(f[PHANTOM].attrs["phantom_id"]) if PHANTOM in f and "phantom_id" in f[PHANTOM].attrs else None
+        if pid and found and pid != found[0]:
+            raise InputError(f"recorded on phantom {pid}, {found[1]} on phantom {found[0]}: one data set "
+                             "holds one phantom", p, "/phantom@phantom_id")
+        if pid and not found:
+            found = (pid, Path(p).name)
+    return found[0] if found else None
+
+
 def read_phantom(path: str | Path) -> dict[str, Any]:
     """Read phantom.json; returns the dict with `fiducials` as {id: (3,) array}."""
     d = read_json(path, "phantom file")
     if d.get(A_FORMAT) != PHANTOM_FORMAT:
         raise InputError(f"format is {d.get(A_FORMAT)!r}, expected {PHANTOM_FORMAT!r}", path, A_FORMAT)
+    if d.get(A_VERSION) != FORMAT_VERSION:
+        raise InputError(f"format_version {d.get(A_VERSION)!r} is not supported (this rcmact reads "
+                         f"{FORMAT_VERSION})", path, A_VERSION)
     if d.get(A_LENGTH_UNIT) != LENGTH_UNIT:
         raise InputError(f"length unit {d.get(A_LENGTH_UNIT)!r} is not 'mm'", path, A_LENGTH_UNIT)
+    if not isinstance(d.get("geometry"), dict) or d.get("phantom_id") != phantom_id(d["geometry"]):
+        raise InputError("is not the hash of this file's geometry (a phantom_id names the geometry "
+                         "it was computed from)", path, "phantom_id")
     try:
         fids = {int(r["id"]): np.asarray(r["p"], dtype=np.float64) for r in d["fiducials"]}
     except (KeyError, TypeError, ValueError):

@@ -15,6 +15,7 @@ from typing import Any, Optional
 
 import numpy as np
 
+from rcmact_cli.core import folders as FD
 from rcmact_cli.core import formats as F
 from rcmact_cli.core import geometry as G
 from rcmact_cli.core.errors import InputError
@@ -40,6 +41,12 @@ OFFLINE_FILE = "offline.json"
 DEPLOY_PREFIX = "deploy-"
 ROLLOUTS_INDEX = "rollouts.json"
 FAILURES_FILE = "failures.json"
+CACHE_DIR = "cache"
+REPORT_DIR = "report"
+# Written into a finished run by later commands, each file self-describing: outside the run's manifest.
+RUN_EXTRAS = (EVAL_DIR, CACHE_DIR, REPORT_DIR)
+TRAIN_STAGE = "train"
+ROLLOUT_STAGE = "rollout"
 
 
 def checkpoint_path(run: Path, which: str = "best") -> Path:
@@ -64,24 +71,11 @@ def deployment_paths(run: Path) -> list[Path]:
 
 
 # --- readers ------------------------------------------------------------------------------
-def read_record(path: Path, fmt: str, what: str) -> dict[str, Any]:
-    """A JSON record of format `fmt`: refused, naming the file and key, if it is anything else."""
-    d = F.read_json(path, what)
-    if not isinstance(d, dict):
-        raise InputError(f"not a {what}: the top level is a JSON {type(d).__name__}", path)
-    if d.get(F.A_FORMAT) != fmt:
-        raise InputError(f"format is {d.get(F.A_FORMAT)!r}, expected {fmt!r}", path, F.A_FORMAT)
-    if d.get(F.A_VERSION) != F.FORMAT_VERSION:
-        raise InputError(f"format_version {d.get(F.A_VERSION)!r} is not supported (this rcmact "
-                         f"reads {F.FORMAT_VERSION})", path, F.A_VERSION)
-    return d
-
-
 def read_eval(path: Path, fmt: str) -> Optional[dict[str, Any]]:
     """An evaluation JSON checked for its format; None when the file is absent."""
     if not Path(path).is_file():
         return None
-    return read_record(path, fmt, "evaluation file")
+    return F.read_record(path, fmt, "evaluation file")
 
 
 def read_run_config(run: Path) -> dict[str, Any]:
@@ -92,39 +86,86 @@ def read_run_config(run: Path) -> dict[str, Any]:
     path = run / RUN_CONFIG
     if not path.is_file():
         raise InputError("not a training run (no config.json)", run)
-    return read_record(path, RUN_FORMAT, "run config")
+    cfg = F.read_record(path, RUN_FORMAT, "run config")
+    F.require(cfg, path, {"method": str, "policy": dict, "episodes": list, "split": dict})
+    return cfg
+
+
+# --- the run folder as a whole ------------------------------------------------------------
+def open_run(run: Path) -> None:
+    """Mark a run as being written: drop its manifest (a run without one is refused downstream)
+    and the temp files of interrupted checkpoint writes."""
+    run = Path(run)
+    (run / F.MANIFEST).unlink(missing_ok=True)
+    for d in (run, run / CHECKPOINT_DIR, run / CACHE_DIR):
+        FD.remove_temp_files(d)
+
+
+def seal_run(run: Path, config: Any, inputs: list[dict[str, str]]) -> dict[str, Any]:
+    """Write RUN/manifest.json over config.json, metrics.jsonl and the checkpoints: the run is done."""
+    return FD.write_manifest(run, TRAIN_STAGE, config, inputs, RUN_EXTRAS)
+
+
+def verify_run(run: Path) -> dict[str, Any]:
+    """The manifest of a finished run whose files are as training left them."""
+    run = Path(run)
+    if run.is_dir() and (run / RUN_CONFIG).is_file() and not (run / F.MANIFEST).is_file():
+        raise InputError("training has not finished (no manifest.json): finish it with `rcmact train "
+                         "--resume` before using the run", run)
+    return FD.verify_folder(run, (TRAIN_STAGE,), RUN_EXTRAS)
+
+
+_RUN_KEYS = {"method": str, "input_format": str, "policy": dict, "episodes": list, "split": dict,
+             "train": dict, "checkpoints": dict, "rate_hz": (int, float), "cameras": list}
 
 
 def read_run(run: Path, checkpoint: str = "best") -> dict[str, Any]:
-    """RUN/config.json plus the C0 reference and fiducial count of its calibrated episodes;
-    `checkpoint` picks the run's best.pt (lowest validation loss) or last.pt (end of training)."""
+    """A finished run: RUN/config.json (checked), the checkpoint `checkpoint` (best: lowest
+    validation loss; last: end of training) with its SHA-256, and for calibrated inputs the C0
+    and fiducial count the training episodes were calibrated with."""
     run = Path(run)
     if checkpoint not in CHECKPOINTS:
         raise InputError(f"checkpoint must be one of {', '.join(CHECKPOINTS)}, got {checkpoint!r}",
                          field="--checkpoint")
+    if not run.is_dir():
+        raise InputError("run directory not found", run)
+    if not (run / RUN_CONFIG).is_file():
+        raise InputError("not a training run (no config.json)", run)
+    manifest = verify_run(run)
     cfg = read_run_config(run)
-    ckpt = run / cfg.get("checkpoints", {}).get(checkpoint, f"{CHECKPOINT_DIR}/{checkpoint}.pt")
-    if not ckpt.is_file():
-        raise InputError("run has no checkpoint (train it first)", ckpt)
-    info = {"config": cfg, "checkpoint": ckpt, "calibrated": cfg.get("input_format") == F.CALIBRATED_FORMAT,
-            "reference": None, "fiducials": None, "phantom_id": None}
+    path = run / RUN_CONFIG
+    F.require(cfg, path, _RUN_KEYS)
+    for k, e in enumerate(cfg["episodes"]):
+        if not isinstance(e, dict):
+            raise InputError("must be a JSON object", path, f"episodes[{k}]")
+        F.require(e, path, {"episode_id": str, "path": str, "sha256": str}, f"episodes[{k}].")
+    rel = cfg["checkpoints"].get(checkpoint)
+    if not isinstance(rel, str) or rel not in manifest["sha256"]:
+        raise InputError(f"names no {checkpoint} checkpoint that the run's manifest lists", path,
+                         f"checkpoints.{checkpoint}")
+    info = {"config": cfg, "checkpoint": run / rel, "checkpoint_sha256": manifest["sha256"][rel],
+            "manifest": manifest, "calibrated": cfg["input_format"] == F.CALIBRATED_FORMAT,
+            "reference": None, "fiducials": None, "c0": None, "phantom_id": cfg.get("phantom_id")}
     if info["calibrated"]:
-        for ep in cfg.get("episodes", []):
-            p = Path(ep["path"])
-            if not p.is_file():
-                continue
-            with F.open_h5(p, [F.CALIBRATED_FORMAT]) as f:
-                c = f[F.S_CALIB]
-                ids, ref = c["reference_ids"][()], c["reference_p"][()]
-                info["reference"] = {int(i): ref[k] for k, i in enumerate(ids)}
-                info["fiducials"] = int(c.attrs["n_fiducials"])
-                if F.PHANTOM in f and "phantom_id" in f[F.PHANTOM].attrs:
-                    info["phantom_id"] = F.attr_str(f[F.PHANTOM].attrs["phantom_id"])
-            break
-        if info["reference"] is None:
-            raise InputError("none of the run's calibrated episodes can be read to find its C0 "
-                             "reference (moved or deleted?)", run / RUN_CONFIG, "episodes")
+        cal = cfg.get("calibration")
+        if not isinstance(cal, dict) or not isinstance(cal.get("c0"), dict):
+            raise InputError("missing: the C0 the training episodes were calibrated against", path,
+                             "calibration.c0")
+        info["c0"] = cal["c0"]
+        info["reference"] = c0_fiducials(cal["c0"], path)
+        info["fiducials"] = cal.get("fiducials")
     return info
+
+
+def c0_fiducials(c0: dict[str, Any], path: Path) -> dict[int, np.ndarray]:
+    """{id: (3,) mm} of a C0 record (formats.c0_record)."""
+    try:
+        ref = {int(i): np.asarray(p, dtype=np.float64) for i, p in c0["fiducials"]}
+    except (KeyError, TypeError, ValueError):
+        raise InputError("must be a list of [id, [x, y, z]]", path, "calibration.c0.fiducials") from None
+    if not ref or any(p.shape != (3,) for p in ref.values()):
+        raise InputError("must be a non-empty list of [id, [x, y, z]]", path, "calibration.c0.fiducials")
+    return ref
 
 
 def read_rollouts(rollouts: Path) -> dict[str, Any]:
@@ -133,7 +174,7 @@ def read_rollouts(rollouts: Path) -> dict[str, Any]:
     if not rollouts.is_dir():
         raise InputError("rollout directory not found", rollouts)
     path = rollouts / ROLLOUTS_INDEX
-    index = read_record(path, ROLLOUTS_FORMAT, "rollouts index (rollouts.json)")
+    index = F.read_record(path, ROLLOUTS_FORMAT, "rollouts index (rollouts.json)")
     rows = index.get("trials")
     if not isinstance(rows, list) or not rows:
         raise InputError("no trials listed", path, "trials")
@@ -142,12 +183,12 @@ def read_rollouts(rollouts: Path) -> dict[str, Any]:
 
 def read_failures(path: Path) -> dict[str, Any]:
     """A failures.json (`rcmact failure-classify`)."""
-    return read_record(path, FAILURES_FORMAT, "failures file")
+    return F.read_record(path, FAILURES_FORMAT, "failures file")
 
 
 def read_selection(path: Path) -> dict[str, Any]:
     """A select.json (`rcmact select`)."""
-    return read_record(path, SELECT_FORMAT, "model selection (select.json from rcmact select)")
+    return F.read_record(path, SELECT_FORMAT, "model selection (select.json from rcmact select)")
 
 
 def episode_calibration(run_info: dict[str, Any], touches: dict[int, np.ndarray], n_fiducials: Optional[int],

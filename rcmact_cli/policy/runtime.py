@@ -32,7 +32,7 @@ import torch
 from rcmact_cli.core.config import doc
 from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.policy.buffer import WEIGHTINGS, ActionBuffer
-from rcmact_cli.policy.checkpoint import load_checkpoint
+from rcmact_cli.policy.checkpoint import first_words, load_checkpoint
 from rcmact_cli.policy.configuration import PolicyConfig, policy_config_from_dict
 from rcmact_cli.policy.data import from_targets
 from rcmact_cli.core.images import resize
@@ -188,7 +188,12 @@ class Policy:
     @classmethod
     def load(cls, checkpoint: str | Path, runtime: RuntimeConfig | None = None, device: str = "cpu") -> "Policy":
         """Load a checkpoint file (or a run directory: its best.pt) to deploy with `runtime`."""
-        return cls(load_checkpoint(checkpoint, map_location=device), runtime, device=device)
+        data = load_checkpoint(checkpoint, map_location=device)
+        try:
+            return cls(data, runtime, device=device)
+        except (RuntimeError, KeyError, TypeError, ValueError) as e:  # weights that do not fit their config
+            raise InputError(f"the weights do not load into the model the checkpoint describes "
+                             f"({type(e).__name__}: {first_words(str(e))})", checkpoint, "model") from None
 
     @property
     def chunk(self) -> int:

@@ -6,8 +6,14 @@ p' = R^T (p - d) (eq. 3). Theta (instrument roll) and the gripper are left uncha
 roll is measured about the instrument's own shaft, which the frame change does not alter
 to first order for the few-degree offsets a re-docked RCM produces (docs/pipeline.md).
 
-C0 is, in order of precedence: --reference phantom.json; --reference-episode ID; a
-phantom.json in the input directory (carried there by ingest and sync); the first episode.
+C0 is, in order of precedence: --reference phantom.json; --reference-episode ID (that
+episode's fiducials); a phantom.json in the input directory (carried there by ingest and
+sync); the reference the episodes carry (`/phantom/fiducials_ref`, from the simulator or a
+topic map's `[fiducials] reference`; every episode must carry the same). Without any of these
+calibrate stops: a C0 taken silently from whichever episode comes first would move with the
+episode set. The C0 used, where it came from and how it was chosen are recorded in every
+calibrated file, in calibration.json and in the folder manifest (`c0`), and training and
+deployment refuse a C0 that changed.
 
 What three fiducials can say about the fit (docs/pipeline.md): the residuals of the
 3-point fit (FRE) and the pairwise distance mismatches carry the same 3 degrees of
@@ -28,6 +34,7 @@ from typing import Optional
 import numpy as np
 
 from rcmact_cli.core import formats as F
+from rcmact_cli.core import folders as FD
 from rcmact_cli.core import geometry as G
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
 from rcmact_cli.core.errors import ConfigError, GeometryError, InputError
@@ -44,6 +51,7 @@ class CalibrateConfig:
     reference_episode: Optional[str] = doc(None, help="Episode id whose fiducials define C0.")
     fiducials: int = doc(3, help="Fiducials to use (1: translation only; 2: rotation about "
                                  "their axis from the reference; 3: full rigid fit).")
+    force: bool = doc(False, help="Replace an existing --out that is not a complete calibrate output.")
 
     def __post_init__(self):
         if self.fiducials not in (1, 2, 3):
@@ -57,6 +65,7 @@ class CalibrateConfig:
 class CalibrateResult:
     out: Path
     reference: str  # where C0 came from
+    reference_how: str  # how it was chosen: reference | reference_episode | phantom_file | episodes
     note: str  # what the chosen fiducial count can identify
     episodes: list[dict] = field(default_factory=list)
 
@@ -75,19 +84,48 @@ def load_fiducials(f, path: Path) -> dict[int, np.ndarray]:
     return {int(i): p[k] for k, i in enumerate(ids)}
 
 
-def resolve_reference(cfg: CalibrateConfig, files: list[Path]) -> tuple[dict[int, np.ndarray], str]:
-    if cfg.reference is not None:
-        return F.read_phantom(cfg.reference)["fiducials"], str(cfg.reference)
-    if cfg.reference_episode is None and (cfg.episodes / F.PHANTOM_FILE).is_file():
-        ph = cfg.episodes / F.PHANTOM_FILE
-        return F.read_phantom(ph)["fiducials"], str(ph)
+def episodes_reference(files: list[Path]) -> Optional[dict[int, np.ndarray]]:
+    """The C0 fiducials the episodes carry (/phantom/fiducials_ref), None if none carries one;
+    refused if they disagree."""
+    ref, first = None, None
     for p in files:
         with F.open_h5(p) as f:
-            eid = F.episode_id(f)
-            if cfg.reference_episode is None or eid == cfg.reference_episode:
-                return load_fiducials(f, p), f"episode {eid}"
-    raise InputError(f"no episode with id {cfg.reference_episode!r}", cfg.episodes,
-                     "--reference-episode")
+            if F.PHANTOM_REF not in f:
+                continue
+            mine = dict(zip(f[F.FID_IDS][()].tolist(), f[F.PHANTOM_REF][()]))
+        if ref is None:
+            ref, first = mine, p
+        elif sorted(mine) != sorted(ref) or any(not np.allclose(mine[i], ref[i], rtol=0, atol=1e-9) for i in ref):
+            raise InputError(f"carries another C0 reference than {first.name}; give --reference", p,
+                             "/" + F.PHANTOM_REF)
+    return ref
+
+
+def resolve_reference(cfg: CalibrateConfig, files: list[Path]) -> tuple[dict[int, np.ndarray], str, str]:
+    """(C0 fiducials, where they came from, how that was chosen)."""
+    if cfg.reference is not None:
+        return F.read_phantom(cfg.reference)["fiducials"], str(cfg.reference), "reference"
+    if cfg.reference_episode is not None:
+        for p in files:
+            with F.open_h5(p) as f:
+                if F.episode_id(f) == cfg.reference_episode:
+                    return load_fiducials(f, p), f"episode {cfg.reference_episode}", "reference_episode"
+        raise InputError(f"no episode with id {cfg.reference_episode!r}", cfg.episodes,
+                         "--reference-episode")
+    carried = episodes_reference(files)
+    ph = cfg.episodes / F.PHANTOM_FILE
+    if ph.is_file():
+        ref = F.read_phantom(ph)["fiducials"]
+        if carried is not None and (sorted(carried) != sorted(ref) or any(
+                not np.allclose(carried[i], ref[i], rtol=0, atol=1e-9) for i in ref)):
+            raise InputError("the episodes' /phantom/fiducials_ref differs from this phantom.json; "
+                             "give --reference", ph, "fiducials")
+        return ref, str(ph), "phantom_file"
+    if carried is not None:
+        return carried, "the episodes' /phantom/fiducials_ref", "episodes"
+    raise InputError("no C0 reference: no phantom.json and no /phantom/fiducials_ref in the "
+                     "episodes; give --reference phantom.json, or --reference-episode ID to take "
+                     "one episode's fiducials as C0", cfg.episodes, "--reference")
 
 
 def _truth_error(f, R: np.ndarray, d: np.ndarray) -> Optional[dict]:
@@ -102,10 +140,14 @@ def _truth_error(f, R: np.ndarray, d: np.ndarray) -> Optional[dict]:
             "translation_error_mm": float(np.linalg.norm(d - dt))}
 
 
-def calibrate_episode(src: Path, dst: Path, ref: dict, ref_source: str, cfg: CalibrateConfig,
+def calibrate_episode(src: Path, dst: Path, ref: dict, c0: dict, cfg: CalibrateConfig,
                       config_json: dict) -> dict:
     digest = F.sha256_async(src)
     with F.open_h5(src, [F.SYNCED_FORMAT]) as f:
+        for cam in F.camera_list(f, src):
+            if F.image_key(cam) not in f:
+                raise InputError(f"camera {cam!r} listed in attr cameras has no frames", src,
+                                 "/" + F.image_key(cam))
         fit = G.calibrate_points(ref, load_fiducials(f, src), cfg.fiducials, src)
         R, d = fit["R"], fit["d"]
         qpos, action = f[F.S_QPOS][()], f[F.S_ACTION][()]
@@ -129,7 +171,9 @@ def calibrate_episode(src: Path, dst: Path, ref: dict, ref_source: str, cfg: Cal
             c["ids"] = np.asarray(fit["ids"], np.int64)
             c["reference_ids"] = np.asarray(sorted(ref), np.int64)
             c["reference_p"] = np.stack([ref[i] for i in sorted(ref)])
-            c.attrs["reference"] = ref_source
+            c.attrs["reference"] = c0["source"]
+            c.attrs["reference_how"] = c0["how"]
+            c.attrs["c0_id"] = c0["id"]
             c.attrs["n_fiducials"] = cfg.fiducials
             c.attrs["note"] = NOTES[cfg.fiducials]
             c.attrs["fre_rms_mm"] = fit["fre_rms_mm"]
@@ -151,24 +195,29 @@ def run(cfg: CalibrateConfig, progress: Optional[ProgressFn] = None) -> Calibrat
     progress = progress_or_default(progress)
     if cfg.out.resolve() == cfg.episodes.resolve():
         raise InputError("output directory is the input directory; choose another --out", cfg.out)
+    FD.verify_folder(cfg.episodes, ("sync",))
     files = F.list_h5(cfg.episodes, "synced episodes")
     for p in files:
         with F.open_h5(p, [F.SYNCED_FORMAT]):
             pass
-    ref, ref_source = resolve_reference(cfg, files)
+    ref, ref_source, how = resolve_reference(cfg, files)
+    c0 = F.c0_record(ref, ref_source, how)
     config_json = {"reference": ref_source, "fiducials": cfg.fiducials}
-    result = CalibrateResult(out=cfg.out, reference=ref_source, note=NOTES[cfg.fiducials])
-    for i, p in enumerate(files):
-        progress("calibrate", i, len(files))
-        result.episodes.append(calibrate_episode(p, cfg.out / p.name, ref, ref_source, cfg,
-                                                 config_json))
-    progress("calibrate", len(files), len(files))
-    ph = cfg.episodes / F.PHANTOM_FILE
-    if ph.is_file():
-        with F.atomic_path(cfg.out / F.PHANTOM_FILE) as tmp:
-            shutil.copyfile(ph, tmp)
-    F.write_json(cfg.out / F.CALIBRATION_SUMMARY, {F.A_FORMAT: F.CALIBRATION_FORMAT, F.A_VERSION: F.FORMAT_VERSION,
-                                     F.A_STAGE: STAGE, F.A_CONFIG: config_json, "note": result.note,
-                                     "reference_fiducials": {str(k): v for k, v in ref.items()},
-                                     "episodes": result.episodes})
+    inputs = [FD.manifest_record(cfg.episodes)] + (
+        [F.input_record(cfg.reference)] if cfg.reference is not None else [])
+    result = CalibrateResult(out=cfg.out, reference=ref_source, reference_how=how, note=NOTES[cfg.fiducials])
+    with FD.FolderOutput(cfg.out, STAGE, cfg.force) as out:
+        for i, p in enumerate(files):
+            progress("calibrate", i, len(files))
+            result.episodes.append(calibrate_episode(p, out.path / p.name, ref, c0, cfg, config_json))
+        progress("calibrate", len(files), len(files))
+        ph = cfg.episodes / F.PHANTOM_FILE
+        if ph.is_file():
+            with F.atomic_path(out.path / F.PHANTOM_FILE) as tmp:
+                shutil.copyfile(ph, tmp)
+        F.write_json(out.path / F.CALIBRATION_SUMMARY, {
+            **F.Provenance(F.CALIBRATION_FORMAT, STAGE, config_json, inputs).to_json(),
+            "note": result.note, "c0": c0, "reference_fiducials": {str(k): v for k, v in ref.items()},
+            "episodes": result.episodes})
+        out.publish(config_json, inputs, c0=c0)
     return result

@@ -30,9 +30,11 @@ from typing import Any, Optional
 import h5py
 import numpy as np
 
+from rcmact_cli import __version__
+from rcmact_cli.core import folders as FD
 from rcmact_cli.core import formats as F
 from rcmact_cli.core import runs as RN
-from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
+from rcmact_cli.core.config import ProgressFn, doc, progress_or_default, to_jsonable
 from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.core.runs import CHECKPOINTS, read_run
 from rcmact_cli.policy.data import grasp_frame
@@ -128,8 +130,8 @@ def first_frame_error(policy, path: Path) -> float:
 def replay_episode(policy, path: Path, progress: ProgressFn, task: str) -> dict[str, Any]:
     """Run the policy along one recorded episode; returns its metrics."""
     with F.open_h5(path, [F.SYNCED_FORMAT, F.CALIBRATED_FORMAT]) as f:
-        cams = json.loads(F.attr_str(f.attrs[F.A_CAMERAS]))
-        missing = [c for c in policy.cameras if c not in cams]
+        cams = F.camera_list(f, path)
+        missing = [c for c in policy.cameras if c not in cams or F.image_key(c) not in f]
         if missing:
             raise InputError(f"episode lacks camera(s) {missing} the policy uses", path, F.A_CAMERAS)
         rate = float(f.attrs[F.A_RATE_HZ])
@@ -156,6 +158,11 @@ def evaluate_offline(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -> d
     from rcmact_cli.policy.runtime import Policy, RuntimeConfig
 
     run_cfg = info["config"]
+    source = FD.verify_folder(cfg.episodes, ("sync", "calibrate"))
+    if info["calibrated"] and (source.get("c0") or {}).get("id") != info["c0"].get("id"):
+        raise InputError(f"calibrated against another C0 ({(source.get('c0') or {}).get('source')}) than "
+                         f"the run's training episodes ({info['c0'].get('source')}): positions would be "
+                         "compared in different frames", cfg.episodes / F.MANIFEST, "c0")
     files = {}
     for p in F.list_h5(cfg.episodes, "episodes"):
         with F.open_h5(p, [F.SYNCED_FORMAT, F.CALIBRATED_FORMAT]) as f:
@@ -182,14 +189,15 @@ def evaluate_offline(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -> d
     trained = [e for e in split.get("train", []) if e in files]
     agg = {k: stats([r[k] for r in rows]) for k in METRICS + ("first_frame_endpoint_mm",)}
     probe_train = stats([first_frame_error(policy, files[e]) for e in trained])
-    return {F.A_FORMAT: RN.OFFLINE_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
-            "run": str(cfg.run), "method": run_cfg.get("method"),
-            "checkpoint": F.input_record(info["checkpoint"]),
+    checkpoint = F.input_record(info["checkpoint"], info["checkpoint_sha256"])
+    return {**provenance(cfg, [FD.manifest_record(cfg.run), checkpoint, FD.manifest_record(cfg.episodes)]),
+            F.A_FORMAT: RN.OFFLINE_FORMAT, "run": str(cfg.run), "method": run_cfg.get("method"),
+            "checkpoint": checkpoint,
             "buffer": {"weighting": cfg.weighting, "m": cfg.m, "n_chunks": cfg.n_chunks},
             "query_hz": cfg.query_hz, "fiducials": info["fiducials"],
             "chunk": run_cfg.get("policy", {}).get("chunk"), "in_sample": in_sample,
             "n_no_grasp": sum(r["policy_grasp_frame"] is None for r in rows),
-            "inputs": [F.input_record(files[e]) for e in chosen],
+            "episode_files": [F.input_record(files[e], source["sha256"].get(files[e].name)) for e in chosen],
             "episodes": rows, "aggregate": agg,
             "first_frame_endpoint_mm_training_episodes": probe_train}
 
@@ -224,8 +232,28 @@ def _orange_inner_radius(geometry: Optional[dict]) -> float:
     return PhantomGeometry().orange.inner_diameter / 2
 
 
+def provenance(cfg: EvaluateConfig, inputs: list[dict[str, str]]) -> dict[str, Any]:
+    """The provenance keys of an evaluation file (the format is set by the caller)."""
+    return {F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE, F.A_RCMACT_VERSION: __version__,
+            F.A_CONFIG: to_jsonable(cfg), F.A_INPUTS: inputs}
+
+
+def check_rollouts_identity(index: dict[str, Any], info: dict[str, Any], path: Path) -> None:
+    """Refuse rollouts made from another run, or from a checkpoint the run does not hold now."""
+    run_manifest = FD.manifest_record(info["run"])["sha256"]
+    if (index.get("run_manifest") or {}).get("sha256") != run_manifest:
+        raise InputError(f"rollouts were made from run {index.get('run')}, whose manifest is not "
+                         f"{info['run']}'s: they are another run's deployment", path, "run_manifest")
+    sha = (index.get("checkpoint") or {}).get("sha256")
+    if sha not in info["manifest"]["sha256"].values():
+        raise InputError(f"rollouts were made from checkpoint {str(sha)[:12]}, which {info['run']} does "
+                         "not hold", path, "checkpoint")
+
+
 def evaluate_deployment(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -> dict[str, Any]:
+    FD.verify_folder(cfg.rollouts, (RN.ROLLOUT_STAGE,), ignore=(RN.FAILURES_FILE,))
     index = RN.read_rollouts(cfg.rollouts)
+    check_rollouts_identity(index, info, cfg.rollouts / RN.ROLLOUTS_INDEX)
     if info["phantom_id"] and index.get("phantom_id") and index["phantom_id"] != info["phantom_id"]:
         raise InputError(f"rollouts come from phantom {index['phantom_id']}, the run was trained on "
                          f"phantom {info['phantom_id']}", cfg.rollouts / RN.ROLLOUTS_INDEX, "phantom_id")
@@ -243,8 +271,9 @@ def evaluate_deployment(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -
     rconf = index.get(F.A_CONFIG, {})
     rt = rconf.get("runtime") or {}
     times = [t["completion_time_s"] for t in trials if t["success"]]
-    return {F.A_FORMAT: RN.DEPLOYMENT_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
-            "run": str(cfg.run), "method": info["config"].get("method"), "rollouts": str(cfg.rollouts),
+    return {**provenance(cfg, [FD.manifest_record(cfg.run), FD.manifest_record(cfg.rollouts)]),
+            F.A_FORMAT: RN.DEPLOYMENT_FORMAT, "run": str(cfg.run), "checkpoint": index.get("checkpoint"),
+            "method": info["config"].get("method"), "rollouts": str(cfg.rollouts),
             "buffer": {"weighting": rt.get("weighting"), "m": rt.get("m"), "n_chunks": rt.get("n_chunks")},
             "runtime": RN.runtime_of(index),
             "fiducials": rconf.get("fiducials") or info["fiducials"], "drift": bool(rconf.get("drift")),
@@ -261,6 +290,8 @@ def run(cfg: EvaluateConfig, progress: Optional[ProgressFn] = None) -> EvaluateR
     deployment's RUN/eval/deploy-<rollouts name>.json (or cfg.out)."""
     progress = progress_or_default(progress)
     info = read_run(cfg.run, cfg.checkpoint)
+    info["run"] = cfg.run
+    FD.remove_temp_files(cfg.run / RN.EVAL_DIR)
     res = EvaluateResult(run=cfg.run, method=info["config"].get("method", "?"))
     if cfg.episodes is not None:
         res.offline = evaluate_offline(cfg, info, progress)

@@ -45,6 +45,7 @@ import numpy as np
 
 from rcmact_cli import __version__
 from rcmact_cli.core import formats as F
+from rcmact_cli.core import folders as FD
 from rcmact_cli.core import geometry as G
 from rcmact_cli.core import runs as RN
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default, to_jsonable
@@ -335,24 +336,36 @@ def classify_trial(cfg: FailureConfig, g, trial: dict[str, Any]) -> dict[str, An
 
 
 # --- the stage ------------------------------------------------------------------------
-def trial_rows(cfg: FailureConfig) -> tuple[list[dict[str, Any]], Optional[dict[str, Any]]]:
-    """The trials to classify: rollouts.json rows, or every *.h5 when there is no index."""
+def trial_rows(cfg: FailureConfig) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """The trials to classify: the rows of a complete rollout folder's rollouts.json."""
     root = cfg.rollouts
     if not root.is_dir():
         raise InputError("rollout directory not found", root)
+    FD.verify_folder(root, (RN.ROLLOUT_STAGE,), ignore=(RN.FAILURES_FILE,))
     index_path = root / RN.ROLLOUTS_INDEX
-    if index_path.is_file():
-        index = RN.read_rollouts(root)
-        rows = index["trials"]
-        for r in rows:
-            if not r.get("crashed") and not r.get("file"):
-                raise InputError(f"trial {r.get('trial')} has no file and did not crash", index_path,
-                                 "trials")
-            if r.get("file") and not (root / r["file"]).is_file() and not r.get("crashed"):
-                raise InputError(f"trial {r.get('trial')}: file not found", root / r["file"])
-        return rows, index
-    files = F.list_h5(root, "rollout trial files")
-    return [{"trial": k, "file": p.name, "crashed": False, "reason": None} for k, p in enumerate(files)], None
+    index = RN.read_rollouts(root)
+    rows = index["trials"]
+    for r in rows:
+        if not isinstance(r, dict):
+            raise InputError("every trial row must be a JSON object", index_path, "trials")
+        if not r.get("crashed") and not r.get("file"):
+            raise InputError(f"trial {r.get('trial')} has no file and did not crash", index_path,
+                             "trials")
+        if r.get("file") and not (root / r["file"]).is_file() and not r.get("crashed"):
+            raise InputError(f"trial {r.get('trial')}: file not found", root / r["file"])
+    return rows, index
+
+
+def check_trial_source(path: Path, index: dict[str, Any]) -> None:
+    """Refuse a trial file made from another checkpoint than the one rollouts.json names."""
+    want = (index.get("checkpoint") or {}).get("sha256")
+    if want is None:
+        return
+    with F.open_h5(path, [F.RAW_FORMAT]) as f:
+        got = [i.get("sha256") for i in F.read_provenance(f).get(F.A_INPUTS) or []]
+    if want not in got:
+        raise InputError(f"made from another checkpoint than rollouts.json names ({want[:12]}): "
+                         "trials of two deployments are mixed", path, F.A_INPUTS)
 
 
 def confusion(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -373,13 +386,13 @@ def run(cfg: FailureConfig, progress: Optional[ProgressFn] = None) -> FailureRes
     progress = progress_or_default(progress)
     rows, index = trial_rows(cfg)
     g, known_id = known_phantom()
-    if index is not None and index.get("phantom_id") not in (None, known_id):
+    if index.get("phantom_id") not in (None, known_id):
         raise InputError(f"rollouts are from phantom {index['phantom_id']}, not the simulated phantom "
                          f"{known_id} whose geometry the classifier measures", cfg.rollouts / RN.ROLLOUTS_INDEX,
                          "phantom_id")
-    out_rows, inputs = [], []
-    if index is not None:
-        inputs.append(F.input_record(cfg.rollouts / RN.ROLLOUTS_INDEX))
+    out_rows, inputs = [], [FD.manifest_record(cfg.rollouts), F.input_record(cfg.rollouts / RN.ROLLOUTS_INDEX)]
+    if cfg.out_path.parent.resolve() == cfg.rollouts.resolve():
+        FD.remove_temp_files(cfg.rollouts, (RN.FAILURES_FILE,))
     for k, r in enumerate(sorted(rows, key=lambda r: int(r.get("trial", 0)))):
         progress("classifying trials", k, len(rows))
         path = cfg.rollouts / r["file"] if r.get("file") else None
@@ -389,6 +402,7 @@ def run(cfg: FailureConfig, progress: Optional[ProgressFn] = None) -> FailureRes
             res = {"label": OTHER, "evidence": {}, "summary": f"crashed: {r.get('reason') or 'no reason recorded'}"}
         else:
             inputs.append(F.input_record(path))
+            check_trial_source(path, index)
             trial = read_trial(path)
             if trial["phantom_id"] not in (None, known_id):
                 raise InputError(f"trial is from phantom {trial['phantom_id']}, not the simulated "

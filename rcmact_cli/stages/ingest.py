@@ -1,15 +1,17 @@
 """Ingest: validate raw recordings (HDF5 or ROS bags) and write canonical episode files.
 
 Each valid input becomes `OUT/<episode_id>.h5` (format rcmact-episode: the raw layout,
-copied object by object by HDF5 itself, plus provenance) and a row of `OUT/manifest.json`.
-Source files are opened read-only and never modified.
+copied object by object by HDF5 itself, plus provenance) and a row of `OUT/manifest.json`,
+which also lists every file with its SHA-256; OUT is built beside its final place and
+published whole (core/folders.py). Source files are opened read-only and never modified.
+An input folder that carries a manifest (`rcmact simulate demos` or `simulate rollout`
+output) must match it; folders recorded elsewhere (the rig, bags) carry none.
 """
 
 from __future__ import annotations
 
 import re
 import shutil
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -17,6 +19,8 @@ from typing import Optional
 import h5py
 
 from rcmact_cli.core import formats as F
+from rcmact_cli.core import folders as FD
+from rcmact_cli.core import runs as RN
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
 from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.core.raw import RawInfo, validate_raw
@@ -25,6 +29,7 @@ STAGE = "ingest"
 COPIED_GROUPS = (F.PROPRIO, F.COMMAND, F.CONTROLLER, F.CAMERA, F.FIDUCIALS, F.PHANTOM, F.TRUTH)
 COPIED_ATTRS = (F.A_EPISODE_ID, F.A_LENGTH_UNIT, F.A_MOTION_SCALE, F.A_SOURCE)
 BAG_SUFFIXES = (".bag", ".mcap")
+RAW_STAGES = ("simulate demos", "rollout")  # stages whose folders ingest reads (with a manifest)
 
 
 @dataclass(frozen=True)
@@ -36,6 +41,7 @@ class IngestConfig:
                                    "skipping it.")
     topic_map: Optional[Path] = doc(None, help="TOML topic map for ROS bags (which topic "
                                                "holds what; see docs/rosbags.md).")
+    force: bool = doc(False, help="Replace an existing --out that is not a complete ingest output.")
 
     def __post_init__(self):
         if not self.inputs:
@@ -53,12 +59,18 @@ def _is_bag(p: Path) -> bool:
     return p.suffix in BAG_SUFFIXES or (p.is_dir() and (p / "metadata.yaml").exists())
 
 
-def expand_inputs(inputs: tuple[Path, ...]) -> list[Path]:
-    """Files and bag folders named by the inputs, directories expanded, in sorted order."""
+def expand_inputs(inputs: tuple[Path, ...]) -> tuple[list[Path], list[dict[str, str]]]:
+    """Files and bag folders named by the inputs, directories expanded, in sorted order; and the
+    manifests of the input folders that carry one (each checked against its files)."""
     found: list[Path] = []
+    manifests: list[dict[str, str]] = []
     for p in map(Path, inputs):
         if not p.exists():
             raise InputError("not found", p)
+        folder = p if p.is_dir() else p.parent
+        if (folder / F.MANIFEST).exists() and not _is_bag(p):
+            FD.verify_folder(folder, RAW_STAGES, ignore=(RN.FAILURES_FILE,))
+            manifests.append(FD.manifest_record(folder))
         if p.is_dir() and not _is_bag(p):
             kids = sorted(c for c in p.iterdir() if not c.name.startswith(".") and
                           (c.suffix in (".h5", ".hdf5") or _is_bag(c)))
@@ -67,7 +79,7 @@ def expand_inputs(inputs: tuple[Path, ...]) -> list[Path]:
             found.extend(kids)
         else:
             found.append(p)
-    return found
+    return found, list({m["path"]: m for m in manifests}.values())
 
 
 def safe_name(episode_id: str) -> str:
@@ -112,24 +124,24 @@ def _write_episode(src: h5py.File, dst_path: Path, config_json: dict, source: Pa
 def run(cfg: IngestConfig, progress: Optional[ProgressFn] = None) -> IngestResult:
     """Validate every input, then write the valid ones and the manifest."""
     progress = progress_or_default(progress)
-    sources = expand_inputs(cfg.inputs)
+    sources, manifests = expand_inputs(cfg.inputs)
+    if any(cfg.out.resolve() == (s if s.is_dir() else s.parent).resolve() for s in map(Path, cfg.inputs)):
+        raise InputError("output directory is an input directory; choose another --out", cfg.out)
     result = IngestResult(out=cfg.out)
-    created = not cfg.out.exists()
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    try:
-        _ingest(cfg, sources, result, progress)
-    except BaseException:
-        if created and not any(cfg.out.iterdir()):
-            cfg.out.rmdir()  # leave nothing behind for a run that wrote nothing
-        raise
+    config_json = {"strict": cfg.strict, "topic_map": cfg.topic_map}
+    with FD.FolderOutput(cfg.out, STAGE, cfg.force) as out:
+        _ingest(cfg, sources, result, progress, out.path)
+        _carry_phantom(sources, out.path)
+        inputs = manifests + [F.input_record(e["source"], e["sha256"]) for e in result.episodes]
+        out.publish(config_json, inputs, episodes=result.episodes, rejected=result.rejected)
     return result
 
 
 def _ingest(cfg: IngestConfig, sources: list[Path], result: IngestResult,
-            progress: ProgressFn) -> None:
+            progress: ProgressFn, dest: Path) -> None:
     seen: dict[str, Path] = {}
     config_json = {"strict": cfg.strict, "topic_map": cfg.topic_map}
-    with tempfile.TemporaryDirectory(dir=cfg.out, prefix=".ingest-") as tmp:
+    with FD.scratch_folder(cfg.out) as tmp:
         valid: list[tuple[Path, Path, RawInfo, str]] = []
         for i, src in enumerate(sources):
             progress("validate", i, len(sources))
@@ -154,21 +166,16 @@ def _ingest(cfg: IngestConfig, sources: list[Path], result: IngestResult,
             progress("write", i, len(valid))
             name = safe_name(info.episode_id) + ".h5"
             with F.open_h5(h5path) as f:
-                sha = _write_episode(f, cfg.out / name, config_json, src, digest)
+                sha = _write_episode(f, dest / name, config_json, src, digest)
             result.episodes.append(manifest_row(info, src, sha, name))
         progress("write", len(valid), len(valid))
-    _carry_phantom(sources, cfg.out)
-    F.write_json(cfg.out / F.MANIFEST, {
-        F.A_FORMAT: F.MANIFEST_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
-        F.A_RCMACT_VERSION: F.Provenance(F.EPISODE_FORMAT, STAGE, {}, []).rcmact_version,
-        F.A_CONFIG: config_json, "episodes": result.episodes, "rejected": result.rejected})
 
 
 def _carry_phantom(sources: list[Path], out: Path) -> None:
     """Copy a phantom.json lying beside the inputs, so calibrate finds C0 downstream."""
     for d in dict.fromkeys(s.parent for s in sources):
         ph = d / F.PHANTOM_FILE
-        if ph.is_file() and ph.resolve() != (out / F.PHANTOM_FILE).resolve():
+        if ph.is_file():
             F.read_phantom(ph)  # refuse a malformed one here, not three stages later
             with F.atomic_path(out / F.PHANTOM_FILE) as tmp:
                 shutil.copyfile(ph, tmp)

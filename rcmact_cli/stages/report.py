@@ -81,8 +81,9 @@ class ReportResult:
 
 # --- reading ----------------------------------------------------------------------------
 def load_run(run: Path) -> dict[str, Any]:
-    """A run's config, its offline evaluation and every deployment evaluation, checked."""
+    """A finished run's config, its offline evaluation and every deployment evaluation, checked."""
     cfg = RN.read_run_config(run)
+    RN.verify_run(run)
     offline = RN.read_eval(RN.offline_path(run), RN.OFFLINE_FORMAT)
     deployments = [RN.read_eval(p, RN.DEPLOYMENT_FORMAT) for p in RN.deployment_paths(run)]
     if offline is None and not deployments:

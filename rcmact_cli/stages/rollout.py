@@ -18,12 +18,13 @@ import json
 import os
 import traceback
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
 
+from rcmact_cli.core import folders as FD
 from rcmact_cli.core import formats as F
 from rcmact_cli.core import runs
 from rcmact_cli.core.config import ProgressFn, apply_overrides, doc, progress_or_default, read_toml, replace_given, to_jsonable
@@ -56,6 +57,7 @@ class RolloutConfig:
     server: Optional[str] = doc(None, help="ws://HOST:PORT of an `rcmact serve` of RUN: every trial queries "
                                           "that server (policy, buffer and calibration there) instead of "
                                           "loading the policy in this process.")
+    force: bool = doc(False, help="Replace an existing --out that is not a complete rollout output.")
 
     def __post_init__(self):
         if self.trials < 1:
@@ -149,8 +151,7 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
         video = None
         if cfg.video:
             h, w = env_cfg.image_height, env_cfg.image_width
-            cfg.out.mkdir(parents=True, exist_ok=True)
-            video = _video_writer(cfg.out / f"trial_{trial:03d}.mp4", w, h, env_cfg.camera_hz)
+            video = _video_writer(run_info["dest"] / f"trial_{trial:03d}.mp4", w, h, env_cfg.camera_hz)
         k = 0
         while env.t - t0 < cfg.time_limit_s:
             if k % every == 0:
@@ -177,9 +178,9 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
         outcome["completion_time_s"] = float(end - t0) if outcome["success"] else None
         name = f"trial_{trial:03d}.h5"
         prov = F.Provenance(format=F.RAW_FORMAT, stage=STAGE,
-                            config={"rollout": cfg, "trial": trial, "seed": seed},
+                            config={"rollout": recorded_config(cfg), "trial": trial, "seed": seed},
                             inputs=[run_info["checkpoint_record"]])
-        rec.write(cfg.out / name, f"trial_{trial:03d}", prov, outcome,
+        rec.write(run_info["dest"] / name, f"trial_{trial:03d}", prov, outcome,
                   extra={"seed": seed, "policy": {"run": str(cfg.run), "method": run_info["config"].get("method"),
                                                   **to_jsonable(cfg.runtime), "runtime": cfg.runtime.label()},
                          "calibration": row.get("calibration")})
@@ -220,46 +221,61 @@ def check_server(cfg: RolloutConfig, run_info: dict[str, Any]) -> None:
 
 
 def run(cfg: RolloutConfig, progress: Optional[ProgressFn] = None) -> RolloutResult:
-    """Run every trial and write rollouts.json."""
+    """Run every trial and write rollouts.json; the folder is built beside --out and published
+    whole. The run must be finished and its checkpoint must load: a checkpoint that cannot be
+    deployed stops here, before any trial is scored."""
+    from rcmact_cli.policy.runtime import Policy
+
     progress = progress_or_default(progress)
     run_info = read_run(cfg.run, cfg.checkpoint)
-    run_info["checkpoint_record"] = F.input_record(run_info["checkpoint"])
+    run_info["checkpoint_record"] = F.input_record(run_info["checkpoint"], run_info["checkpoint_sha256"])
     if cfg.server:
         check_server(cfg, run_info)
-    if (cfg.out / runs.ROLLOUTS_INDEX).exists() and any(cfg.out.glob("trial_*.h5")):
-        old = F.read_json(cfg.out / runs.ROLLOUTS_INDEX, "rollouts index")
-        if old.get("phantom_id") not in (None, run_info["phantom_id"]) and run_info["phantom_id"]:
-            raise InputError("holds rollouts from another phantom; choose another --out", cfg.out)
-    cfg.out.mkdir(parents=True, exist_ok=True)
+    else:
+        Policy.load(run_info["checkpoint"], cfg.runtime)  # refuse what cannot deploy
     res = RolloutResult(out=cfg.out, run=cfg.run, method=run_info["config"].get("method", "?"))
+    with FD.FolderOutput(cfg.out, STAGE, cfg.force) as out:
+        run_info["dest"] = out.path
+        rows = _run_trials(cfg, run_info, progress)
+        res.trials = rows
+        phantom = None
+        for r in rows:
+            if r["file"]:
+                with F.open_h5(out.path / r["file"]) as f:
+                    phantom = F.attr_str(f[F.PHANTOM].attrs.get("phantom_id", "")) or None
+                break
+        config = recorded_config(cfg)
+        identity = {"run": str(cfg.run), "run_manifest": FD.manifest_record(cfg.run),
+                    "checkpoint": run_info["checkpoint_record"], "c0_id": (run_info["c0"] or {}).get("id")}
+        inputs = [identity["run_manifest"], run_info["checkpoint_record"]]
+        F.write_json(out.path / runs.ROLLOUTS_INDEX, {
+            **F.Provenance(runs.ROLLOUTS_FORMAT, STAGE, config, inputs).to_json(), **identity,
+            "method": res.method, "runtime": cfg.runtime.label(), "phantom_id": phantom, "trials": rows})
+        out.publish(config, inputs, **identity)
+    return res
+
+
+def recorded_config(cfg: RolloutConfig) -> dict[str, Any]:
+    """The config rollout files record: without --out, --workers and --force, which cannot change
+    a trial, so the same rollouts written anywhere are the same bytes."""
+    return {k: v for k, v in to_jsonable(cfg).items() if k not in ("out", "workers", "force")}
+
+
+def _run_trials(cfg: RolloutConfig, run_info: dict[str, Any], progress: ProgressFn) -> list[dict]:
     jobs = [(cfg, run_info, i) for i in range(cfg.trials)]
     progress("rollouts", 0, cfg.trials)
+    rows = []
     if cfg.workers == 1:
-        rows = []
         for i, job in enumerate(jobs):
             rows.append(run_trial(*job))
             progress("rollouts", i + 1, cfg.trials)
-    else:
-        import multiprocessing as mp
+        return rows
+    import multiprocessing as mp
 
-        # spawn, not fork: the caller may hold torch's thread pools (rcmact demo trains in this
-        # process first), and a forked child can deadlock on their locks
-        with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as pool:
-            rows = []
-            for i, r in enumerate(pool.map(_worker, jobs)):
-                rows.append(r)
-                progress("rollouts", i + 1, cfg.trials)
-    res.trials = rows
-    phantom = None
-    for r in rows:
-        if r["file"]:
-            with F.open_h5(cfg.out / r["file"]) as f:
-                phantom = F.attr_str(f[F.PHANTOM].attrs.get("phantom_id", "")) or None
-            break
-    F.write_json(cfg.out / runs.ROLLOUTS_INDEX, {
-        F.A_FORMAT: runs.ROLLOUTS_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
-        F.A_RCMACT_VERSION: F.Provenance("", "", {}, []).rcmact_version,
-        F.A_CONFIG: to_jsonable(replace(cfg, out=cfg.out)), "run": str(cfg.run),
-        "method": res.method, "checkpoint": run_info["checkpoint_record"], "runtime": cfg.runtime.label(),
-        "phantom_id": phantom, "trials": rows})
-    return res
+    # spawn, not fork: the caller may hold torch's thread pools (rcmact demo trains in this
+    # process first), and a forked child can deadlock on their locks
+    with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as pool:
+        for i, r in enumerate(pool.map(_worker, jobs)):
+            rows.append(r)
+            progress("rollouts", i + 1, cfg.trials)
+    return rows

@@ -32,7 +32,8 @@ from pathlib import Path
 from typing import Any, Optional
 
 from rcmact_cli.core import formats as F
-from rcmact_cli.core.config import doc
+from rcmact_cli import __version__
+from rcmact_cli.core.config import doc, to_jsonable
 from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.core import runs as RN
 
@@ -73,6 +74,7 @@ class SelectResult:
 
 def _candidate(run: Path, cfg: SelectConfig) -> dict[str, Any]:
     conf = RN.read_run_config(run)
+    RN.verify_run(run)
     path = RN.offline_path(run)
     ev = RN.read_eval(path, RN.OFFLINE_FORMAT)
     if ev is None:
@@ -173,6 +175,7 @@ def run(cfg: SelectConfig) -> SelectResult:
             del c[k]
     selected = Path(ranked[0]["run"])
     doc_ = {F.A_FORMAT: RN.SELECT_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
+            F.A_RCMACT_VERSION: __version__, F.A_CONFIG: to_jsonable(cfg),
             "rule": {"metric": cfg.metric, "statistic": cfg.statistic, "minimise": True,
                      "order": (["missed_grasps"] if cfg.metric in GRASP_METRICS else [])
                      + [cfg.metric, "mse", "run"]},

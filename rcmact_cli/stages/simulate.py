@@ -1,7 +1,8 @@
 """Simulate demos: scripted-expert episodes on the eye phantom, written as raw recordings.
 
-`OUT/ep_<index>.h5` per episode (format rcmact-raw, with /truth) and `OUT/phantom.json`
-(the fiducials in C0 and the phantom geometry). Episode i of seed s draws everything from
+`OUT/ep_<index>.h5` per episode (format rcmact-raw, with /truth), `OUT/phantom.json`
+(the fiducials in C0 and the phantom geometry) and `OUT/manifest.json`, the folder built
+beside OUT and published whole (core/folders.py). Episode i of seed s draws everything from
 np.random.default_rng([s, i]), so files do not depend on --workers or on other episodes.
 """
 
@@ -14,6 +15,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 from rcmact_cli.core import formats as F
+from rcmact_cli.core.folders import FolderOutput
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default, to_jsonable
 from rcmact_cli.core.errors import ConfigError
 
@@ -27,7 +29,8 @@ class DemosConfig:
     out: Path = doc(Path("raw"), "Output directory for the raw episode files and phantom.json.")
     episodes: int = doc(30, "Number of episodes.")
     seed: int = doc(0, "Base seed; episode i draws from numpy default_rng((seed, i)).")
-    first_index: int = doc(0, "Index of the first episode (to extend a set without redoing it).")
+    first_index: int = doc(0, "Index of the first episode: a second folder starting where the first "
+                              "ended extends a set without redoing it (ingest takes both).")
     workers: int = doc(1, "Parallel worker processes (output is identical for any count).")
     image_width: int = doc(128, "Image width (px).")
     image_height: int = doc(96, "Image height (px).")
@@ -48,6 +51,7 @@ class DemosConfig:
     rim_follow: bool = doc(False, "The expert grasps where DART's push has put the tip along the rim, with the "
                                   "roll that closes radially there, and corrects only the push across the rim "
                                   "and in depth (matters with DART noise).")
+    force: bool = doc(False, "Replace an existing --out that is not a complete output of this command.")
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -99,8 +103,8 @@ def episode_id(cfg: DemosConfig, index: int) -> str:
     return f"sim-s{cfg.seed}-e{index:03d}"
 
 
-def simulate_episode(cfg: DemosConfig, index: int, env=None) -> dict[str, Any]:
-    """Simulate and write episode `index`; returns its summary row."""
+def simulate_episode(cfg: DemosConfig, index: int, env=None, dest: Optional[Path] = None) -> dict[str, Any]:
+    """Simulate and write episode `index` into `dest` (default cfg.out); returns its summary row."""
     from rcmact_cli.sim.env import EyeSimEnv
     from rcmact_cli.sim.expert import ExpertConfig, run_expert_episode
     from rcmact_cli.sim.recorder import Recorder
@@ -114,31 +118,36 @@ def simulate_episode(cfg: DemosConfig, index: int, env=None) -> dict[str, Any]:
                                                                   rim_follow=cfg.rim_follow),
                              recorder=rec, drift=cfg.drift)
     out = res["outcome"]
-    path = cfg.out / f"ep_{index:03d}.h5"
-    # --workers is left out of the recorded config: it cannot change a file's content.
-    recorded = {k: v for k, v in to_jsonable(cfg).items() if k != "workers"}
+    path = (dest or cfg.out) / f"ep_{index:03d}.h5"
+    recorded = recorded_config(cfg)
     prov = F.Provenance(format=F.RAW_FORMAT, stage=STAGE, config=recorded, inputs=[])
     rec.write(path, episode_id(cfg, index), prov, out.to_dict(),
               extra={"plan": res["plan"], "seed": [cfg.seed, index]})
-    return {"episode_id": episode_id(cfg, index), "path": str(path), "success": out.success,
+    return {"episode_id": episode_id(cfg, index), "path": str(cfg.out / path.name), "success": out.success,
             "cause": out.cause, "task_s": round(res["task_duration_s"], 2),
             "frames": {c: len(v) for c, v in rec.frames.items()},
             "motion_scale": res["motion_scale"], "size_mb": round(path.stat().st_size / 2 ** 20, 2)}
 
 
-def _worker(cfg: DemosConfig, indices: list[int]) -> list[dict[str, Any]]:
+def recorded_config(cfg: DemosConfig) -> dict[str, Any]:
+    """The config a file records: --out, --workers and --force cannot change a file's content, so the
+    same episodes written anywhere are the same bytes."""
+    return {k: v for k, v in to_jsonable(cfg).items() if k not in ("out", "workers", "force")}
+
+
+def _worker(cfg: DemosConfig, indices: list[int], dest: Path) -> list[dict[str, Any]]:
     from rcmact_cli.sim.env import EyeSimEnv
 
     env = EyeSimEnv(env_config(cfg))
-    return [simulate_episode(cfg, i, env) for i in indices]
+    return [simulate_episode(cfg, i, env, dest) for i in indices]
 
 
-def write_phantom_file(cfg: DemosConfig) -> Path:
+def write_phantom_file(directory: Path) -> Path:
     from rcmact_cli.sim.recorder import phantom_geometry_dict
     from rcmact_cli.sim.scene import PhantomGeometry
 
     g = PhantomGeometry()
-    path = cfg.out / F.PHANTOM_FILE
+    path = directory / F.PHANTOM_FILE
     F.write_phantom(path, g.fiducials(), phantom_geometry_dict(g))
     return path
 
@@ -147,8 +156,15 @@ def run(cfg: DemosConfig, progress: Optional[ProgressFn] = None) -> DemosResult:
     """Simulate cfg.episodes expert episodes into cfg.out."""
     progress = progress_or_default(progress)
     os.environ.setdefault("MUJOCO_GL", "egl")
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    phantom = write_phantom_file(cfg)
+    with FolderOutput(cfg.out, STAGE, cfg.force) as out:
+        write_phantom_file(out.path)
+        rows = _simulate_all(cfg, out.path, progress)
+        out.publish(recorded_config(cfg), [])
+    rate = sum(r["success"] for r in rows) / len(rows)
+    return DemosResult(cfg.out, cfg.out / F.PHANTOM_FILE, rows, rate)
+
+
+def _simulate_all(cfg: DemosConfig, dest: Path, progress: ProgressFn) -> list[dict[str, Any]]:
     indices = list(range(cfg.first_index, cfg.first_index + cfg.episodes))
     rows: list[dict[str, Any]] = []
     task = "simulating episodes"
@@ -158,17 +174,15 @@ def run(cfg: DemosConfig, progress: Optional[ProgressFn] = None) -> DemosResult:
 
         env = EyeSimEnv(env_config(cfg))
         for k, i in enumerate(indices):
-            rows.append(simulate_episode(cfg, i, env))
+            rows.append(simulate_episode(cfg, i, env, dest))
             progress(task, k + 1, len(indices))
     else:
         import multiprocessing as mp
 
         # One episode per task so the bar moves; spawn: no GL context crosses a fork.
         with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=mp.get_context("spawn")) as ex:
-            futs = [ex.submit(_worker, cfg, [i]) for i in indices]
+            futs = [ex.submit(_worker, cfg, [i], dest) for i in indices]
             for k, fut in enumerate(as_completed(futs)):
                 rows.extend(fut.result())
                 progress(task, k + 1, len(indices))
-    rows.sort(key=lambda r: r["episode_id"])
-    rate = sum(r["success"] for r in rows) / len(rows)
-    return DemosResult(cfg.out, phantom, rows, rate)
+    return sorted(rows, key=lambda r: r["episode_id"])

@@ -25,6 +25,7 @@ import h5py
 import numpy as np
 
 from rcmact_cli.core import formats as F
+from rcmact_cli.core import folders as FD
 from rcmact_cli.core import geometry as G
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
 from rcmact_cli.core.errors import ConfigError, InputError
@@ -47,6 +48,7 @@ class SyncConfig:
                                     "(the paper's w/o-resample ablation).")
     slop_ms: Optional[float] = doc(None, help="Largest frame-to-grid time error kept, in ms "
                                               "(default: 0.75 of a grid step).")
+    force: bool = doc(False, help="Replace an existing --out that is not a complete sync output.")
 
     def __post_init__(self):
         if not (0 < self.rate <= 1000):
@@ -261,21 +263,25 @@ def run(cfg: SyncConfig, progress: Optional[ProgressFn] = None) -> SyncResult:
     progress = progress_or_default(progress)
     if cfg.out.resolve() == cfg.episodes.resolve():
         raise InputError("output directory is the input directory; choose another --out", cfg.out)
+    FD.verify_folder(cfg.episodes, ("ingest",))
     files = F.list_h5(cfg.episodes, "ingested episodes")
     for p in files:  # check every input before writing anything
         with F.open_h5(p, [F.EPISODE_FORMAT]):
             pass
     config_json = {"rate": cfg.rate, "image_size": cfg.image_size, "resample": cfg.resample,
                    "slop_ms": cfg.slop_ns / 1e6}
+    inputs = [FD.manifest_record(cfg.episodes)]
     result = SyncResult(out=cfg.out)
-    for i, p in enumerate(files):
-        result.episodes.append(sync_episode(p, cfg.out / p.name, cfg, config_json, progress,
-                                            f"sync {i + 1}/{len(files)} {p.stem}"))
-    ph = cfg.episodes / F.PHANTOM_FILE
-    if ph.is_file():
-        with F.atomic_path(cfg.out / F.PHANTOM_FILE) as tmp:
-            shutil.copyfile(ph, tmp)
-    F.write_json(cfg.out / F.SYNC_REPORT, {F.A_FORMAT: F.SYNC_REPORT_FORMAT, F.A_VERSION: F.FORMAT_VERSION,
-                                    F.A_STAGE: STAGE, F.A_CONFIG: config_json,
-                                    "episodes": result.episodes})
+    with FD.FolderOutput(cfg.out, STAGE, cfg.force) as out:
+        for i, p in enumerate(files):
+            result.episodes.append(sync_episode(p, out.path / p.name, cfg, config_json, progress,
+                                                f"sync {i + 1}/{len(files)} {p.stem}"))
+        ph = cfg.episodes / F.PHANTOM_FILE
+        if ph.is_file():
+            with F.atomic_path(out.path / F.PHANTOM_FILE) as tmp:
+                shutil.copyfile(ph, tmp)
+        F.write_json(out.path / F.SYNC_REPORT, {
+            **F.Provenance(F.SYNC_REPORT_FORMAT, STAGE, config_json, inputs).to_json(),
+            "episodes": result.episodes})
+        out.publish(config_json, inputs)
     return result

@@ -34,6 +34,7 @@ import torch
 import torch.distributed as dist
 
 from rcmact_cli import __version__
+from rcmact_cli.core import folders as FD
 from rcmact_cli.core import formats as F
 from rcmact_cli.core import runs as RN
 from rcmact_cli.core.config import apply_overrides, doc, read_toml, replace_given, to_jsonable
@@ -319,6 +320,9 @@ def load_data(s: Setup, report: Callable[..., None]) -> tuple[Data, Optional[dic
                if val_ds else None)
     per_epoch = max(1, len(train_ds) // cfg.batch_size)
     total = config.steps or (config.epochs * per_epoch if config.epochs else PRESET_STEPS[config.preset])
+    if resume_data is not None and int(resume_data["step"]) >= total:
+        raise InputError(f"the run finished at step {int(resume_data['step'])} of {total}: nothing to "
+                         "resume", s.last_path, "step")
     return Data(cfg, infos, train_ids, val_ids, test_ids, stats, train_ds, val_ds, val_idx, per_epoch,
                 total), resume_data
 
@@ -383,6 +387,7 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
     t_start = time.perf_counter()
     report = progress or (lambda *a, **k: None)
     s = start(config)
+    folder, source = FD.input_folder(config.episodes, ("sync", "calibrate"))  # a complete folder only
     d, resume_data = load_data(s, report)
     model, opt, sched, first, best_val = build_model(s, d, resume_data)
     net = torch.nn.parallel.DistributedDataParallel(model) if s.world > 1 else model
@@ -390,10 +395,14 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
     method = D.method_name(d.infos)
     meta = {"policy_config": to_jsonable(d.cfg), "stats": d.stats, "cameras": list(ref.cameras),
             "rate_hz": ref.rate_hz, "state_dim": ref.state_dim, "action_dim": ref.action_dim, "method": method,
-            "train_episodes": d.train_ids, "seed": config.seed}
+            "train_episodes": d.train_ids, "seed": config.seed,
+            F.A_STAGE: "train", F.A_CONFIG: run_provenance_config(config, d.cfg),
+            F.A_INPUTS: [FD.manifest_record(folder)]}
     metrics = s.out / RN.METRICS
     if s.rank == 0:
-        write_run_config(s.out, config, d.cfg, method, d.infos, d.train_ids, d.val_ids, d.test_ids, d.total, ref)
+        RN.open_run(s.out)
+        write_run_config(s.out, config, d.cfg, method, d.infos, d.train_ids, d.val_ids, d.test_ids, d.total, ref,
+                         folder, source)
         trim_metrics(metrics, first)
 
     net.train()
@@ -428,6 +437,8 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
                                           "scheduler": sched.state_dict(), "step": done, "total_steps": d.total,
                                           "best_val_loss": best_val})
         report("train", done, d.total, loss=loss_val, lr=sched.get_last_lr()[0], sps=sps)
+    if s.rank == 0:
+        RN.seal_run(s.out, meta[F.A_CONFIG], meta[F.A_INPUTS])
     if s.world > 1:
         dist.barrier()
     return TrainResult(out=s.out, method=method, steps=d.total, total_steps=d.total, epochs=d.total / d.per_epoch,
@@ -438,11 +449,24 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
                        best_checkpoint=s.best_path, last_checkpoint=s.last_path)
 
 
+def run_provenance_config(config: TrainConfig, cfg: PolicyConfig) -> dict[str, Any]:
+    """The resolved training config as checkpoints and the run manifest record it: without --out and
+    --resume, so a resumed run's checkpoints are the uninterrupted run's bytes, wherever it lies."""
+    return {**{k: v for k, v in to_jsonable(config).items() if k not in ("out", "resume")},
+            "policy": to_jsonable(cfg)}
+
+
 def write_run_config(out: Path, config: TrainConfig, cfg: PolicyConfig, method: str, infos: list[D.EpisodeInfo],
-                     train: list[str], val: list[str], test: list[str], total: int, ref: D.EpisodeInfo) -> None:
-    """RUN/config.json: what later stages (evaluate, report) read instead of re-asking for flags."""
+                     train: list[str], val: list[str], test: list[str], total: int, ref: D.EpisodeInfo,
+                     folder: Path, source: dict[str, Any]) -> None:
+    """RUN/config.json: what later stages (evaluate, report) read instead of re-asking for flags;
+    `source` is the verified manifest of the episode folder, whose C0 deployment must solve against."""
     by_id = {e.episode_id: e for e in infos}
+    calibration = ({"c0": source.get("c0"), "fiducials": (source.get(F.A_CONFIG) or {}).get("fiducials")}
+                   if ref.format == F.CALIBRATED_FORMAT else None)
     F.write_json(out / RN.RUN_CONFIG, {
+        F.A_CONFIG: run_provenance_config(config, cfg), F.A_INPUTS: [FD.manifest_record(folder)],
+        "calibration": calibration, "phantom_id": F.phantom_id_of([e.path for e in infos]),
         F.A_FORMAT: RN.RUN_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: "train", F.A_RCMACT_VERSION: __version__,
         "method": method, "input_format": ref.format, "rate_hz": ref.rate_hz, "cameras": list(ref.cameras),
         "total_steps": total, "policy": dataclasses.asdict(cfg), "train": {**to_jsonable(config), "policy": None},
