@@ -87,8 +87,8 @@ def test_rollouts_record_every_trial_and_score(chain):
     assert d["n_trials"] == 2 and d["totals"]["n"] == 2
     assert d["totals"]["success"] == sum(t["success"] for t in d["trials"])
     assert ev.written == [chain / "run" / "eval" / "deploy-roll.json"]
-    assert d["runtime"] == {"runtime": None, "gripper": "continuous", "weighting": "exp", "m": 0.8,
-                            "n_chunks": 3}
+    assert d["runtime"] == {"runtime": "rcmact", "gripper": "binary", "weighting": "act", "m": 0.8,
+                            "n_chunks": 15}
     # a second runtime on the same run is a second file beside the first, or where --out says
     other = evaluate.run(evaluate.EvaluateConfig(run=chain / "run", rollouts=out, out=chain / "elsewhere.json"))
     assert other.written == [chain / "elsewhere.json"] and (chain / "run" / "eval" / "deploy-roll.json").is_file()
