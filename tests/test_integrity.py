@@ -121,12 +121,19 @@ def stage_cases(t: Path):
                                                steps=1, val_fraction=0, threads=1)),
          t / "cal"),
         ("rollout", lambda y: ["simulate", "rollout", str(t / "run"), "--trials", "1", "--time-limit", "0.5",
-                               "--image-size", "32x24", "--out", str(y)],
+                               "--config", str(small_frames(t)), "--out", str(y)],
          lambda y: rollout.run(rollout.RolloutConfig(run=t / "run", out=y, trials=1, time_limit_s=0.5,
                                                      image_size=(32, 24))),
          lambda y: evaluate.run(evaluate.EvaluateConfig(run=t / "run", rollouts=y)),
          t / "roll"),
     ]
+
+
+def small_frames(t: Path) -> Path:
+    """A rollout config file rendering the chain's 32x24 frames."""
+    path = t / "small.toml"
+    path.write_text("image_size = [32, 24]\n")
+    return path
 
 
 POINTS = ("file:1", "written:2", "manifest", "swap")
