@@ -17,12 +17,12 @@ from typing import Any, Callable, List, Optional
 import typer
 
 from rcmact_cli import __version__
+from rcmact_cli import demo as demo_stage
 from rcmact_cli.console import console, error, print_json, progress_bar, table, warn
 from rcmact_cli.core.config import field_help as fh, load_overrides, replace_given
 from rcmact_cli.core.errors import ConfigError, RcmactError
 from rcmact_cli.policy.configuration import PolicyConfig as PC
 from rcmact_cli.stages import calibrate as calibrate_stage
-from rcmact_cli.stages import demo as demo_stage
 from rcmact_cli.stages import evaluate as evaluate_stage
 from rcmact_cli.stages import export as export_stage
 from rcmact_cli.stages import failure_classify as failure_stage
@@ -44,6 +44,8 @@ simulate_app = typer.Typer(no_args_is_help=True, help="Simulate the eye-phantom 
 app.add_typer(simulate_app, name="simulate")
 
 JSON_OPT = typer.Option(False, "--json", help="Print the result as JSON (for scripts).")
+FORCE_OPT = typer.Option(False, "--force", help="Replace an existing --out that is not a complete "
+                         "output of this command.")
 CONFIG_HELP = ("A TOML file of overrides applied over the preset (keys: the stage's config fields, "
                "docs/formats.md); options given on the command line apply over it.")
 
@@ -135,10 +137,11 @@ def ingest(
     out: Path = typer.Option(Path("ingested"), "--out", "-o", help=fh(IC, "out")),
     strict: bool = typer.Option(False, "--strict", help=fh(IC, "strict")),
     topic_map: Optional[Path] = typer.Option(None, "--topic-map", help=fh(IC, "topic_map")),
+    force: bool = FORCE_OPT,
     json_out: bool = JSON_OPT,
 ) -> None:
     """Validate raw recordings (HDF5 or ROS bags) and write canonical episode files."""
-    cfg = IC(inputs=tuple(inputs), out=out, strict=strict, topic_map=topic_map)
+    cfg = IC(inputs=tuple(inputs), out=out, strict=strict, topic_map=topic_map, force=force)
     with progress_bar(not json_out) as bar:
         res = ingest_stage.run(cfg, bar)
     if json_out:
@@ -166,11 +169,12 @@ def sync(
     no_resample: bool = typer.Option(False, "--no-resample", help="Pair streams by index as "
                                      "if aligned (the paper's w/o-resample ablation)."),
     slop_ms: Optional[float] = typer.Option(None, "--slop-ms", help=fh(SC, "slop_ms")),
+    force: bool = FORCE_OPT,
     json_out: bool = JSON_OPT,
 ) -> None:
     """Put all streams of every episode on one clock."""
     cfg = SC(episodes=episodes, out=out, rate=rate, image_size=parse_size(image_size),
-             resample=not no_resample, slop_ms=slop_ms)
+             resample=not no_resample, slop_ms=slop_ms, force=force)
     with progress_bar(not json_out) as bar:
         res = sync_stage.run(cfg, bar)
     if json_out:
@@ -199,11 +203,12 @@ def calibrate(
     reference_episode: Optional[str] = typer.Option(None, "--reference-episode",
                                                     help=fh(CC, "reference_episode")),
     fiducials: int = typer.Option(3, "--fiducials", help=fh(CC, "fiducials")),
+    force: bool = FORCE_OPT,
     json_out: bool = JSON_OPT,
 ) -> None:
     """Realign every episode into the common frame C0 from its fiducials."""
     cfg = CC(episodes=episodes, out=out, reference=reference,
-             reference_episode=reference_episode, fiducials=fiducials)
+             reference_episode=reference_episode, fiducials=fiducials, force=force)
     run_stage(calibrate_stage.run, cfg, json_out, print_calibration)
 
 
@@ -249,6 +254,7 @@ def simulate_demos(
     drift: Optional[bool] = typer.Option(None, "--drift/--no-drift", help=fh(SIM_DC, "drift", True)),
     dart_noise: Optional[float] = typer.Option(None, "--dart-noise", help=fh(SIM_DC, "dart_noise_mm", True)),
     config_file: Optional[Path] = typer.Option(None, "--config", metavar="FILE.toml", help=CONFIG_HELP),
+    force: bool = FORCE_OPT,
     json_out: bool = JSON_OPT,
 ) -> None:
     """Record scripted-expert demonstrations on the simulated eye phantom (raw format + phantom.json)."""
@@ -257,7 +263,7 @@ def simulate_demos(
                         first_index=first_index, workers=workers, image_width=size and size[0],
                         image_height=size and size[1], encoding=encoding, jpeg_quality=jpeg_quality,
                         camera_hz=camera_hz, rig=rig, rcm_translation_mm=rcm_translation, rcm_rotation_deg=rcm_rotation,
-                        drift=drift, dart_noise_mm=dart_noise)
+                        drift=drift, dart_noise_mm=dart_noise, force=force or None)
     with progress_bar(not json_out) as bar:
         res = simulate_stage.run(cfg, bar)
     if json_out:
@@ -339,6 +345,7 @@ def simulate_rollout(
     checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help=fh(RC, "checkpoint") + " Default: best."),
     video: Optional[bool] = typer.Option(None, "--video", help=fh(RC, "video")),
     server: Optional[str] = typer.Option(None, "--server", metavar="URL", help=fh(RC, "server")),
+    force: bool = FORCE_OPT,
     json_out: bool = JSON_OPT,
 ) -> None:
     """Deploy a trained policy in closed loop on the simulated rig, recording every trial.
@@ -348,7 +355,7 @@ def simulate_rollout(
     cfg = rollout_stage.resolve_config(run, config_file, runtime, out=out, trials=trials, seed=seed,
                                        workers=workers, rig=rig, drift=drift, time_limit_s=time_limit,
                                        fiducials=fiducials, checkpoint=checkpoint, video=video,
-                                       server=server)
+                                       server=server, force=force or None)
     with progress_bar(not json_out) as bar:
         res = rollout_stage.run(cfg, bar)
     if json_out:
@@ -372,12 +379,13 @@ def evaluate(
     n_chunks: int = typer.Option(3, "--buffer-n", help=fh(EC, "n_chunks")),
     all_episodes: bool = typer.Option(False, "--all-episodes", help=fh(EC, "all_episodes")),
     checkpoint: str = typer.Option("best", "--checkpoint", help=fh(EC, "checkpoint")),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help=fh(EC, "out")),
     json_out: bool = JSON_OPT,
 ) -> None:
     """Score a run offline against held-out expert episodes and/or its closed-loop rollouts."""
     cfg = EC(run=run, episodes=episodes, rollouts=rollouts, query_hz=query_hz,
              weighting=weighting, m=m, n_chunks=n_chunks, all_episodes=all_episodes,
-             checkpoint=checkpoint)
+             checkpoint=checkpoint, out=out)
     run_stage(evaluate_stage.run, cfg, json_out, print_evaluation)
 
 

@@ -18,22 +18,23 @@ import json
 import os
 import traceback
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
 
+from rcmact_cli.core import folders as FD
 from rcmact_cli.core import formats as F
+from rcmact_cli.core import runs
 from rcmact_cli.core.config import ProgressFn, apply_overrides, doc, progress_or_default, read_toml, replace_given, to_jsonable
 from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.core.images import decode, encode_jpeg
+from rcmact_cli.core.runs import CHECKPOINTS, episode_calibration, read_run
 from rcmact_cli.policy.runtime import RUNTIMES, RuntimeConfig
 from rcmact_cli.sim.rig import rig_profile
 
 STAGE = "rollout"
-INDEX = "rollouts.json"
-ROLLOUTS_FORMAT = "rcmact-rollouts"
 @dataclass(frozen=True)
 class RolloutConfig:
     run: Path = doc(help="Training run directory (holds config.json and checkpoints/).")
@@ -59,6 +60,7 @@ class RolloutConfig:
     server: Optional[str] = doc(None, help="ws://HOST:PORT of an `rcmact serve` of RUN: every trial queries "
                                           "that server (policy, buffer and calibration there) instead of "
                                           "loading the policy in this process.")
+    force: bool = doc(False, help="Replace an existing --out that is not a complete rollout output.")
 
     @property
     def drift_on(self) -> bool:
@@ -110,58 +112,6 @@ class RolloutResult:
         return sum(bool(t.get("outcome", {}).get("success")) for t in self.trials)
 
 
-CHECKPOINTS = ("best", "last")
-
-
-def read_run(run: Path, checkpoint: str = "best") -> dict[str, Any]:
-    """RUN/config.json plus the C0 reference and fiducial count of its calibrated episodes;
-    `checkpoint` picks the run's best.pt (lowest validation loss) or last.pt (end of training)."""
-    run = Path(run)
-    if not run.is_dir():
-        raise InputError("run directory not found", run)
-    if checkpoint not in CHECKPOINTS:
-        raise InputError(f"checkpoint must be one of {', '.join(CHECKPOINTS)}, got {checkpoint!r}",
-                         field="--checkpoint")
-    cfg = F.read_json(run / "config.json", "run config (config.json; is this a training run?)")
-    ckpt = run / cfg.get("checkpoints", {}).get(checkpoint, f"checkpoints/{checkpoint}.pt")
-    if not ckpt.is_file():
-        raise InputError("run has no checkpoint (train it first)", ckpt)
-    info = {"config": cfg, "checkpoint": ckpt, "calibrated": cfg.get("input_format") == F.CALIBRATED_FORMAT,
-            "reference": None, "fiducials": None, "phantom_id": None}
-    if info["calibrated"]:
-        for ep in cfg.get("episodes", []):
-            p = Path(ep["path"])
-            if not p.is_file():
-                continue
-            with F.open_h5(p, [F.CALIBRATED_FORMAT]) as f:
-                c = f[F.S_CALIB]
-                ids, ref = c["reference_ids"][()], c["reference_p"][()]
-                info["reference"] = {int(i): ref[k] for k, i in enumerate(ids)}
-                info["fiducials"] = int(c.attrs["n_fiducials"])
-                if F.PHANTOM in f and "phantom_id" in f[F.PHANTOM].attrs:
-                    info["phantom_id"] = F.attr_str(f[F.PHANTOM].attrs["phantom_id"])
-            break
-        if info["reference"] is None:
-            raise InputError("none of the run's calibrated episodes can be read to find its C0 "
-                             "reference (moved or deleted?)", run / "config.json", "episodes")
-    return info
-
-
-def episode_calibration(run_info: dict[str, Any], touches: dict[int, np.ndarray], n_fiducials: Optional[int],
-                        name: str) -> tuple[Optional[tuple[np.ndarray, np.ndarray]], Optional[dict]]:
-    """(R, d) of one episode from its robot-frame fiducial touches {id: (3,) mm}, solved against the
-    run's C0 reference as `rcmact calibrate` solves it, and the record of it; (None, None) for a run
-    trained without calibration. `n_fiducials` None: as the run's training episodes were calibrated."""
-    from rcmact_cli.stages.calibrate import calibrate_points
-
-    if not run_info["calibrated"]:
-        return None, None
-    n_fid = n_fiducials or run_info["fiducials"] or 3
-    fit = calibrate_points(run_info["reference"], touches, n_fid, Path(name))
-    return (fit["R"], fit["d"]), {"R": fit["R"], "d": fit["d"], "fre_rms_mm": fit["fre_rms_mm"],
-                                  "fiducials": n_fid}
-
-
 def _video_writer(path: Path, w: int, h: int, fps: float):
     import cv2
 
@@ -211,8 +161,7 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
         video = None
         if cfg.video:
             h, w = env_cfg.image_height, env_cfg.image_width
-            cfg.out.mkdir(parents=True, exist_ok=True)
-            video = _video_writer(cfg.out / f"trial_{trial:03d}.mp4", w, h, env_cfg.camera_hz)
+            video = _video_writer(run_info["dest"] / f"trial_{trial:03d}.mp4", w, h, env_cfg.camera_hz)
         k = 0
         while env.t - t0 < cfg.time_limit_s:
             if k % every == 0:
@@ -239,9 +188,9 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
         outcome["completion_time_s"] = float(end - t0) if outcome["success"] else None
         name = f"trial_{trial:03d}.h5"
         prov = F.Provenance(format=F.RAW_FORMAT, stage=STAGE,
-                            config={"rollout": cfg, "trial": trial, "seed": seed},
+                            config={"rollout": recorded_config(cfg), "trial": trial, "seed": seed},
                             inputs=[run_info["checkpoint_record"]])
-        rec.write(cfg.out / name, f"trial_{trial:03d}", prov, outcome,
+        rec.write(run_info["dest"] / name, f"trial_{trial:03d}", prov, outcome,
                   extra={"seed": seed, "policy": {"run": str(cfg.run), "method": run_info["config"].get("method"),
                                                   **to_jsonable(cfg.runtime), "runtime": cfg.runtime.label()},
                          "calibration": row.get("calibration")})
@@ -282,46 +231,62 @@ def check_server(cfg: RolloutConfig, run_info: dict[str, Any]) -> None:
 
 
 def run(cfg: RolloutConfig, progress: Optional[ProgressFn] = None) -> RolloutResult:
-    """Run every trial and write rollouts.json."""
+    """Run every trial and write rollouts.json; the folder is built beside --out and published
+    whole. The run must be finished and its checkpoint must load: a checkpoint that cannot be
+    deployed stops here, before any trial is scored."""
+    from rcmact_cli.policy.runtime import Policy
+
     progress = progress_or_default(progress)
     run_info = read_run(cfg.run, cfg.checkpoint)
-    run_info["checkpoint_record"] = F.input_record(run_info["checkpoint"])
+    run_info["checkpoint_record"] = F.input_record(run_info["checkpoint"], run_info["checkpoint_sha256"])
     if cfg.server:
         check_server(cfg, run_info)
-    if (cfg.out / INDEX).exists() and any(cfg.out.glob("trial_*.h5")):
-        old = F.read_json(cfg.out / INDEX, "rollouts index")
-        if old.get("phantom_id") not in (None, run_info["phantom_id"]) and run_info["phantom_id"]:
-            raise InputError("holds rollouts from another phantom; choose another --out", cfg.out)
-    cfg.out.mkdir(parents=True, exist_ok=True)
+    else:
+        Policy.load(run_info["checkpoint"], cfg.runtime)  # refuse what cannot deploy
     res = RolloutResult(out=cfg.out, run=cfg.run, method=run_info["config"].get("method", "?"))
+    with FD.FolderOutput(cfg.out, STAGE, cfg.force) as out:
+        run_info["dest"] = out.path
+        rows = _run_trials(cfg, run_info, progress)
+        res.trials = rows
+        phantom = None
+        for r in rows:
+            if r["file"]:
+                with F.open_h5(out.path / r["file"]) as f:
+                    phantom = F.attr_str(f[F.PHANTOM].attrs.get("phantom_id", "")) or None
+                break
+        config = recorded_config(cfg)
+        identity = {"run": str(cfg.run), "run_manifest": FD.manifest_record(cfg.run),
+                    "checkpoint": run_info["checkpoint_record"], "c0_id": (run_info["c0"] or {}).get("id")}
+        inputs = [identity["run_manifest"], run_info["checkpoint_record"]]
+        F.write_json(out.path / runs.ROLLOUTS_INDEX, {
+            **F.Provenance(runs.ROLLOUTS_FORMAT, STAGE, config, inputs).to_json(), **identity,
+            "method": res.method, "runtime": cfg.runtime.label(), "phantom_id": phantom, "trials": rows})
+        out.publish(config, inputs, **identity)
+    return res
+
+
+def recorded_config(cfg: RolloutConfig) -> dict[str, Any]:
+    """The config rollout files record: without --out, --workers and --force, which cannot change
+    a trial, so the same rollouts written anywhere are the same bytes."""
+    recorded = {k: v for k, v in to_jsonable(cfg).items() if k not in ("out", "workers", "force")}
+    return {**recorded, "drift": cfg.drift_on}  # the rig's default resolved
+
+
+def _run_trials(cfg: RolloutConfig, run_info: dict[str, Any], progress: ProgressFn) -> list[dict]:
     jobs = [(cfg, run_info, i) for i in range(cfg.trials)]
     progress("rollouts", 0, cfg.trials)
+    rows = []
     if cfg.workers == 1:
-        rows = []
         for i, job in enumerate(jobs):
             rows.append(run_trial(*job))
             progress("rollouts", i + 1, cfg.trials)
-    else:
-        import multiprocessing as mp
+        return rows
+    import multiprocessing as mp
 
-        # spawn, not fork: the caller may hold torch's thread pools (rcmact demo trains in this
-        # process first), and a forked child can deadlock on their locks
-        with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as pool:
-            rows = []
-            for i, r in enumerate(pool.map(_worker, jobs)):
-                rows.append(r)
-                progress("rollouts", i + 1, cfg.trials)
-    res.trials = rows
-    phantom = None
-    for r in rows:
-        if r["file"]:
-            with F.open_h5(cfg.out / r["file"]) as f:
-                phantom = F.attr_str(f[F.PHANTOM].attrs.get("phantom_id", "")) or None
-            break
-    F.write_json(cfg.out / INDEX, {
-        F.A_FORMAT: ROLLOUTS_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
-        F.A_RCMACT_VERSION: F.Provenance("", "", {}, []).rcmact_version,
-        F.A_CONFIG: to_jsonable(replace(cfg, out=cfg.out, drift=cfg.drift_on)), "run": str(cfg.run),
-        "method": res.method, "checkpoint": run_info["checkpoint_record"], "runtime": cfg.runtime.label(),
-        "phantom_id": phantom, "trials": rows})
-    return res
+    # spawn, not fork: the caller may hold torch's thread pools (rcmact demo trains in this
+    # process first), and a forked child can deadlock on their locks
+    with ProcessPoolExecutor(cfg.workers, mp_context=mp.get_context("spawn")) as pool:
+        for i, r in enumerate(pool.map(_worker, jobs)):
+            rows.append(r)
+            progress("rollouts", i + 1, cfg.trials)
+    return rows
