@@ -166,11 +166,12 @@ def sync(
     no_resample: bool = typer.Option(False, "--no-resample", help="Pair streams by index as "
                                      "if aligned (the paper's w/o-resample ablation)."),
     slop_ms: Optional[float] = typer.Option(None, "--slop-ms", help=fh(SC, "slop_ms")),
+    index_rate: float = typer.Option(60.0, "--index-rate", help=fh(SC, "index_rate")),
     json_out: bool = JSON_OPT,
 ) -> None:
     """Put all streams of every episode on one clock."""
     cfg = SC(episodes=episodes, out=out, rate=rate, image_size=parse_size(image_size),
-             resample=not no_resample, slop_ms=slop_ms)
+             resample=not no_resample, slop_ms=slop_ms, index_rate=index_rate)
     with progress_bar(not json_out) as bar:
         res = sync_stage.run(cfg, bar)
     if json_out:
@@ -184,7 +185,7 @@ def sync(
                      te["right"]["p95"], te["left-right"]["p95"], so["left_minus_right_ms"],
                      max(st["longest_drop_run"] for st in so["streams"].values())])
     console.print(table(f"synced {len(res.episodes)} episode(s) into {res.out} "
-                        f"({'resampled at %g Hz' % cfg.rate if cfg.resample else 'paired by index'})",
+                        f"({'resampled at %g Hz' % cfg.rate if cfg.resample else 'paired by index, rows at %g Hz' % cfg.index_rate})",
                         ["episode", "rows", "rejected", "source gaps", "left p50 ms",
                          "left p95 ms", "right p95 ms", "L-R p95 ms", "L-R offset ms",
                          "longest drop run"], rows))

@@ -11,6 +11,7 @@ import pytest
 
 from rcmact_cli.core import formats as F
 from rcmact_cli.core import geometry as G
+from rcmact_cli.core.errors import InputError
 from rcmact_cli.io.synthetic import SyntheticSpec, trajectory_c0
 from rcmact_cli.stages import calibrate, ingest, sync
 from tests.conftest import make_raw_dir
@@ -92,6 +93,22 @@ def test_sync_no_resample_pairs_by_index(tmp_path, raw_dir):
         np.testing.assert_array_equal(f["sync/left_frame_index"][()], np.arange(n))
         # Pairing a 60 Hz stream with 30 Hz frames by index drifts: large measured errors.
         assert np.abs(f["sync/left_dt_ns"][()]).max() > 1e9
+    rates = {}
+    for p in F.list_h5(tmp_path / "calibrated"):
+        with F.open_h5(p) as f:
+            assert f.attrs[F.A_RATE_HZ] == 60.0  # the nominal grid, the same in every episode
+            rates[p.stem] = float(f.attrs[F.A_MEASURED_RATE_HZ])
+    assert all(abs(r - 60.0) < 1.5 for r in rates.values()) and len(set(rates.values())) > 1
+    report = json.loads((tmp_path / "synced" / "sync_report.json").read_text())
+    assert {e["episode_id"]: e["measured_rate_hz"] for e in report["episodes"]} == rates
+
+
+def test_sync_no_resample_refuses_a_stream_off_its_nominal_rate(tmp_path, raw_dir):
+    ingest.run(ingest.IngestConfig(inputs=(raw_dir,), out=tmp_path / "ing"))
+    with pytest.raises(InputError, match=r"proprio runs at 59\.\d+ Hz, not near the nominal 30 Hz") as e:
+        sync.run(sync.SyncConfig(episodes=tmp_path / "ing", out=tmp_path / "syn", resample=False,
+                                 index_rate=30.0))
+    assert "proprio/t_ns" in str(e.value) and "ep000.h5" in str(e.value)
 
 
 def test_sync_resizes_frames(tmp_path, raw_dir):

@@ -12,6 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from rcmact_cli.cli import app
+from rcmact_cli.core import formats as F
 from rcmact_cli.stages import calibrate, evaluate, ingest, rollout, simulate, sync, train
 from rcmact_cli.policy.data import grasp_frame
 from rcmact_cli.stages.evaluate import episode_metrics, reached_orange
@@ -215,3 +216,36 @@ def test_binary_gripper_state_has_hysteresis_and_an_armed_release():
                                                           False, False, True]  # the ramp down cannot re-close
     with pytest.raises(ConfigError):
         RuntimeConfig(gripper_close_above=1.2)
+
+
+def test_no_resample_chain_trains_evaluates_and_deploys(tmp_path):
+    """`sync --no-resample` -> calibrate -> train -> evaluate -> rollout, as a user runs it:
+    the index-paired rows are on the nominal 60 Hz grid, the same in every episode."""
+    def rcmact(*args):
+        r = runner.invoke(app, [*map(str, args)])
+        assert r.exit_code == 0, r.output
+        return r
+
+    rcmact("simulate", "demos", "-n", 2, "--seed", 7, "--image-size", "32x24", "--camera-hz", 10,
+           "--out", tmp_path / "raw")
+    rcmact("ingest", tmp_path / "raw", "--out", tmp_path / "ing", "--strict")
+    rcmact("sync", tmp_path / "ing", "--out", tmp_path / "syn", "--no-resample")
+    rcmact("calibrate", tmp_path / "syn", "--out", tmp_path / "cal")
+    measured = []
+    for p in F.list_h5(tmp_path / "cal"):
+        with F.open_h5(p) as f:
+            assert f.attrs[F.A_RATE_HZ] == 60.0 and not f.attrs[F.A_RESAMPLED]
+            measured.append(float(f.attrs[F.A_MEASURED_RATE_HZ]))
+    assert len(set(measured)) == 2  # each episode its own effective rate, one nominal grid
+    rcmact("train", tmp_path / "cal", "--out", tmp_path / "run", "--steps", 2, "--chunk", 6,
+           "--image-size", "32x24", "--dim-model", 32, "--decoder-layers", 1, "--batch-size", 4,
+           "--keypoints", 4, "--val-fraction", 0, "--threads", 1)
+    run_cfg = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert run_cfg["method"] == "RCM-ACT w/o resample" and run_cfg["rate_hz"] == 60.0
+    rcmact("evaluate", tmp_path / "run", "--episodes", tmp_path / "cal", "--all-episodes")
+    rcmact("simulate", "rollout", tmp_path / "run", "--trials", 1, "--time-limit", 1,
+           "--out", tmp_path / "roll")
+    ev = json.loads(rcmact("evaluate", tmp_path / "run", "--rollouts", tmp_path / "roll", "--json").stdout)
+    assert ev["deployment"]["totals"]["n"] == 1
+    index = json.loads((tmp_path / "roll" / "rollouts.json").read_text())
+    assert index["method"] == "RCM-ACT w/o resample"

@@ -267,7 +267,7 @@ def test_camera_matrices_place_the_ring_where_it_is_rendered_and_reach_training(
     sync.run(sync.SyncConfig(episodes=tmp_path / "ing", out=tmp_path / "syn", image_size=(64, 48),
                              resample=False))  # the 10-Hz test cameras
     calibrate.run(calibrate.CalibrateConfig(episodes=tmp_path / "syn", out=tmp_path / "cal"))
-    infos = scan_episodes(F.list_h5(tmp_path / "cal")[:1])  # unresampled: their rates differ
+    infos = scan_episodes(F.list_h5(tmp_path / "cal"))  # unresampled, on one nominal clock
     with F.open_h5(infos[0].path) as f, F.open_h5(res.episodes[0]["path"]) as raw:
         P_raw = raw[f"{F.CAMERA}/left"].attrs[F.A_P]
         P_cal = f[F.image_key("left")].attrs[F.A_P]

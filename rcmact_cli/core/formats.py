@@ -315,6 +315,7 @@ def read_phantom(path: str | Path) -> dict[str, Any]:
 
 # --- synced / calibrated root attributes (added for the policy; the sync stage writes them) ---
 A_RATE_HZ = "rate_hz"  # float: rows per second of the synced grid
+A_MEASURED_RATE_HZ = "measured_rate_hz"  # float: 1 / median row interval as recorded (diagnostic)
 A_RESAMPLED = "resampled"  # bool: rows were resampled onto a uniform grid
 A_CAMERAS = "cameras"  # JSON list of camera names, e.g. '["left", "right"]'
 A_TASK_START = "task_start_index"  # int: first row after the last fiducial touch (default 0)

@@ -8,7 +8,11 @@ value); the action at t is the commanded target in force at t if /command exists
 the state one grid step later.
 
 `resample=False` is the paper's "w/o Resample" ablation: streams are paired by index as if
-they were aligned; the time errors that pairing makes are still measured and reported.
+they were aligned; the time errors that pairing makes are still measured and reported. The
+rows then advance one proprio sample each, and are declared to lie on the proprio stream's
+nominal grid (`index_rate`, 60 Hz): every episode of a set carries the same `rate_hz`, so
+training, offline evaluation and deployment read the chunk on one clock, and the rate each
+episode actually ran at is kept beside it as `measured_rate_hz`.
 
 Frames are decoded, resized and written in blocks, so memory is bounded by the block size.
 """
@@ -34,6 +38,7 @@ from rcmact_cli.stages.ingest import PHANTOM_FILE
 
 STAGE = "sync"
 REPORT = "sync_report.json"
+INDEX_RATE_TOLERANCE = 0.05  # measured proprio rate vs index_rate: beyond this it is another rig
 BLOCK_BYTES = 64 << 20  # frame bytes per write block, per camera
 GRIP = 4  # index of the gripper in q
 THETA = 3
@@ -49,10 +54,15 @@ class SyncConfig:
                                     "(the paper's w/o-resample ablation).")
     slop_ms: Optional[float] = doc(None, help="Largest frame-to-grid time error kept, in ms "
                                               "(default: 0.75 of a grid step).")
+    index_rate: float = doc(60.0, help="With resample=False: the proprio stream's nominal rate in Hz, "
+                                       "the rate_hz the index-paired rows are declared on (the "
+                                       "rig's 60 Hz ROS rate, paper Sec. IV).")
 
     def __post_init__(self):
         if not (0 < self.rate <= 1000):
             raise ConfigError("rate", self.rate, "rate must be in (0, 1000] Hz")
+        if not (0 < self.index_rate <= 1000):
+            raise ConfigError("index_rate", self.index_rate, "rate must be in (0, 1000] Hz")
         if self.slop_ms is not None and self.slop_ms <= 0:
             raise ConfigError("slop_ms", self.slop_ms, "slop must be positive")
 
@@ -252,14 +262,20 @@ def sync_episode(src_path: Path, dst_path: Path, cfg: SyncConfig, config_json: d
     digest = F.sha256_async(src_path)
     with F.open_h5(src_path, [F.EPISODE_FORMAT]) as f:
         plan = plan_resampled(f, cfg, src_path) if cfg.resample else plan_by_index(f, src_path)
+        measured_hz = float(1e9 / np.median(np.diff(plan.t)))
+        rate_hz = float(cfg.rate) if cfg.resample else float(cfg.index_rate)
+        if not cfg.resample and abs(measured_hz / rate_hz - 1) > INDEX_RATE_TOLERANCE:
+            raise InputError(f"proprio runs at {measured_hz:.2f} Hz, not near the nominal {rate_hz:g} Hz "
+                             "the index-paired rows are declared on; give --index-rate", src_path,
+                             f"{F.PROPRIO}/{F.T_NS}")
         fid_t = f[F.FID_T][()]
         task_start = int(np.searchsorted(plan.t, fid_t.max(), side="left"))
         n = len(plan.t)
         with F.create_h5(dst_path) as g:
             F.copy_attrs(f.attrs, g.attrs, (F.A_EPISODE_ID, F.A_LENGTH_UNIT, F.A_MOTION_SCALE,
                                             F.A_SOURCE))
-            g.attrs[F.A_RATE_HZ] = float(cfg.rate) if cfg.resample else float(
-                1e9 / np.median(np.diff(plan.t)))
+            g.attrs[F.A_RATE_HZ] = rate_hz
+            g.attrs[F.A_MEASURED_RATE_HZ] = measured_hz
             g.attrs[F.A_RESAMPLED] = bool(cfg.resample)
             g.attrs[F.A_CAMERAS] = json.dumps(list(F.CAMERAS))
             g.attrs[F.A_TASK_START] = min(task_start, n - 1)
@@ -286,7 +302,8 @@ def sync_episode(src_path: Path, dst_path: Path, cfg: SyncConfig, config_json: d
                     f.copy(f[grp], g, name=grp)
             report = {
                 "episode_id": F.attr_str(f.attrs[F.A_EPISODE_ID]), "file": dst_path.name,
-                "rows": n, "grid_rows": plan.grid_rows, "rejected_rows": plan.rejected,
+                "rows": n, "grid_rows": plan.grid_rows, "rate_hz": rate_hz,
+                "measured_rate_hz": measured_hz, "rejected_rows": plan.rejected,
                 "source_frame_gaps": {c: stream_stats(f[F.camera_key(c, F.T_NS)][()]).gaps
                                       for c in F.CAMERAS},
                 "time_error_ms": {k: percentiles_ms(v) for k, v in plan.errors.items()},
@@ -312,6 +329,8 @@ def run(cfg: SyncConfig, progress: Optional[ProgressFn] = None) -> SyncResult:
             pass
     config_json = {"rate": cfg.rate, "image_size": cfg.image_size, "resample": cfg.resample,
                    "slop_ms": cfg.slop_ns / 1e6}
+    if not cfg.resample:
+        config_json["index_rate"] = cfg.index_rate
     result = SyncResult(out=cfg.out)
     for i, p in enumerate(files):
         result.episodes.append(sync_episode(p, cfg.out / p.name, cfg, config_json, progress,
