@@ -134,3 +134,19 @@ def test_markdown_pools_cells_and_states_separation(tmp_path):
     assert "ACT vs RCM-ACT: the 95 % intervals separate" in md
     close = [make_record(tmp_path, "a", row="A", success=10), make_record(tmp_path, "b", row="B", success=12)]
     assert "A vs B: the 95 % intervals overlap" in R.records_to_markdown(close)
+
+
+def test_calibration_metrics_from_a_real_calibration(tmp_path, raw_dir):
+    from rcmact_cli.stages import calibrate, ingest, sync
+
+    ingest.run(ingest.IngestConfig(inputs=(raw_dir,), out=tmp_path / "ing"))
+    sync.run(sync.SyncConfig(episodes=tmp_path / "ing", out=tmp_path / "syn"))
+    res = calibrate.run(calibrate.CalibrateConfig(episodes=tmp_path / "syn", out=tmp_path / "cal"))
+    rec = R.build_record("table2", "f3--s0", "3 fiducials", {"fiducials": 3}, "default", [],
+                         calibration=tmp_path / "cal" / "calibration.json")
+    cal = rec.metrics["calibration"]
+    assert cal["n_episodes"] == 3 and cal["fiducials"] == 3
+    offsets = [e["offset_mm"] for e in res.episodes]
+    assert cal["offset_mm"]["median"] == pytest.approx(np.median(offsets))
+    loo = [x for e in res.episodes for x in e["loo_mm"]]
+    assert cal["loo_mm"]["n"] == len(loo) == 9 and cal["loo_mm"]["p95"] == pytest.approx(np.percentile(loo, 95))

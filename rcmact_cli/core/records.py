@@ -35,6 +35,7 @@ STAGE = "record"
 OFFLINE_FORMAT = "rcmact-eval-offline"  # rcmact evaluate --episodes
 DEPLOYMENT_FORMAT = "rcmact-eval-deployment"  # rcmact evaluate --rollouts
 FAILURES_FORMAT = "rcmact-failures"  # rcmact failure-classify
+CALIBRATION_FORMAT = "rcmact-calibration"  # rcmact calibrate (DIR/calibration.json)
 COUNTS = ("grasp", "reach", "success")  # deployment totals that get a Wilson interval
 MISREACH = "lateral_misreach"  # failure-classify's mis-reach label
 REQUIRED = ("experiment", "cell", "row", "config", "config_hash", "code_version", "rig", "metrics",
@@ -168,11 +169,30 @@ def failure_metrics(failures: dict[str, Any]) -> dict[str, Any]:
             "misreach_drift_mm": drift}
 
 
+def _spread(values: Sequence[float]) -> dict[str, Any]:
+    v = np.asarray(values, float)
+    if len(v) == 0:
+        return {"median": None, "p95": None, "n": 0}
+    return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95)), "n": int(len(v))}
+
+
+def calibration_metrics(calibration: dict[str, Any]) -> dict[str, Any]:
+    """The training data's realignment (paper Fig. 3, Table II): episode-start offsets, the fit
+    residual (FRE) and the leave-one-out residual of every held-out fiducial, median and p95."""
+    eps = calibration["episodes"]
+    return {"n_episodes": len(eps), "fiducials": calibration[F.A_CONFIG]["fiducials"],
+            "offset_mm": _spread([e["offset_mm"] for e in eps]),
+            "offset_deg": _spread([e["offset_deg"] for e in eps]),
+            "fre_rms_mm": _spread([e["fre_rms_mm"] for e in eps]),
+            "loo_mm": _spread([x for e in eps for x in e["loo_mm"]])}
+
+
 def build_record(experiment: str, cell: str, row: str, config: dict[str, Any], rig: str,
                  commands: Sequence[str], offline: Optional[Path] = None,
-                 deployment: Optional[Path] = None, failures: Optional[Path] = None) -> Record:
+                 deployment: Optional[Path] = None, failures: Optional[Path] = None,
+                 calibration: Optional[Path] = None) -> Record:
     """The record of one cell from its evaluation files (any of them may be absent, not all)."""
-    if offline is None and deployment is None and failures is None:
+    if offline is None and deployment is None and failures is None and calibration is None:
         raise InputError("a record needs at least one evaluation file", field="offline")
     h = config_hash(config)
     rng = np.random.default_rng(int(h[:16], 16))
@@ -180,7 +200,8 @@ def build_record(experiment: str, cell: str, row: str, config: dict[str, Any], r
     inputs = []
     for key, path, fmt, fn in (("offline", offline, OFFLINE_FORMAT, lambda d: offline_metrics(d, rng)),
                                ("deployment", deployment, DEPLOYMENT_FORMAT, deployment_metrics),
-                               ("failures", failures, FAILURES_FORMAT, failure_metrics)):
+                               ("failures", failures, FAILURES_FORMAT, failure_metrics),
+                               ("calibration", calibration, CALIBRATION_FORMAT, calibration_metrics)):
         if path is None:
             continue
         path = Path(path)

@@ -1,0 +1,99 @@
+"""workflow/Snakefile: the smoke grid end to end with real Snakemake, and the paper grid's DAG."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from rcmact_cli.core import records as R
+
+ROOT = Path(__file__).resolve().parents[1]
+SNAKEFILE = ROOT / "workflow" / "Snakefile"
+BIN = Path(sys.executable).parent
+
+
+def snakemake(workdir: Path, config: str, *args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}", "MUJOCO_GL": "egl"}
+    return subprocess.run([str(BIN / "snakemake"), "-s", str(SNAKEFILE), "--configfile",
+                           str(ROOT / "workflow" / "config" / config), "--directory", str(workdir), *args],
+                          capture_output=True, text=True, env=env, timeout=1200)
+
+
+def expected_cells(config: dict) -> set[str]:
+    cells = set()
+    for exp, e in config["experiments"].items():
+        for row, r in e["rows"].items():
+            if r.get("pending"):
+                continue
+            for seed in config["seeds"]:
+                if not r.get("runtimes"):
+                    cells.add(f"{exp}/{row}--s{seed}")
+                for rt in r.get("runtimes", []):
+                    cells |= {f"{exp}/{row}--s{seed}--{rt}--scenes{s}" for s in config["scene_sets"]}
+    return cells
+
+
+@pytest.mark.slow
+def test_smoke_grid_writes_every_record_and_a_rerun_recomputes_nothing(tmp_path):
+    res = snakemake(tmp_path, "smoke.yaml", "--cores", "2")
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "table1/encoder" in res.stderr  # the pending row is named, not run
+    config = yaml.safe_load((ROOT / "workflow" / "config" / "smoke.yaml").read_text())
+    records = R.read_records(tmp_path / "results")
+    assert {f"{r.experiment}/{r.cell}" for r in records} == expected_cells(config)
+    by_cell = {f"{r.experiment}/{r.cell}": r for r in records}
+    wo = by_cell["table1/wo-resample--s0--paper--scenes1000"]
+    assert wo.row == "RCM-ACT w/o Resample" and wo.config["episodes"] == {"sync": "index", "fiducials": 3}
+    assert any("sync work/data/ingested --out work/data/synced-index --no-resample" in c for c in wo.commands)
+    for r in records:
+        assert r.rig == "default" and r.code_version and len(r.config_hash) == 64
+        assert r.metrics["offline"]["n_episodes"] == 1  # the one held-out demonstration
+        if r.config["runtime"] is not None:
+            d = r.metrics["deployment"]
+            assert d["n"] == config["trials"] and d["success"]["ci95"] is not None
+            assert sum(r.metrics["failures"]["counts"].values()) == config["trials"]
+    assert by_cell["table1/act--s0--paper--scenes1000"].config["episodes"] == {"sync": "resample"}
+    assert "calibration" not in by_cell["table1/act--s0--paper--scenes1000"].metrics
+    assert by_cell["table2/f1--s0--paper--scenes1000"].metrics["calibration"]["fiducials"] == 1
+    assert "| **RCM-ACT** | pooled (1 cells) | rcmact |" in R.records_to_markdown(records)
+    stamps = {p: p.stat().st_mtime_ns for p in (tmp_path / "results").rglob("*.json")}
+    again = snakemake(tmp_path, "smoke.yaml", "--cores", "2")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "Nothing to be done" in again.stdout + again.stderr
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "results").rglob("*.json")} == stamps
+
+
+def test_paper_grid_plans_every_cell(tmp_path):
+    """A dry run of the paper grid: the DAG up to model selection, with the protocol's counts."""
+    config = yaml.safe_load((ROOT / "workflow" / "config" / "paper.yaml").read_text())
+    assert len(config["seeds"]) >= 3 and len(config["scene_sets"]) >= 3
+    res = snakemake(tmp_path, "paper.yaml", "--cores", "2", "--dry-run", "--quiet", "rules")
+    assert res.returncode == 0, res.stderr[-3000:]
+    counts = {}
+    for line in res.stdout.splitlines():
+        parts = line.split()
+        if len(parts) == 2 and parts[1].isdigit():
+            counts[parts[0]] = int(parts[1])
+    used = {r["training"] for e in config["experiments"].values() for r in e["rows"].values()
+            if not r.get("pending")}
+    assert counts["train"] == len(used) * len(config["seeds"]) * config["folds"]
+    assert counts["select"] == len(used) * len(config["seeds"])
+    calibrated = {(e["sync"], e["fiducials"]) for e in (config["episodes"][config["trainings"][t]["episodes"]]
+                                                     for t in used) if e.get("fiducials")}
+    assert counts["calibrate"] == len(calibrated)
+    pending = {row for e in config["experiments"].values() for row, r in e["rows"].items() if r.get("pending")}
+    assert {"encoder", "relative-frame"} <= pending
+
+
+def test_a_grid_naming_a_missing_training_is_refused(tmp_path):
+    config = yaml.safe_load((ROOT / "workflow" / "config" / "smoke.yaml").read_text())
+    config["experiments"]["table1"]["rows"]["act"]["training"] = "act-typo"
+    (tmp_path / "bad.yaml").write_text(yaml.safe_dump(config))
+    res = snakemake(tmp_path, str(tmp_path / "bad.yaml"), "--cores", "1", "--dry-run")
+    assert res.returncode != 0
+    assert "experiments.table1.rows.act.training: no training 'act-typo'" in res.stdout + res.stderr

@@ -1,0 +1,93 @@
+# The paper's experimental section (Sec. IV) as a grid for workflow/Snakefile:
+#   Table I    ACT, RCM-ACT w/o Resample, RCM-ACT (+ the encoder variant, pending)
+#   Table II   1, 2, 3 fiducials for the realignment of training data and deployment
+#   Table III  the action buffer (m, N)
+#   Fig. 6     the chunk sweep, 30 .. 150 (offline metrics)
+#   and a row the paper does not have: a fully relative action frame (pending).
+# Every Table I row is trained at three seeds and deployed on three scene sets of 20 trials,
+# under both runtimes: the paper's (m = 0.8, N = 3, exponential weights, continuous gripper)
+# and rcmact's (binary gripper with early close and armed release, ACT weights over N = 15).
+# Every cell is cached as files, so the grid can be run a part at a time: `--config only=table1`
+# runs Table I alone, and later sittings add the rest (docs/reproduce.md).
+rig: default                 # the simulator's rig profile, named in every record
+threads: 1                   # torch threads of one training (two trainings share 2 cores)
+workers: 2                   # simulator processes of `simulate demos` and each rollout
+demos:                       # 30 scripted-expert demonstrations with DART noise (docs/results.md)
+  episodes: 30
+  seed: 0
+  args: [--dart-noise, "0.3"]
+sync_args: []
+folds: 5                     # trained on each of the five splits; the lowest held-out grasp
+split_seed: 0                # deviation is deployed (paper Sec. IV-A, `rcmact select`)
+trials: 20
+seeds: [0, 1, 2]             # training seeds
+scene_sets: [1000, 2000, 3000]   # rollout --seed: three sets of 20 scenes
+# The recipe (docs/results.md): 3,500 steps, relative-xy targets, shared image shift read as a
+# move of the scene at 0.126 mm per px; chunk 90 (the cpu preset's).
+train_args: [--steps, "3500", --chunk, "90", --action-mode, relative-xy, --image-shift, "3",
+             --shift-scene, "0.126"]
+rollout_args: []
+
+episodes:                    # named episode sets: how they were synced, how many fiducials realign them
+  synced: {sync: resample}                    # ACT: synced, not calibrated (robot frame)
+  calibrated: {sync: resample, fiducials: 3}
+  calibrated-index: {sync: index, fiducials: 3}   # sync --no-resample
+  calibrated-f1: {sync: resample, fiducials: 1}
+  calibrated-f2: {sync: resample, fiducials: 2}
+
+trainings:                   # name -> episode set and options added to train_args
+  act: {episodes: synced}
+  rcm-act: {episodes: calibrated}
+  rcm-act-index: {episodes: calibrated-index}
+  rcm-act-f1: {episodes: calibrated-f1}
+  rcm-act-f2: {episodes: calibrated-f2}
+  rcm-act-chunk30: {episodes: calibrated, args: [--chunk, "30"]}
+  rcm-act-chunk60: {episodes: calibrated, args: [--chunk, "60"]}
+  rcm-act-chunk120: {episodes: calibrated, args: [--chunk, "120"]}
+  rcm-act-chunk150: {episodes: calibrated, args: [--chunk, "150"]}
+
+replays:                     # offline replay settings of `rcmact evaluate` (the buffer as deployed)
+  paper: []                  # m = 0.8, N = 3, exponential weights, 5 Hz queries
+  m0.6-n3: [--buffer-m, "0.6", --buffer-n, "3"]
+  m0.9-n3: [--buffer-m, "0.9", --buffer-n, "3"]
+  m0.8-n5: [--buffer-m, "0.8", --buffer-n, "5"]
+
+runtimes:                    # deployment settings of `rcmact simulate rollout`
+  paper: []                  # the paper's: m = 0.8, N = 3, exponential weights, continuous gripper
+  rcmact: [--gripper, binary, --close-above, "0.15", --open-below, "0.5", --weighting, act, --buffer-n, "15"]
+  m0.6-n3: [--buffer-m, "0.6", --buffer-n, "3"]
+  m0.9-n3: [--buffer-m, "0.9", --buffer-n, "3"]
+  m0.8-n5: [--buffer-m, "0.8", --buffer-n, "5"]
+
+experiments:
+  table1:                    # Table I: grasp, reach, full task /20, completion, MSE, grasp deviation, latency
+    rows:
+      act: {label: ACT, training: act, runtimes: [paper, rcmact]}
+      wo-resample: {label: RCM-ACT w/o Resample, training: rcm-act-index, runtimes: [paper, rcmact]}
+      rcm-act: {label: RCM-ACT, training: rcm-act, runtimes: [paper, rcmact]}
+      encoder:
+        label: RCM-ACT w. Encoder
+        pending: "the latent sampled at inference (z ~ N(0, I) instead of z = 0) has no option in the policy runtime yet"
+      relative-frame:
+        label: ACT, fully relative action frame
+        training: act        # on synced, uncalibrated episodes, next to ACT and RCM-ACT
+        runtimes: [paper, rcmact]
+        pending: "needs an action mode with x, y, z and theta relative to the current tool pose in the tool/camera frame and a frame-free state input (Kim et al. 2024); not in the policy yet"
+  table2:                    # Table II: residuals (calibration), grasp deviation, success
+    rows:
+      f1: {label: 1 fiducial, training: rcm-act-f1, runtimes: [paper]}
+      f2: {label: 2 fiducials, training: rcm-act-f2, runtimes: [paper]}
+      f3: {label: 3 fiducials, training: rcm-act, runtimes: [paper]}
+  table3:                    # Table III: the buffer (m, N): grasp deviation, latency (offline, same buffer), success
+    rows:
+      m0.6-n3: {label: "m = 0.6, N = 3", training: rcm-act, replay: m0.6-n3, runtimes: [m0.6-n3]}
+      m0.8-n3: {label: "m = 0.8, N = 3", training: rcm-act, replay: paper, runtimes: [paper]}
+      m0.9-n3: {label: "m = 0.9, N = 3", training: rcm-act, replay: m0.9-n3, runtimes: [m0.9-n3]}
+      m0.8-n5: {label: "m = 0.8, N = 5", training: rcm-act, replay: m0.8-n5, runtimes: [m0.8-n5]}
+  chunk:                     # Fig. 6: MSE, grasp deviation, latency against chunk (offline)
+    rows:
+      c30: {label: chunk 30, training: rcm-act-chunk30}
+      c60: {label: chunk 60, training: rcm-act-chunk60}
+      c90: {label: chunk 90, training: rcm-act}
+      c120: {label: chunk 120, training: rcm-act-chunk120}
+      c150: {label: chunk 150, training: rcm-act-chunk150}
