@@ -37,6 +37,7 @@ DEPLOYMENT_FORMAT = "rcmact-eval-deployment"  # rcmact evaluate --rollouts
 FAILURES_FORMAT = "rcmact-failures"  # rcmact failure-classify
 CALIBRATION_FORMAT = "rcmact-calibration"  # rcmact calibrate (DIR/calibration.json)
 COUNTS = ("grasp", "reach", "success")  # deployment totals that get a Wilson interval
+GRASP_DEVIATIONS = ("grasp_deviation_mm", "grasp_deviation_xy_mm", "grasp_deviation_z_mm")
 MISREACH = "lateral_misreach"  # failure-classify's mis-reach label
 REQUIRED = ("experiment", "cell", "row", "config", "config_hash", "code_version", "rig", "metrics",
             "commands", F.A_INPUTS)
@@ -236,6 +237,18 @@ def _mean(m: Optional[dict], digits: int = 3) -> str:
     return f"{m['mean']:.{digits}f}" + (f" [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]" if ci else "")
 
 
+def _completion(d: dict) -> str:
+    c = d.get("completion_time_s") or {}
+    if c.get("median") is None:
+        return "–"
+    return f"{c['median']:.1f} ({c['q1']:.1f}–{c['q3']:.1f})"
+
+
+def _residual(r: Record) -> str:
+    loo = r.metrics.get("calibration", {}).get("loo_mm") or {}
+    return "–" if loo.get("median") is None else f"{loo['median']:.3f} / {loo['p95']:.3f}"
+
+
 def _runtime(r: Record) -> str:
     return str(r.config.get("runtime") or "offline")
 
@@ -248,9 +261,11 @@ def records_to_markdown(records: Sequence[Record]) -> str:
     by_exp: dict[str, list[Record]] = {}
     for r in records:
         by_exp.setdefault(r.experiment, []).append(r)
-    cols = ["row", "cell", "runtime", "grasp", "reach", "full task", "MSE", "grasp dev mm",
-            "latency frames"]
     for exp, recs in sorted(by_exp.items()):
+        cal = any("calibration" in r.metrics for r in recs)
+        cols = ["row", "cell", "runtime", "grasp", "reach", "full task", "completion s median (IQR)",
+                "MSE", "grasp dev mm", "xy mm", "z mm", "latency frames"] + (
+                    ["LOO residual mm median / p95"] if cal else [])
         out += [f"### {exp}", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
         groups: dict[tuple[str, str], list[Record]] = {}
         for r in recs:
@@ -259,13 +274,14 @@ def records_to_markdown(records: Sequence[Record]) -> str:
         for (row, rt), members in groups.items():
             for r in sorted(members, key=lambda r: r.cell):
                 d, o = r.metrics.get("deployment", {}), r.metrics.get("offline", {})
-                out.append("| " + " | ".join([row, r.cell, rt, *(_count(d.get(k)) for k in COUNTS),
-                                              _mean(o.get("mse"), 4), _mean(o.get("grasp_deviation_mm")),
-                                              _mean(o.get("grasping_latency_frames"), 1)]) + " |")
+                line = [row, r.cell, rt, *(_count(d.get(k)) for k in COUNTS), _completion(d),
+                        _mean(o.get("mse"), 4), *(_mean(o.get(k)) for k in GRASP_DEVIATIONS),
+                        _mean(o.get("grasping_latency_frames"), 1)] + ([_residual(r)] if cal else [])
+                out.append("| " + " | ".join(line) + " |")
             if any("deployment" in r.metrics for r in members):
                 pooled[(row, rt)] = p = pool(members)
-                out.append("| " + " | ".join([f"**{row}**", f"pooled ({len(members)} cells)", rt,
-                                              *(_count(p[k]) for k in COUNTS), "", "", ""]) + " |")
+                line = [f"**{row}**", f"pooled ({len(members)} cells)", rt, *(_count(p[k]) for k in COUNTS)]
+                out.append("| " + " | ".join(line + [""] * (len(cols) - len(line))) + " |")
         keys = sorted(pooled)
         pairs = [(a, b) for i, a in enumerate(keys) for b in keys[i + 1:] if a[1] == b[1]]
         if pairs:
