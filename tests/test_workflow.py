@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -97,3 +98,29 @@ def test_a_grid_naming_a_missing_training_is_refused(tmp_path):
     res = snakemake(tmp_path, str(tmp_path / "bad.yaml"), "--cores", "1", "--dry-run")
     assert res.returncode != 0
     assert "experiments.table1.rows.act.training: no training 'act-typo'" in res.stdout + res.stderr
+
+
+@pytest.mark.slow
+def test_five_fold_selection_deploys_the_selected_fold(tmp_path):
+    """The paper's protocol on a tiny grid: five folds trained, `select` (a Snakemake checkpoint)
+    picks one, and the record's rollout and offline numbers are that fold's."""
+    config = yaml.safe_load((ROOT / "workflow" / "config" / "smoke.yaml").read_text())
+    config["demos"]["episodes"] = 5
+    config["folds"] = 5
+    config["experiments"] = {"table1": {"rows": {"rcm-act": {"label": "RCM-ACT", "training": "rcm-act",
+                                                             "runtimes": ["paper"]}}}}
+    (tmp_path / "five.yaml").write_text(yaml.safe_dump(config))
+    res = snakemake(tmp_path, str(tmp_path / "five.yaml"), "--cores", "2")
+    assert res.returncode == 0, res.stderr[-3000:]
+    sel = json.loads((tmp_path / "work/evals/rcm-act/s0/select.json").read_text())
+    assert len(sel["candidates"]) == 5
+    fold = sel["candidates"][0]["fold"]
+    (rec,) = R.read_records(tmp_path / "results")
+    assert any(f"--split {fold}/5" in c for c in rec.commands)
+    assert sum("rcmact train" in c for c in rec.commands) == 5
+    rollout = next(c for c in rec.commands if "simulate rollout" in c)
+    assert f"work/runs/rcm-act/s0/fold{fold} " in rollout
+    offline = next(i for i in rec.inputs if i["path"].endswith("offline.json"))
+    assert f"/fold{fold}/paper/" in offline["path"]
+    index = json.loads((tmp_path / "work/rollouts/rcm-act/s0/paper-scenes1000/rollouts.json").read_text())
+    assert index["run"] == f"work/runs/rcm-act/s0/fold{fold}"
