@@ -250,3 +250,22 @@ def test_golden_loss_curve_of_a_fixed_seed_run(eps, tmp_path):
     losses = [r["loss"] for r in rows if "loss" in r]
     np.testing.assert_allclose(losses, [3.40589, 2.835395, 2.84492, 2.804477, 3.432353, 2.756184, 2.674397,
                                         2.577662, 2.589258, 2.560969], rtol=1e-4)
+
+
+def test_index_paired_episodes_train_and_replay_on_the_nominal_clock(tmp_path):
+    """`sync --no-resample` on synthetic recordings (each episode's proprio at its own measured
+    rate) -> calibrate -> train -> offline replay: one clock, the nominal 60 Hz."""
+    from conftest import make_raw_dir
+    from rcmact_cli.stages import calibrate, evaluate, ingest, sync
+
+    raw = make_raw_dir(tmp_path, n=3)
+    ingest.run(ingest.IngestConfig(inputs=(raw,), out=tmp_path / "ing"))
+    sync.run(sync.SyncConfig(episodes=tmp_path / "ing", out=tmp_path / "syn", resample=False,
+                             image_size=(32, 24)))
+    calibrate.run(calibrate.CalibrateConfig(episodes=tmp_path / "syn", out=tmp_path / "cal"))
+    res = T.run(cfg(tmp_path / "cal", tmp_path / "run", steps=2, val_fraction=0.5))
+    assert res.method == "RCM-ACT w/o resample"
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["rate_hz"] == 60.0
+    assert Policy.load(tmp_path / "run" / "checkpoints" / "last.pt").rate_hz == 60.0
+    ev = evaluate.run(evaluate.EvaluateConfig(run=tmp_path / "run", episodes=tmp_path / "cal"))
+    assert ev.offline["episodes"] and all(e["frames"] > 0 for e in ev.offline["episodes"])
