@@ -237,9 +237,10 @@ def test_no_resample_chain_trains_evaluates_and_deploys(tmp_path):
             assert f.attrs[F.A_RATE_HZ] == 60.0 and not f.attrs[F.A_RESAMPLED]
             measured.append(float(f.attrs[F.A_MEASURED_RATE_HZ]))
     assert len(set(measured)) == 2  # each episode its own effective rate, one nominal grid
+    (tmp_path / "tiny.toml").write_text("val_fraction = 0\n[policy]\nimage_width = 32\nimage_height = 24\n"
+                                        "dim_model = 32\nn_decoder_layers = 1\nbatch_size = 4\nkeypoints = 4\n")
     rcmact("train", tmp_path / "cal", "--out", tmp_path / "run", "--steps", 2, "--chunk", 6,
-           "--image-size", "32x24", "--dim-model", 32, "--decoder-layers", 1, "--batch-size", 4,
-           "--keypoints", 4, "--val-fraction", 0, "--threads", 1)
+           "--config", tmp_path / "tiny.toml", "--threads", 1)
     run_cfg = json.loads((tmp_path / "run" / "config.json").read_text())
     assert run_cfg["method"] == "RCM-ACT w/o resample" and run_cfg["rate_hz"] == 60.0
     rcmact("evaluate", tmp_path / "run", "--episodes", tmp_path / "cal", "--all-episodes")

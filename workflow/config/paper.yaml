@@ -22,10 +22,8 @@ split_seed: 0                # deviation is deployed (paper Sec. IV-A, `rcmact s
 trials: 20
 seeds: [0, 1, 2]             # training seeds
 scene_sets: [1000, 2000, 3000]   # rollout --seed: three sets of 20 scenes
-# The recipe (docs/results.md): 3,500 steps, relative-xy targets, shared image shift read as a
-# move of the scene at 0.126 mm per px; chunk 90 (the cpu preset's).
-train_args: [--steps, "3500", --chunk, "90", --action-mode, relative-xy, --image-shift, "3",
-             --shift-scene, "0.126"]
+# Training: the recipe, `rcmact train`'s default (docs/policy.md); a training adds its own
+# options (`args`) or a TOML file (`config`, relative to workflow/config/).
 rollout_args: []
 
 episodes:                    # named episode sets: how they were synced, how many fiducials realign them
@@ -35,7 +33,7 @@ episodes:                    # named episode sets: how they were synced, how man
   calibrated-f1: {sync: resample, fiducials: 1}
   calibrated-f2: {sync: resample, fiducials: 2}
 
-trainings:                   # name -> episode set and options added to train_args
+trainings:                   # name -> episode set, and options (`args`) or a TOML file (`config`)
   act: {episodes: synced}
   rcm-act: {episodes: calibrated}
   rcm-act-index: {episodes: calibrated-index}
@@ -52,12 +50,12 @@ replays:                     # offline replay settings of `rcmact evaluate` (the
   m0.9-n3: [--buffer-m, "0.9", --buffer-n, "3"]
   m0.8-n5: [--buffer-m, "0.8", --buffer-n, "5"]
 
-runtimes:                    # deployment settings of `rcmact simulate rollout`
-  paper: []                  # the paper's: m = 0.8, N = 3, exponential weights, continuous gripper
-  rcmact: [--gripper, binary, --close-above, "0.15", --open-below, "0.5", --weighting, act, --buffer-n, "15"]
-  m0.6-n3: [--buffer-m, "0.6", --buffer-n, "3"]
-  m0.9-n3: [--buffer-m, "0.9", --buffer-n, "3"]
-  m0.8-n5: [--buffer-m, "0.8", --buffer-n, "5"]
+runtimes:                    # deployment settings of `rcmact simulate rollout`: a preset or a file
+  paper: {args: [--runtime, paper]}     # m = 0.8, N = 3, exponential weights, continuous gripper
+  rcmact: {args: [--runtime, rcmact]}   # binary gripper (early close, armed release), ACT weights, N = 15
+  m0.6-n3: {config: runtime/m0.6-n3.toml}
+  m0.9-n3: {config: runtime/m0.9-n3.toml}
+  m0.8-n5: {config: runtime/m0.8-n5.toml}
 
 experiments:
   table1:                    # Table I: grasp, reach, full task /20, completion, MSE, grasp deviation, latency

@@ -13,9 +13,8 @@ folds: 1                             # 2 demos cannot be split five ways: one ru
 trials: 2
 seeds: [0]
 scene_sets: [1000]
-train_args: [--steps, "2", --chunk, "6", --image-size, 32x24, --dim-model, "32", --decoder-layers, "1",
-             --batch-size, "4", --keypoints, "4"]
-rollout_args: [--time-limit, "1", --image-size, 32x24]
+train_config: smoke/train.toml       # a tiny model, two steps (relative to workflow/config/)
+rollout_args: [--time-limit, "1"]
 
 episodes:
   synced: {sync: resample}
@@ -36,9 +35,9 @@ replays:
   m0.6-n3: [--buffer-m, "0.6", --buffer-n, "3"]
 
 runtimes:
-  paper: []
-  rcmact: [--gripper, binary, --close-above, "0.15", --open-below, "0.5", --weighting, act, --buffer-n, "15"]
-  m0.6-n3: [--buffer-m, "0.6", --buffer-n, "3"]
+  paper: {args: [--runtime, paper]}
+  rcmact: {args: [--runtime, rcmact]}
+  m0.6-n3: {config: runtime/m0.6-n3.toml}
 
 experiments:
   table1:
