@@ -1,5 +1,6 @@
 # The paper's experimental section (Sec. IV) as a grid for workflow/Snakefile:
-#   Table I    ACT, RCM-ACT w/o Resample, RCM-ACT (+ the encoder variant, pending)
+#   Table I    ACT (recipe targets, and the paper's absolute ones), RCM-ACT w/o Resample, RCM-ACT
+#              (+ the encoder variant, pending)
 #   Table II   1, 2, 3 fiducials for the realignment of training data and deployment
 #   Table III  the action buffer (m, N)
 #   Fig. 6     the chunk sweep, 30 .. 150 (offline metrics)
@@ -35,6 +36,7 @@ episodes:                    # named episode sets: how they were synced, how man
 
 trainings:                   # name -> episode set, and options (`args`) or a TOML file (`config`)
   act: {episodes: synced}
+  act-absolute: {episodes: synced, config: train/absolute.toml}
   rcm-act: {episodes: calibrated}
   rcm-act-index: {episodes: calibrated-index}
   rcm-act-f1: {episodes: calibrated-f1}
@@ -61,6 +63,7 @@ experiments:
   table1:                    # Table I: grasp, reach, full task /20, completion, MSE, grasp deviation, latency
     rows:
       act: {label: ACT, training: act, runtimes: [paper, rcmact]}
+      act-absolute: {label: "ACT, absolute targets (the paper's ACT)", training: act-absolute, runtimes: [paper, rcmact]}
       wo-resample: {label: RCM-ACT w/o Resample, training: rcm-act-index, runtimes: [paper, rcmact]}
       rcm-act: {label: RCM-ACT, training: rcm-act, runtimes: [paper, rcmact]}
       encoder:
