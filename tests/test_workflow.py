@@ -51,8 +51,9 @@ def test_smoke_grid_writes_every_record_and_a_rerun_recomputes_nothing(tmp_path)
     wo = by_cell["table1/wo-resample--s0--paper--scenes1000"]
     assert wo.row == "RCM-ACT w/o Resample" and wo.config["episodes"] == {"sync": "index", "fiducials": 3}
     assert any("sync work/data/ingested --out work/data/synced-index --no-resample" in c for c in wo.commands)
+    assert sum("--rig paper" in c for c in wo.commands) == 2  # the demos and the rollout
     for r in records:
-        assert r.rig == "default" and r.code_version and len(r.config_hash) == 64
+        assert r.rig == "paper" and r.code_version and len(r.config_hash) == 64
         assert r.metrics["offline"]["n_episodes"] == 1  # the one held-out demonstration
         if r.config["runtime"] is not None:
             d = r.metrics["deployment"]

@@ -10,13 +10,12 @@
 # and rcmact's (binary gripper with early close and armed release, ACT weights over N = 15).
 # Every cell is cached as files, so the grid can be run a part at a time: `--config only=table1`
 # runs Table I alone, and later sittings add the rest (docs/reproduce.md).
-rig: default                 # the simulator's rig profile, named in every record
+rig: paper                   # the simulator's rig profile (simulate --rig paper|ideal), in every record
 threads: 1                   # torch threads of one training (two trainings share 2 cores)
 workers: 2                   # simulator processes of `simulate demos` and each rollout
-demos:                       # 30 scripted-expert demonstrations with DART noise (docs/results.md)
+demos:                       # 30 scripted-expert demonstrations (DART noise 0.3 mm, the default)
   episodes: 30
   seed: 0
-  args: [--dart-noise, "0.3"]
 sync_args: []
 folds: 5                     # trained on each of the five splits; the lowest held-out grasp
 split_seed: 0                # deviation is deployed (paper Sec. IV-A, `rcmact select`)

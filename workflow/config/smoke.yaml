@@ -1,7 +1,7 @@
 # The reduced grid: every rule of workflow/Snakefile on 2 tiny simulated demonstrations, a
 # couple of training steps and 2 trials per deployed cell, in a few minutes on 2 cores
 # (tests/test_workflow.py). Its numbers mean nothing; that the grid runs end to end does.
-rig: default
+rig: paper
 threads: 1
 workers: 1
 demos:
