@@ -136,12 +136,6 @@ def test_markdown_pools_cells_and_states_separation(tmp_path):
     assert "A vs B: the 95 % intervals overlap" in R.records_to_markdown(close)
 
 
-def test_marker_baseline_by_hand():
-    ref = {"1": [-6.0, -4.0, 3.0], "2": [6.5, -3.0, 2.5], "3": [0.5, 7.0, 3.5]}
-    assert R.marker_baseline_mm(ref) == pytest.approx((157.5 ** 0.5 + 163.5 ** 0.5 + 137 ** 0.5) / 3)
-    assert R.marker_baseline_mm({"1": [0.0, 0, 0]}) is None
-
-
 def test_calibration_metrics_from_a_real_calibration(tmp_path, raw_dir):
     from rcmact_cli.stages import calibrate, ingest, sync
 
@@ -156,8 +150,6 @@ def test_calibration_metrics_from_a_real_calibration(tmp_path, raw_dir):
     assert cal["offset_mm"]["median"] == pytest.approx(np.median(offsets))
     loo = [x for e in res.episodes for x in e["loo_mm"]]
     assert cal["loo_mm"]["n"] == len(loo) == 9 and cal["loo_mm"]["p95"] == pytest.approx(np.percentile(loo, 95))
-    # C0 is ep000's frame: its touches of the synthetic fiducials, 10 um noise on distances of
-    # sqrt(157.5), sqrt(163.5), sqrt(137) mm
-    assert cal["baseline_mm"] == pytest.approx((12.5499 + 12.7867 + 11.7047) / 3, abs=0.05)
-    assert cal["loo_fraction_of_baseline"]["median"] == pytest.approx(np.median(loo) / cal["baseline_mm"])
+    summary = json.loads((tmp_path / "cal" / "calibration.json").read_text())
+    assert cal["holdout"] == summary["holdout"]
     assert [e["episode_id"] for e in cal["episodes"]] == ["ep000", "ep001", "ep002"]

@@ -177,29 +177,20 @@ def _spread(values: Sequence[float]) -> dict[str, Any]:
     return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95)), "n": int(len(v))}
 
 
-def marker_baseline_mm(reference: dict[str, Sequence[float]]) -> Optional[float]:
-    """Mean pairwise distance of the reference fiducials (mm): the paper's marker baseline."""
-    p = np.array(list(reference.values()), float)  # (K, 3)
-    d = [np.linalg.norm(p[i] - p[j]) for i in range(len(p)) for j in range(i + 1, len(p))]
-    return float(np.mean(d)) if d else None
-
-
 def calibration_metrics(calibration: dict[str, Any]) -> dict[str, Any]:
     """The training data's realignment (paper Fig. 3, Table II): episode-start offsets, the fit
-    residual (FRE) and the leave-one-out residual of every held-out fiducial, median and p95,
-    the latter also as a fraction of the marker baseline (the paper's unit-free form: 82.4 px
-    is 20.7 % of its baseline); and per episode, for the figure."""
+    residual (FRE) and the leave-one-out residual of every held-out fiducial, median and p95;
+    calibrate's hold-out residual per fiducial count, in mm and as a fraction of the marker
+    baseline beside the paper's (`holdout`, as calibration.json has it); and per episode."""
     eps = calibration["episodes"]
-    loo = [x for e in eps for x in e["loo_mm"]]
-    base = marker_baseline_mm(calibration["reference_fiducials"])
     keys = ("episode_id", "offset_mm", "offset_deg", "fre_rms_mm", "loo_mm")
     return {"n_episodes": len(eps), "fiducials": calibration[F.A_CONFIG]["fiducials"],
             "offset_mm": _spread([e["offset_mm"] for e in eps]),
             "offset_deg": _spread([e["offset_deg"] for e in eps]),
             "fre_rms_mm": _spread([e["fre_rms_mm"] for e in eps]),
-            "loo_mm": _spread(loo), "baseline_mm": base,
-            "loo_fraction_of_baseline": _spread([x / base for x in loo] if base else []),
-            "episodes": [{k: e[k] for k in keys} for e in eps]}
+            "loo_mm": _spread([x for e in eps for x in e["loo_mm"]]),
+            "holdout": calibration.get("holdout"),
+            "episodes": [{k: e.get(k) for k in keys} for e in eps]}
 
 
 def build_record(experiment: str, cell: str, row: str, config: dict[str, Any], rig: str,
