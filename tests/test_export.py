@@ -206,3 +206,16 @@ def test_stats_pool_like_the_whole_and_subsample_large_frames():
     assert s["mean"].shape == (3, 1, 1) and s["mean"].ravel().tolist() == [1.0, 0.0, 0.0]
     assert s["count"].tolist() == [4]
     assert len(L.sample_indices(50)) == 50 and len(L.sample_indices(1000)) == 177  # lerobot's counts
+
+
+def test_export_refuses_an_incomplete_input_folder(tmp_path, calibrated):
+    import shutil
+
+    from rcmact_cli.core.errors import InputError
+
+    broken = tmp_path / "cal"
+    shutil.copytree(calibrated, broken)
+    (broken / "manifest.json").unlink()  # as a killed calibrate leaves it
+    with pytest.raises(InputError, match="manifest"):
+        export.run(export.ExportConfig(episodes=broken, out=tmp_path / "ds"))
+    assert not (tmp_path / "ds").exists()

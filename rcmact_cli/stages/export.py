@@ -26,6 +26,7 @@ from typing import Optional
 
 import numpy as np
 
+from rcmact_cli.core import folders as FD
 from rcmact_cli.core import formats as F
 from rcmact_cli.core import lerobot as L
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
@@ -199,6 +200,7 @@ def run(cfg: ExportConfig, progress: Optional[ProgressFn] = None) -> ExportResul
     """Export every episode of `cfg.episodes` into the LeRobot dataset `cfg.out`."""
     progress = progress_or_default(progress)
     check_out(cfg.out, cfg.episodes)
+    FD.input_folder(cfg.episodes, ("sync", "calibrate"))  # a complete sync or calibrate output only
     infos = scan_episodes(F.list_h5(cfg.episodes, "synced or calibrated episodes"))
     fps = integer_fps(infos[0])
     h, w = infos[0].frame_hw
