@@ -151,13 +151,13 @@ def test_reexport_replaces_an_earlier_export_only(tmp_path, calibrated):
 def test_refuses_fractional_rate_and_odd_frames(tmp_path):
     raw = make_raw_dir(tmp_path, n=1)
     ingest.run(ingest.IngestConfig(inputs=(raw,), out=tmp_path / "ing"))
-    sync.run(sync.SyncConfig(episodes=tmp_path / "ing", out=tmp_path / "idx", resample=False))
+    sync.run(sync.SyncConfig(episodes=tmp_path / "ing", out=tmp_path / "idx", rate=12.5))
     with pytest.raises(InputError, match="rate_hz: rate .* is not a whole number"):
         export.run(export.ExportConfig(episodes=tmp_path / "idx", out=tmp_path / "a"))
     sync.run(sync.SyncConfig(episodes=tmp_path / "ing", out=tmp_path / "odd", image_size=(31, 24)))
     with pytest.raises(InputError, match="ep000.h5: observations/images/left: frames are 31x24"):
         export.run(export.ExportConfig(episodes=tmp_path / "odd", out=tmp_path / "b"))
-    with pytest.raises(InputError, match="format is 'rcmact-episode'"):
+    with pytest.raises(InputError, match="written by .rcmact ingest., expected .rcmact sync. or .rcmact calibrate."):
         export.run(export.ExportConfig(episodes=tmp_path / "ing", out=tmp_path / "c"))
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
