@@ -339,25 +339,33 @@ def simulate_rollout(
     checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help=fh(RC, "checkpoint") + " Default: best."),
     video: Optional[bool] = typer.Option(None, "--video", help=fh(RC, "video")),
     server: Optional[str] = typer.Option(None, "--server", metavar="URL", help=fh(RC, "server")),
+    safety: Optional[str] = typer.Option(None, "--safety", metavar="on|off",
+                                         help=fh(rollout_stage.RuntimeConfig, "safety") + " Default: the runtime's (rcmact on, paper off)."),
     json_out: bool = JSON_OPT,
 ) -> None:
     """Deploy a trained policy in closed loop on the simulated rig, recording every trial.
 
     Runtime settings (buffer m and N, gripper thresholds, rates) and the rest of RolloutConfig
     are set through --config FILE.toml, e.g. a [runtime] table with m = 0.6."""
+    if safety not in (None, "on", "off"):
+        raise ConfigError("safety", safety, "use on or off")
     cfg = rollout_stage.resolve_config(run, config_file, runtime, out=out, trials=trials, seed=seed,
                                        workers=workers, rig=rig, drift=drift, time_limit_s=time_limit,
                                        fiducials=fiducials, checkpoint=checkpoint, video=video,
                                        server=server)
+    if safety is not None:
+        cfg = replace_given(cfg, runtime=replace_given(cfg.runtime, safety=safety == "on"))
     with progress_bar(not json_out) as bar:
         res = rollout_stage.run(cfg, bar)
     if json_out:
         return print_json(res)
     rows = [[t["trial"], t["outcome"].get("success", False), t["outcome"].get("grasped", False),
-             t["outcome"].get("cause") or t.get("reason"), t["outcome"].get("completion_time_s")]
+             t["outcome"].get("cause") or t.get("reason") or (t.get("safety") or {}).get("stop"),
+             t["outcome"].get("completion_time_s"), (t.get("safety") or {}).get("interventions")]
             for t in res.trials]
     console.print(table(f"{res.method}: {res.successes}/{len(res.trials)} full-task successes "
-                        f"-> {res.out}", ["trial", "success", "grasped", "outcome", "time s"], rows))
+                        f"-> {res.out}", ["trial", "success", "grasped", "outcome", "time s",
+                                          "safety interventions"], rows))
 
 
 @app.command()

@@ -7,6 +7,7 @@ import json
 import shutil
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -14,6 +15,7 @@ from typer.testing import CliRunner
 from rcmact_cli.cli import app
 from rcmact_cli.stages import calibrate, evaluate, ingest, rollout, simulate, sync, train
 from rcmact_cli.policy.data import grasp_frame
+from rcmact_cli.policy.runtime import RUNTIMES
 from rcmact_cli.stages.evaluate import episode_metrics, reached_orange
 from tests.policy_helpers import TINY
 
@@ -215,3 +217,90 @@ def test_binary_gripper_state_has_hysteresis_and_an_armed_release():
                                                           False, False, True]  # the ramp down cannot re-close
     with pytest.raises(ConfigError):
         RuntimeConfig(gripper_close_above=1.2)
+
+
+
+# --- the safety filter in deployment (policy/safety.py; unit tests in test_safety.py) ------------
+NO_FILTER = dataclasses.replace(RUNTIMES["rcmact"], safety=False)
+
+def _targets(path: Path) -> np.ndarray:
+    with h5py.File(path) as f:
+        return f["command/q"][()]
+
+
+def test_with_safety_off_the_policys_targets_are_sent_unchanged(chain, tmp_path, monkeypatch):
+    from rcmact_cli.policy.runtime import Policy
+
+    acted, good = [], Policy.act
+    monkeypatch.setattr(Policy, "act", lambda self, o, t=None: acted.append(good(self, o, t)) or acted[-1])
+    res = rollout.run(rollout.RolloutConfig(run=chain / "run", out=tmp_path / "off", trials=1, time_limit_s=1.0,
+                                            image_size=(32, 24), runtime=NO_FILTER))
+    sent = _targets(tmp_path / "off" / res.trials[0]["file"])[1:]  # row 0: the first observation at rest
+    assert np.array_equal(sent[::4], np.stack(acted))  # 60 Hz rows, a new 15 Hz target every 4th
+    assert "safety" not in res.trials[0]
+    with h5py.File(tmp_path / "off" / res.trials[0]["file"]) as f:
+        assert "runtime" not in f and len(f["truth/floor_clearance"]) == len(f["truth/t_ns"])
+
+
+def test_a_policy_pushed_into_the_retina_is_kept_off_it(chain, tmp_path, monkeypatch):
+    from rcmact_cli.policy.safety import read_log
+    from rcmact_cli.stages import report
+    from tests.safety_helpers import make_policy_bad
+
+    make_policy_bad(monkeypatch, "retina", push_mm=6.0)
+    scores = {}
+    for name, on in (("off", False), ("on", True)):
+        # the ideal rig: the default floor margin covers its start fit, not the paper rig's
+        res = rollout.run(rollout.RolloutConfig(run=chain / "run", out=tmp_path / name, trials=1, time_limit_s=2.0,
+                                                image_size=(32, 24), rig="ideal",
+                                                runtime=dataclasses.replace(RUNTIMES["rcmact"], safety=on)))
+        assert not res.trials[0]["crashed"], res.trials[0].get("reason")
+        scores[name] = evaluate.score_trial(tmp_path / name / res.trials[0]["file"])
+    assert scores["off"]["retina_contact_steps"] > 0 and scores["off"]["min_clearance_mm"] < 0
+    assert scores["off"]["interventions"] is None
+    on = scores["on"]
+    assert on["retina_contact_steps"] == 0 and on["min_clearance_mm"] > 0
+    assert on["interventions"] > 0 and on["safety_counts"]["floor"] > 0
+    with h5py.File(tmp_path / "on" / "trial_000.h5") as f:
+        log = read_log(f)
+        truth_t = f["truth/t_ns"][()]
+    assert len(log["reason"]) == on["interventions"] and log["n_targets"] >= len(log["reason"])
+    # each intervention at a control step of the trial's clock (to the ns rounding)
+    assert np.abs(truth_t[np.searchsorted(truth_t, log["t_ns"] - 2)] - log["t_ns"]).max() <= 2
+    assert (log["commanded"][:, 2] < log["sent"][:, 2]).any()  # lifted off the retina
+    index = json.loads((tmp_path / "on" / "rollouts.json").read_text())
+    assert index["trials"][0]["safety"]["interventions"] == on["interventions"]
+    ev = evaluate.run(evaluate.EvaluateConfig(run=chain / "run", rollouts=tmp_path / "on"))
+    assert ev.deployment["totals"]["retina_contact_trials"] == 0
+    assert ev.deployment["totals"]["interventions"] == on["interventions"]
+    rep = report.run(report.ReportConfig(runs=(chain / "run",), out=tmp_path / "rep", figures=False))
+    rows = next(t for t in rep.tables if t["name"] == "safety")["rows"]
+    assert rows == [["RCM-ACT", 0, on["success"], on["interventions"],
+                     " ".join(f"{k}:{v}" for k, v in sorted(on["safety_counts"].items())),
+                     round(on["min_clearance_mm"], 3), 0, None]]
+
+
+def test_the_watchdog_holds_when_chunks_go_stale(chain, tmp_path):
+    # one query a second: the 0.6 s chunks run out and nothing new arrives for > 0.5 s
+    res = rollout.run(rollout.RolloutConfig(run=chain / "run", out=tmp_path, trials=1, time_limit_s=2.0,
+                                            image_size=(32, 24),
+                                            runtime=dataclasses.replace(RUNTIMES["rcmact"], query_hz=1.0)))
+    assert res.trials[0]["safety"]["counts"]["stale"] > 0
+
+
+def test_cli_rollout_safety_option(chain, tmp_path):
+    small = tmp_path / "small.toml"
+    small.write_text("image_size = [32, 24]\n")
+    base = ["simulate", "rollout", str(chain / "run"), "--trials", "1", "--time-limit", "0.5",
+            "--config", str(small), "--json"]
+    r = runner.invoke(app, base + ["--out", str(tmp_path / "off"), "--safety", "off"])
+    assert r.exit_code == 0, r.output
+    assert "safety" not in json.loads(r.stdout)["trials"][0]
+    r = runner.invoke(app, base + ["--out", str(tmp_path / "on")])
+    assert r.exit_code == 0, r.output
+    assert "safety" in json.loads(r.stdout)["trials"][0]  # the rcmact runtime's default
+    r = runner.invoke(app, base + ["--out", str(tmp_path / "paper"), "--runtime", "paper"])
+    assert r.exit_code == 0, r.output
+    assert "safety" not in json.loads(r.stdout)["trials"][0]  # the paper's runtime has no filter
+    r = runner.invoke(app, base + ["--out", str(tmp_path / "bad"), "--safety", "maybe"])
+    assert r.exit_code == 2 and "--safety" in r.output

@@ -109,3 +109,12 @@ def test_bad_arguments_raise():
     b.add(chunk([1]), 1.0)
     with pytest.raises(ValueError):
         b.add(chunk([1]), 0.5)
+
+
+def test_newest_usable_time_is_the_latest_query_plus_the_delay():
+    b = ActionBuffer(rate_hz=10.0, delay_s=0.08)
+    assert b.newest_usable_s(1.0) is None
+    b.add(np.zeros((4, 1)), 0.0)
+    b.add(np.zeros((4, 1)), 0.2)
+    assert b.newest_usable_s(0.1) == pytest.approx(0.08)  # the second is still in flight
+    assert b.newest_usable_s(0.3) == pytest.approx(0.28)

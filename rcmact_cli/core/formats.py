@@ -318,3 +318,7 @@ A_RATE_HZ = "rate_hz"  # float: rows per second of the synced grid
 A_RESAMPLED = "resampled"  # bool: rows were resampled onto a uniform grid
 A_CAMERAS = "cameras"  # JSON list of camera names, e.g. '["left", "right"]'
 A_TASK_START = "task_start_index"  # int: first row after the last fiducial touch (default 0)
+
+# --- rollout runtime records (rcmact simulate rollout; docs/formats.md "Rollouts") ---
+RUNTIME_SAFETY = "runtime/safety"  # group: every safety-filter intervention of a trial
+TRUTH_CLEARANCE = "truth/floor_clearance"  # (T,) mm: lowest tool point above the retina plane

@@ -111,8 +111,9 @@ def check_configuration(x: np.ndarray, min_separation: float = 0.5,
                                 f"< {min_height_ratio})")
 
 
-def kabsch(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares rigid (R, d) with y ~ R x + d (Kabsch/Umeyama, no scale).
+def kabsch(x: np.ndarray, y: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rigid (R, d) with y ~ R x + d (Kabsch/Umeyama, no scale); with weights
+    w (n,), the minimiser of sum_i w_i |R x_i + d - y_i|^2.
 
     The reflection fix (S = diag(1, 1, -1) when det(U V^T) < 0) is routine for three
     points, whose centred covariance is always rank 2; it returns the nearest proper
@@ -120,8 +121,13 @@ def kabsch(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
-    mx, my = x.mean(0), y.mean(0)
-    H = (y - my).T @ (x - mx)  # (3, 3) cross-covariance
+    if w is None:
+        mx, my = x.mean(0), y.mean(0)
+        H = (y - my).T @ (x - mx)  # (3, 3) cross-covariance
+    else:
+        w = np.asarray(w, dtype=np.float64) / np.sum(w)  # (n,)
+        mx, my = w @ x, w @ y
+        H = ((y - my) * w[:, None]).T @ (x - mx)  # (3, 3) weighted cross-covariance
     U, _, Vt = np.linalg.svd(H)
     S = np.eye(3)
     if np.linalg.det(U) * np.linalg.det(Vt) < 0:

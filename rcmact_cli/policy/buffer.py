@@ -80,6 +80,11 @@ class ActionBuffer:
         ready = [c for c in reversed(self.chunks) if t + 1e-9 >= c.t_q + self.delay_s]
         return ready[: self.n_chunks]
 
+    def newest_usable_s(self, t: float) -> float | None:
+        """When the newest chunk usable at time t became usable (s); None before the first."""
+        ready = self.usable(t)
+        return ready[0].t_q + self.delay_s if ready else None
+
     def action(self, t: float) -> np.ndarray | None:
         """The executed action at time t (s); None while no chunk is usable yet."""
         ready = self.usable(t)

@@ -16,7 +16,8 @@ How the policy is deployed is a `RuntimeConfig`, named presets in `RUNTIMES`:
            gripper entry sent as a jaw position.
 * `rcmact` the reproduction's (docs/results.md): the same rates and delay, ACT's weighting over
            the 15 chunks that cover each time, and the gripper sent as an open/close state with
-           an early close (above 0.15) and an armed release (below 0.5, `gripper_state`).
+           an early close (above 0.15) and an armed release (below 0.5, `gripper_state`), and the
+           safety filter between the policy and the robot (policy/safety.py; the caller runs it).
 """
 
 from __future__ import annotations
@@ -61,6 +62,8 @@ class RuntimeConfig:
                                                 "are sent shut (0 open .. 1 closed).")
     gripper_open_below: float = doc(0.5, help="Binary gripper: shut jaws open again once the command, having "
                                               "been at or above this while shut, falls below it.")
+    safety: bool = doc(True, help="Pass every target through the safety filter (policy/safety.py: retina no-go "
+                                  "zone, workspace, speed and acceleration limits, watchdog); the paper has none.")
 
     def __post_init__(self) -> None:
         if self.name not in ("paper", "rcmact"):
@@ -92,7 +95,7 @@ class RuntimeConfig:
 
 RUNTIMES: dict[str, RuntimeConfig] = {
     "paper": RuntimeConfig(name="paper", weighting="exp", m=0.8, n_chunks=3, gripper="continuous",
-                           gripper_close_above=0.5, gripper_open_below=0.3),
+                           gripper_close_above=0.5, gripper_open_below=0.3, safety=False),
     "rcmact": RuntimeConfig(),
 }
 

@@ -115,7 +115,6 @@ class EyeSimEnv:
         self._tool_array = np.array([m.geom(n).id for n in S.INSTRUMENT_GEOMS])
         self._renderer = None
         self._tip_cache = None
-        self._corner_coef = None
         self.port = self.g.port
         self.R_nom = self.g.rcm_rotation()
         self.retina = S.Retina()
@@ -317,6 +316,11 @@ class EyeSimEnv:
         self._tip_cache = (key, out)
         return out
 
+    def tool_points_c0(self) -> np.ndarray:
+        """(17, 3) tool points that can touch the phantom now (C0, mm): PhantomGeometry.tool_points."""
+        tip, R = self.tip_pose_c0()
+        return self.g.tool_points(tip, R, self._joints[4])
+
     def ring_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         q = self._ring_q[name]
         return self.data.qpos[q:q + 3].copy(), self.data.qpos[q + 3:q + 7].copy()
@@ -500,19 +504,7 @@ class EyeSimEnv:
         silicone phantom, not a measurement), summed over touching points.
         """
         g = self.g
-        tip, R = self.tip_pose_c0()
-        h = self._joints[4]
-        c, w, s = R[:, 0], R[:, 1], R[:, 2]
-        if self._corner_coef is None:  # (16, 4) multipliers of c*h, c, w, s for the pad corners
-            self._corner_coef = np.array([[sd, sd * dc, dw * g.pad_width / 2, ds * g.pad_length / 2]
-                                          for sd in (-1, 1) for dc in (0.0, g.pad_thickness)
-                                          for dw in (-1, 1) for ds in (-1, 1)])
-        k = self._corner_coef
-        A = k[:, 1:].copy()
-        A[:, 0] += k[:, 0] * h  # (16, 3) corner offsets in the tip frame (c, w, s)
-        corners = tip + A @ R.T
-        shaft_end = tip - s * (g.pad_length / 2 + 0.05) - np.array([0, 0, g.shaft_radius])
-        P = np.vstack([corners, shaft_end])  # (17, 3)
+        P = self.tool_points_c0()  # (17, 3)
         floor_pen = np.maximum(0.0, -(self.surface_clearance(P) if self.retina.curved else P[:, 2]))
         rel = P - g.eye_centre
         wall_pen = np.maximum(0.0, np.sqrt(np.einsum("ij,ij->i", rel, rel)) - g.eye_inner_radius)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import h5py
 import numpy as np
@@ -74,8 +74,10 @@ class Recorder:
             T[k].append(v)
 
     def write(self, path: str | Path, episode_id: str, prov: F.Provenance,
-              outcome: dict[str, Any], extra: dict[str, Any] | None = None) -> Path:
-        """Write the raw episode atomically; returns its path."""
+              outcome: dict[str, Any], extra: dict[str, Any] | None = None,
+              more: Callable[[h5py.File], None] | None = None) -> Path:
+        """Write the raw episode atomically; returns its path. `more(f)` adds the caller's
+        groups (a rollout's runtime records) to the open file."""
         env, g = self.env, self.env.g
         path = Path(path)
         with F.create_h5(path, prov) as f:
@@ -122,6 +124,8 @@ class Recorder:
             _ds(f, F.PHANTOM_REF, np.asarray([ref[i] for i in ids], np.float64))
             f[F.PHANTOM].attrs["phantom_id"] = F.phantom_id(phantom_geometry_dict(g))
             self._write_truth(f, outcome, extra or {})
+            if more is not None:
+                more(f)
         return path
 
     def _write_truth(self, f: h5py.File, outcome: dict[str, Any], extra: dict[str, Any]) -> None:

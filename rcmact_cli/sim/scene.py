@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -128,6 +129,24 @@ class PhantomGeometry:
         x, y = axes[:3], axes[3:]
         rows = np.stack([x, -y, np.cross(y, x)])  # image right, image down, viewing direction
         return self.intrinsics(width, height) @ np.hstack([rows, -(rows @ pos)[:, None]])
+
+    @cached_property
+    def _corner_coef(self) -> np.ndarray:
+        """(16, 4) multipliers of c*h, c, w, s giving the pad-box corners in the tip frame."""
+        return np.array([[sd, sd * dc, dw * self.pad_width / 2, ds * self.pad_length / 2]
+                         for sd in (-1, 1) for dc in (0.0, self.pad_thickness)
+                         for dw in (-1, 1) for ds in (-1, 1)])
+
+    def tool_points(self, tip: np.ndarray, R: np.ndarray, h: float) -> np.ndarray:
+        """(17, 3) instrument points that can touch the phantom: the 16 pad-box corners and
+        the shaft's distal end, for the tip at `tip` with frame R (columns c, w, s) and each
+        jaw h mm off the axis (in the frame of tip and R, C0 for the phantom)."""
+        k = self._corner_coef
+        A = k[:, 1:].copy()
+        A[:, 0] += k[:, 0] * h  # (16, 3) corner offsets in the tip frame (c, w, s)
+        corners = tip + A @ R.T
+        shaft_end = tip - R[:, 2] * (self.pad_length / 2 + 0.05) - np.array([0, 0, self.shaft_radius])
+        return np.vstack([corners, shaft_end])
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -198,6 +198,7 @@ def reached_orange(truth: dict[str, np.ndarray], orange_inner_radius: float) -> 
 
 def score_trial(path: Path) -> dict[str, Any]:
     """Deployment columns of one recorded trial, from its /truth."""
+    from rcmact_cli.policy.safety import read_log
     from rcmact_cli.sim.recorder import read_truth
 
     with F.open_h5(path, [F.RAW_FORMAT]) as f:
@@ -205,11 +206,19 @@ def score_trial(path: Path) -> dict[str, Any]:
             raise InputError("has no /truth group: not a simulated rollout", path, "/truth")
         truth = read_truth(f)
         geometry = json.loads(F.attr_str(f[F.PHANTOM].attrs.get("geometry", "null")) or "null")
+        safety = read_log(f)
     outcome = truth.get("outcome", {})
     r_orange = _orange_inner_radius(geometry)
+    clearance = truth.get("floor_clearance")
     return {"grasped": bool(outcome.get("grasped")), "reached": reached_orange(truth, r_orange),
             "success": bool(outcome.get("success")), "cause": outcome.get("cause"),
-            "completion_time_s": outcome.get("completion_time_s")}
+            "completion_time_s": outcome.get("completion_time_s"),
+            # Retina contact: control steps with any tool point below the floor (/truth/contacts).
+            "retina_contact_steps": int((truth["contacts/floor_count"] > 0).sum()),
+            "min_clearance_mm": float(clearance.min()) if clearance is not None and len(clearance) else None,
+            "interventions": None if safety is None else len(safety["reason"]),
+            "safety_counts": None if safety is None else {k: v for k, v in safety["counts"].items() if v},
+            "safety_stop": None if safety is None else safety["stop"]}
 
 
 def _orange_inner_radius(geometry: Optional[dict]) -> float:
@@ -235,7 +244,8 @@ def evaluate_deployment(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -
                "crashed": bool(t.get("crashed")), "reason": t.get("reason")}
         if t.get("crashed") or not t.get("file"):
             row.update(grasped=False, reached=False, success=False, completion_time_s=None,
-                       cause="crashed")
+                       cause="crashed", retina_contact_steps=None, min_clearance_mm=None,
+                       interventions=None, safety_counts=None, safety_stop=None)
         else:
             row.update(score_trial(cfg.rollouts / t["file"]))
         trials.append(row)
@@ -247,11 +257,15 @@ def evaluate_deployment(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -
             "buffer": {"weighting": rt.get("weighting"), "m": rt.get("m"), "n_chunks": rt.get("n_chunks")},
             "runtime": index.get("runtime"), "gripper": rt.get("gripper"),
             "fiducials": rconf.get("fiducials") or info["fiducials"], "drift": bool(rconf.get("drift")),
+            "safety": rconf.get("safety"),
             "chunk": info["config"].get("policy", {}).get("chunk"),
             "n_trials": len(trials), "trials": trials,
             "totals": {"grasp": sum(t["grasped"] for t in trials),
                        "reach": sum(t["reached"] for t in trials),
-                       "success": sum(t["success"] for t in trials), "n": len(trials)},
+                       "success": sum(t["success"] for t in trials), "n": len(trials),
+                       "retina_contact_trials": sum(bool(t["retina_contact_steps"]) for t in trials),
+                       "interventions": (sum(t["interventions"] for t in trials if t["interventions"] is not None)
+                                         if any(t["interventions"] is not None for t in trials) else None)},
             "completion_time_s": {k: stats(times)[k] for k in ("median", "q1", "q3", "n")}}
 
 

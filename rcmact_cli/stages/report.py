@@ -16,6 +16,8 @@ It builds:
                of expert grasp keyframes; figures calibration_offsets.png (paper Fig. 3a),
                fiducial_residuals.png (Fig. 3b) and grasp_keyframes.png (Fig. 5)
   failures     when failures.json exists: the failure modes of `rcmact failure-classify`
+  safety       when the rollouts recorded them: per trial, the safety filter's interventions
+               (by reason), the least true tool-retina clearance and the retina contact steps
 Numbers are rounded once, here, so every output format carries the same digits.
 """
 
@@ -306,6 +308,19 @@ def build_tables(runs: list[dict[str, Any]], cals: list[list[dict[str, Any]]]) -
         tables.append({"name": "failures", "title": "Failure modes (rcmact failure-classify)",
                        "columns": ["Method", "failed", "slippage", "mis-reach", "drop", "other",
                                    "agreement with truth"], "rows": rows})
+    rows = []
+    for lab, r in zip(labels, runs):
+        for t in (r["deployment"] or {}).get("trials", []):
+            if t.get("min_clearance_mm") is None and t.get("interventions") is None:
+                continue
+            counts = t.get("safety_counts") or {}
+            rows.append([lab, t["trial"], t["success"], t.get("interventions"),
+                         " ".join(f"{k}:{v}" for k, v in sorted(counts.items())) or None,
+                         rnd(t.get("min_clearance_mm"), 3), t.get("retina_contact_steps"), t.get("safety_stop")])
+    if rows:
+        tables.append({"name": "safety", "title": "Safety: filter interventions and tool-retina clearance per trial",
+                       "columns": ["Method", "trial", "success", "interventions", "by reason",
+                                   "min clearance mm", "retina contact steps", "stop"], "rows": rows})
     return tables
 
 

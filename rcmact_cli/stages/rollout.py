@@ -5,8 +5,10 @@ starts with the scripted calibration (the tip touches the three fiducials, measu
 noise) and (R, d) is solved against the run's C0 reference exactly as `rcmact calibrate`
 does; then the policy is queried at `query_hz` with the action buffer while the control
 thread sends a target at `control_hz` and the robot controller runs at 60 Hz; a chunk
-queried at t becomes usable at t + inference delay. The trial ends at the time limit, or
-1 s after the black ring rests inside the orange ring with the gripper open. Every trial is
+queried at t becomes usable at t + inference delay. Unless `safety` is off, every target
+passes the safety filter (policy/safety.py) first, its zones mapped with a fit of the touches
+to the phantom model's fiducials. The trial ends at the time limit, 1 s after the black ring
+rests inside the orange ring with the gripper open, or when the filter stops it. Every trial is
 recorded in the raw format with /truth; a trial that crashes is recorded in
 rollouts.json as a failure with its reason, never dropped.
 """
@@ -30,6 +32,7 @@ from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.core.images import decode, encode_jpeg
 from rcmact_cli.policy.runtime import RUNTIMES, RuntimeConfig
 from rcmact_cli.sim.rig import rig_profile
+from rcmact_cli.policy import safety as S
 
 STAGE = "rollout"
 INDEX = "rollouts.json"
@@ -59,6 +62,8 @@ class RolloutConfig:
     server: Optional[str] = doc(None, help="ws://HOST:PORT of an `rcmact serve` of RUN: every trial queries "
                                           "that server (policy, buffer and calibration there) instead of "
                                           "loading the policy in this process.")
+    safety_limits: S.SafetyConfig = doc(default_factory=S.SafetyConfig, help="The safety filter's limits "
+                                        "(runtime.safety turns it on).")
 
     @property
     def drift_on(self) -> bool:
@@ -175,6 +180,7 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
     from rcmact_cli.policy.wire import PolicyClient
     from rcmact_cli.sim.env import EnvConfig, EyeSimEnv
     from rcmact_cli.sim.recorder import Recorder
+    from rcmact_cli.stages.calibrate import calibrate_points
 
     seed = [int(cfg.seed), int(trial)]
     row: dict[str, Any] = {"trial": trial, "seed": seed, "file": None, "crashed": False,
@@ -205,6 +211,16 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
         obs, info = env.step(env.qpos_robot())  # one step at rest: the first observation
         rec.add(obs, info, env.qpos_robot())
         t0 = env.t
+        guard = None
+        if cfg.runtime.safety:
+            guard = S.SafetyFilter(replace(cfg.safety_limits, control_hz=cfg.runtime.control_hz), env.g,
+                                   (env.rcm_robot, env.R_rcm_robot), env.config.limits, env.retina)
+            # The zones live in the phantom's frame: fit the touches to the phantom model's own
+            # fiducials (the run's C0 may be its first episode's frame, or none for plain ACT).
+            zone_fit = calibrate_points(env.g.fiducials(), touches, min(3, len(touches)), Path(f"trial {trial}"))
+            guard.reset((zone_fit["R"], zone_fit["d"]), obs.qpos, 0.0)
+        clearance = [float(env.surface_clearance(env.tool_points_c0()).min())]  # true lowest tool point per step (mm)
+        stop = None
         every = max(1, int(round(env.config.control_hz / cfg.runtime.control_hz)))
         target = env.qpos_robot()
         done_since = None
@@ -219,8 +235,17 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
                 # Live frames pass through the rig's JPEG encoder: the policy was trained on them.
                 images = {c: decode(encode_jpeg(im, cfg.jpeg_quality)) for c, im in obs.images.items()}
                 target = policy.act({"qpos": obs.qpos, "images": images}, env.t - t0)
+                if guard is not None:
+                    # a served policy's buffer is on the server: no chunk times, no stale rule
+                    buffer = getattr(policy, "buffer", None)
+                    step = guard(target, obs.qpos, env.t - t0,
+                                 buffer.newest_usable_s(env.t - t0) if buffer is not None else None)
+                    target, stop = step.sent, step.stop
+                    if stop:
+                        break
             obs, info = env.step(target)
             rec.add(obs, info, target)
+            clearance.append(float(env.surface_clearance(env.tool_points_c0()).min()))
             if video is not None and obs.new_frames.get("left") is not None and "right" in obs.images:
                 frame = np.concatenate([obs.images["left"], obs.images["right"]], axis=1)
                 video.write(frame[:, :, ::-1])
@@ -244,14 +269,23 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
         rec.write(cfg.out / name, f"trial_{trial:03d}", prov, outcome,
                   extra={"seed": seed, "policy": {"run": str(cfg.run), "method": run_info["config"].get("method"),
                                                   **to_jsonable(cfg.runtime), "runtime": cfg.runtime.label()},
-                         "calibration": row.get("calibration")})
+                         "calibration": row.get("calibration")},
+                  more=lambda f: _write_runtime(f, guard, env.t0_ns + int(round(t0 * 1e9)), stop, clearance))
         row.update(file=name, outcome=outcome)
+        if guard is not None:
+            row["safety"] = {"interventions": len(guard.log), "counts": guard.counts(), "stop": stop}
     except Exception as e:  # noqa: BLE001 - a crashed trial is a recorded failure
         row.update(crashed=True, reason=f"{type(e).__name__}: {e}",
                    traceback=traceback.format_exc(limit=5))
     finally:
         stack.close()
     return to_jsonable(row)
+
+
+def _write_runtime(f, guard, t0_ns: int, stop: Optional[str], clearance: list[float]) -> None:
+    f.create_dataset(F.TRUTH_CLEARANCE, data=np.asarray(clearance, np.float64), track_times=False)
+    if guard is not None:
+        S.write_log(f, guard, t0_ns, stop)
 
 
 def _worker(args) -> dict:
@@ -265,7 +299,8 @@ def _worker(args) -> dict:
 
 def check_server(cfg: RolloutConfig, run_info: dict[str, Any]) -> None:
     """Refuse a server that serves another checkpoint, or deploys it with another runtime than
-    `cfg.runtime` (the trials' records name cfg's; the control rate alone is the client's)."""
+    `cfg.runtime` (the trials' records name cfg's; the control rate and the safety filter are the
+    client's)."""
     from rcmact_cli.policy.wire import PolicyClient
 
     with PolicyClient(cfg.server) as client:
@@ -275,7 +310,7 @@ def check_server(cfg: RolloutConfig, run_info: dict[str, Any]) -> None:
                          f"{run_info['checkpoint']} (SHA-256 differs)", field="--server")
     ours = to_jsonable(cfg.runtime)
     differ = [f"{k} {v!r} (here {ours[k]!r})" for k, v in hello["runtime"].items()
-              if k not in ("control_hz", "name") and v != ours.get(k)]
+              if k not in ("control_hz", "name", "safety") and v != ours.get(k)]
     if differ:
         raise InputError(f"the server runs {', '.join(differ)}; start it with the same runtime",
                          field="--server")

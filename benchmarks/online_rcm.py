@@ -1,0 +1,96 @@
+"""Online re-calibration under --drift against the simulator's truth, with a stand-in tip detector.
+
+    MUJOCO_GL=egl .venv/bin/python benchmarks/online_rcm.py [--trials 10] [--px 0.1 0.3 1.0] [--size 128x96]
+
+No tip detector is built here: the stand-in is the true tip projected through each camera's P
+(as written to the recordings) plus N(0, px) pixel noise per coordinate, and 5% of frames 10 px
+off (a mis-detection; --outliers). It answers what a detector of a given accuracy would buy. The scripted
+expert plan (tests/safety_helpers.py) runs under drift, through the safety filter; at every 15 Hz
+target the tip pair (kinematics, triangulated) goes to policy/recalibrate.OnlineFit, whose
+estimate maps the filter's zones. Printed per detector accuracy: the RMS over all targets of the
+tip-position error |T^-1(p_robot) - p_C0,true| for the episode-start fit and the online fit, the
+largest per-trial RMS, and the trials with any retina contact.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from rcmact_cli.policy.recalibrate import OnlineConfig, OnlineFit, project, triangulate  # noqa: E402
+from rcmact_cli.policy.safety import SafetyConfig  # noqa: E402
+from rcmact_cli.stages.calibrate import calibrate_points  # noqa: E402
+from tests.safety_helpers import scripted_trial  # noqa: E402
+
+
+def tracker(px: float, size: tuple[int, int], rng: np.random.Generator, errors: dict[str, list[float]],
+            outliers: float = 0.05, tau_s: float = 3.0):
+    """The track(env, t) hook of scripted_trial: detect, triangulate, fit; log both fits' errors."""
+    state: dict = {}
+
+    def track(env, t):
+        if not state:
+            fit0 = calibrate_points(env.g.fiducials(), {i: p for i, (p, _) in env.fiducials_measured.items()},
+                                    3, Path("online_rcm"))
+            state["start"] = (fit0["R"], fit0["d"])
+            # weights as the per-sample error: depth dominates (benchmarks/stereo_depth.py, 2.1 mm per px)
+            cfg = OnlineConfig(sample_sigma_mm=max(0.05, 2.1 * px * 128 / size[0]), tau_s=tau_s)
+            state["fit"] = OnlineFit(cfg, state["start"], np.stack(list(env.g.fiducials().values())), t)
+            state["Ps"] = [env.g.projection(c, *size) for c in env.g.cameras]
+        tip = env.tip_pose_c0()[0]
+        robot = env.qpos_robot()[:3]
+        uvs = [project(P, tip) + rng.normal(size=2) * px + (rng.uniform(-10, 10, 2) if rng.random() < outliers else 0)
+               for P in state["Ps"]]
+        state["fit"].add(t, robot, triangulate(state["Ps"], uvs))
+        est = state["fit"].estimate(t)
+        for name, (R, d) in (("start", state["start"]), ("online", (est["R"], est["d"]))):
+            errors[name].append(R.T @ (robot - d) - tip)  # (3,) C0 mm
+        return est["R"], est["d"]
+
+    return track
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--px", type=float, nargs="+", default=[0.1, 0.3, 1.0])
+    ap.add_argument("--size", default="128x96", help="Image size the detector works at (WxH).")
+    ap.add_argument("--tau", type=float, default=3.0, help="OnlineConfig.tau_s (s).")
+    ap.add_argument("--outliers", type=float, default=0.05, help="Fraction of frames mis-detected by up to 10 px.")
+    args = ap.parse_args()
+    from rcmact_cli.sim.env import EnvConfig, EyeSimEnv
+
+    size = tuple(int(v) for v in args.size.split("x"))
+    env = EyeSimEnv(EnvConfig(render=False))
+    for px in args.px:
+        rms = {"start": [], "online": []}
+        every = {"start": [], "online": []}
+        contacts = success = 0
+        for s in range(args.trials):
+            errors = {"start": [], "online": []}
+            r = scripted_trial(env, 100 + s, safety=SafetyConfig(), drift=True,
+                               track=tracker(px, size, np.random.default_rng([s, 2]), errors, args.outliers, args.tau))
+            for k in rms:
+                e = np.asarray(errors[k])  # (n, 3)
+                rms[k].append(float(np.sqrt((e ** 2).sum(1).mean())))
+                every[k].append(e)
+            contacts += r["contact_steps"] > 0
+            success += bool(r["outcome"]["success"])
+        line = [f"{args.size} detector {px} px:"]
+        for k in ("start", "online"):
+            e = np.concatenate(every[k])
+            line.append(f"{k} fit RMS {np.sqrt((e ** 2).sum(1).mean()):.3f} mm (xy {np.sqrt((e[:, :2] ** 2).sum(1).mean()):.3f}, "
+                        f"z {np.sqrt((e[:, 2] ** 2).mean()):.3f}; worst trial {max(rms[k]):.3f});")
+        line.append(f"retina contact trials {contacts}/{args.trials}, success {success}/{args.trials}")
+        print(" ".join(line), flush=True)
+
+
+if __name__ == "__main__":
+    main()
