@@ -8,7 +8,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from policy_helpers import TINY, make_episodes, tiny_weights
+from policy_helpers import TINY, make_episodes, seal_episodes, tiny_weights
 from rcmact_cli.cli import app
 from rcmact_cli.core.errors import ConfigError
 from rcmact_cli.policy import data as D
@@ -232,6 +232,7 @@ def _set_camera_matrix(eps, P) -> None:
                     del f[F.image_key(cam)].attrs[F.A_P]
                 else:
                     f[F.image_key(cam)].attrs[F.A_P] = P
+    seal_episodes(eps)  # the folder's manifest over the changed files
 
 
 def test_shift_scene_auto_reads_the_floor_scale_from_the_camera_matrices(tmp_path):
