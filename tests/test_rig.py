@@ -173,7 +173,7 @@ def test_sync_measures_the_cameras_latency_offset_drops_and_jitter(paper_chain):
             frames = row["frames"][cam]
             assert 0 < st["dropped"] < 0.1 * (frames + st["dropped"])
     assert max(runs) >= 2  # drops come in runs
-    report = json.loads((tmp / "syn" / sync.REPORT).read_text())
+    report = json.loads((tmp / "syn" / F.SYNC_REPORT).read_text())
     assert "stream_offsets" in report["episodes"][0]
 
 
@@ -191,7 +191,7 @@ def test_calibrate_reports_the_holdout_residual_from_the_check_touch(paper_chain
     assert h["residual_mm"]["3"] == pytest.approx(np.linalg.norm(R @ ref[3] + d - check), abs=1e-9)
     assert cal.holdout["3"]["frames"] == sum(x["rows"] for x in cal.episodes)
     assert cal.holdout["3"]["paper_p95"] == pytest.approx(0.207)
-    summary = json.loads((tmp / "cal" / calibrate.SUMMARY).read_text())
+    summary = json.loads((tmp / "cal" / F.CALIBRATION_SUMMARY).read_text())
     assert summary["holdout"]["1"]["episodes"] == 2
     with h5py.File(tmp / "cal" / Path(e["file"]).name) as f:
         assert json.loads(f[F.S_CALIB].attrs["holdout"])["fiducial"] == 3
