@@ -144,3 +144,15 @@ def test_write_json_is_deterministic(tmp_path):
     F.write_json(tmp_path / "a.json", {"b": 1, "a": np.float64(2.5), "c": [np.int64(3)]})
     F.write_json(tmp_path / "b.json", {"c": [3], "a": 2.5, "b": 1})
     assert (tmp_path / "a.json").read_bytes() == (tmp_path / "b.json").read_bytes()
+
+
+def test_a_workflow_engines_marker_is_not_a_stale_file(tmp_path):
+    from rcmact_cli.core import folders as FD
+
+    (tmp_path / "ep.h5").write_bytes(b"x")
+    FD.write_manifest(tmp_path, "sync", {}, [])
+    (tmp_path / ".snakemake_timestamp").write_bytes(b"")  # Snakemake's directory-output marker
+    FD.verify_folder(tmp_path, ("sync",))
+    (tmp_path / "stale.h5").write_bytes(b"y")
+    with pytest.raises(InputError, match="stale.h5 is not in manifest.json"):
+        FD.verify_folder(tmp_path, ("sync",))

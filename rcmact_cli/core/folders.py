@@ -61,6 +61,11 @@ def _remove(p: Path) -> None:
 
 
 # --- listing and hashing --------------------------------------------------------------------
+# Markers a workflow engine puts into the folders it tracks (Snakemake's directory outputs),
+# not part of a stage's output: never listed, never a stale or foreign file.
+ENGINE_MARKERS = (".snakemake_timestamp",)
+
+
 def folder_files(root: Path, ignore: Iterable[str] = ()) -> list[str]:
     """Relative paths (posix) of every file under root but the manifest and `ignore`d top-level
     names; an ignored name also covers the temp files of its interrupted atomic writes."""
@@ -70,7 +75,7 @@ def folder_files(root: Path, ignore: Iterable[str] = ()) -> list[str]:
     for p in sorted(root.rglob("*")):
         rel = p.relative_to(root)
         top = rel.parts[0]
-        if top == F.MANIFEST or top in ignore or any(top.startswith(f".{n}.") and top.endswith(".tmp")
+        if top == F.MANIFEST or top in ENGINE_MARKERS or top in ignore or any(top.startswith(f".{n}.") and top.endswith(".tmp")
                                                       for n in ignore):
             continue
         if p.is_file() or p.is_symlink():
