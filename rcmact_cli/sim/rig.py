@@ -44,13 +44,13 @@ class RigProfile:
                                                  "keeps the design positions.")
     check_touch: bool = doc(True, "After the three calibration touches, touch fiducial 3 again: the "
                                   "held-out touch of the hold-out residual (/fiducials/check_*).")
-    # --- the retina under the rings (issue 18; the paper's 7-DoF motion stage, Fig. 4) ---------
+    # --- the retina under the rings (the paper's 7-DoF motion stage, Fig. 4) ---------
     retina_radius_mm: float = doc(11.5, "Radius of the spherical retina the rings rest on (mm; an eye's "
                                         "posterior wall, 24 mm eye); 0 = the flat floor z = 0.")
     retina_height_sd_mm: float = doc(0.2, "Std of the retina's lowest point's height per episode (mm).")
     retina_shift_sd_mm: float = doc(1.0, "Std per axis of the lowest point's sideways place per episode "
                                          "(mm): the stage tilts and shifts the eye.")
-    # --- what the microscope shows (issue 18: the policy needs vision, as on the rig) ---------
+    # --- what the microscope shows (the policy needs vision, as on the rig) ---------
     microscope_looks: bool = doc(True, "Fundus texture with vessels, a spot light that falls off toward "
                                        "the field's edge, a specular steel instrument.")
     light_brightness_sd: float = doc(0.1, "Std of the light's brightness factor per episode (lamp setting "
