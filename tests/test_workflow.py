@@ -50,7 +50,7 @@ def test_smoke_grid_writes_every_record_and_a_rerun_recomputes_nothing(tmp_path)
     by_cell = {f"{r.experiment}/{r.cell}": r for r in records}
     wo = by_cell["table1/wo-resample--s0--paper--scenes1000"]
     assert wo.row == "RCM-ACT w/o Resample" and wo.config["episodes"] == {"sync": "index", "fiducials": 3}
-    assert any("sync work/data/ingested --out work/data/synced-index --no-resample" in c for c in wo.commands)
+    assert any("sync work/paper/data/ingested --out work/paper/data/synced-index --no-resample" in c for c in wo.commands)
     assert sum("--rig paper" in c for c in wo.commands) == 2  # the demos and the rollout
     for r in records:
         assert r.rig == "paper" and r.code_version and len(r.config_hash) == 64
@@ -113,15 +113,15 @@ def test_five_fold_selection_deploys_the_selected_fold(tmp_path):
     (tmp_path / "five.yaml").write_text(yaml.safe_dump(config))
     res = snakemake(tmp_path, str(tmp_path / "five.yaml"), "--cores", "2")
     assert res.returncode == 0, res.stderr[-3000:]
-    sel = json.loads((tmp_path / "work/evals/rcm-act/s0/select.json").read_text())
+    sel = json.loads((tmp_path / "work/paper/evals/rcm-act/s0/select.json").read_text())
     assert len(sel["candidates"]) == 5
     fold = sel["candidates"][0]["fold"]
     (rec,) = R.read_records(tmp_path / "results")
     assert any(f"--split {fold}/5" in c for c in rec.commands)
     assert sum("rcmact train" in c for c in rec.commands) == 5
     rollout = next(c for c in rec.commands if "simulate rollout" in c)
-    assert f"work/runs/rcm-act/s0/fold{fold} " in rollout
+    assert f"work/paper/runs/rcm-act/s0/fold{fold} " in rollout
     offline = next(i for i in rec.inputs if i["path"].endswith("offline.json"))
     assert f"/fold{fold}/paper/" in offline["path"]
-    index = json.loads((tmp_path / "work/rollouts/rcm-act/s0/paper-scenes1000/rollouts.json").read_text())
-    assert index["run"] == f"work/runs/rcm-act/s0/fold{fold}"
+    index = json.loads((tmp_path / "work/paper/rollouts/rcm-act/s0/paper-scenes1000/rollouts.json").read_text())
+    assert index["run"] == f"work/paper/runs/rcm-act/s0/fold{fold}"

@@ -3,7 +3,7 @@
 A record is what a results table is rendered from (STYLE.md 14): the cell's resolved config
 and its hash, the code version and rig profile that produced it, the metrics with their
 intervals, the commands that ran, and the evaluation files it summarises with their SHA-256.
-`workflow/Snakefile` writes one per cell at results/<experiment>/<cell>.json; a grid can be
+`workflow/Snakefile` writes one per cell at results/<rig>/<experiment>/<cell>.json; a grid can be
 completed over several sittings and machines because a record never depends on the files
 of another. The layout is documented in docs/formats.md ("Results record").
 
@@ -116,12 +116,12 @@ def read_record(path: str | Path) -> Record:
 
 
 def read_records(root: str | Path) -> list[Record]:
-    """Every record under `root` (results/<experiment>/<cell>.json), sorted by experiment and cell."""
+    """Every record under `root` (results/<rig>/<experiment>/<cell>.json), sorted by rig, experiment, cell."""
     root = Path(root)
     if not root.is_dir():
         raise InputError("results directory not found", root)
-    recs = [read_record(p) for p in sorted(root.glob("*/*.json"))]
-    return sorted(recs, key=lambda r: (r.experiment, r.cell))
+    recs = [read_record(p) for p in sorted(root.glob("*/*/*.json"))]
+    return sorted(recs, key=lambda r: (r.rig, r.experiment, r.cell))
 
 
 # --- metrics from the stages' evaluation files ---------------------------------------
