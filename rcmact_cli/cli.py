@@ -499,15 +499,17 @@ def report(
     out: Optional[Path] = typer.Option(None, "--out", "-o", help=fh(RPC, "out")),
     no_figures: bool = typer.Option(False, "--no-figures", help="Skip the PNG figures."),
     selection: Optional[Path] = typer.Option(None, "--selection", help=fh(RPC, "selection")),
+    results: Optional[Path] = typer.Option(None, "--results", help=fh(RPC, "results")),
     json_out: bool = JSON_OPT,
 ) -> None:
-    """Print the paper's tables (Table I, ablations, calibration) for evaluated runs; draw the figures."""
-    if not runs:
+    """Print the paper's tables (Table I, ablations, calibration) for evaluated runs, or for the
+    experiment grid's records (--results); draw the figures."""
+    if not runs and results is None:
         runs = sorted(p.parent for p in Path("runs").glob("*/config.json"))
         if not runs:
             raise ConfigError("runs", "runs/*", "no run directories given and none under ./runs/")
-    cfg = RPC(runs=tuple(runs), format="json" if json_out else fmt, out=out, figures=not no_figures,
-              selection=selection)
+    cfg = RPC(runs=tuple(runs or ()), format="json" if json_out else fmt, out=out, figures=not no_figures,
+              selection=selection, results=results)
     with progress_bar(not json_out) as bar:
         res = report_stage.run(cfg, bar)
     if json_out or fmt == "json":

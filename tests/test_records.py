@@ -72,9 +72,10 @@ def failures_file(path):
     return path
 
 
-def make_record(tmp_path, name="rcm-act--s0", row="RCM-ACT", success=11, runtime="paper"):
-    cfg = {"training": "rcm-act", "seed": 0, "runtime": runtime, "scene_set": 1000}
-    return R.build_record("table1", name, row, cfg, rig="default", commands=["rcmact train calibrated"],
+def make_record(tmp_path, name="rcm-act--s0", row="RCM-ACT", success=11, runtime="paper", seed=0,
+                scenes=1000, row_id="rcm-act", experiment="table1", rig="paper"):
+    cfg = {"training": "rcm-act", "seed": seed, "runtime": runtime, "scenes": scenes, "row": row_id}
+    return R.build_record(experiment, name, row, cfg, rig=rig, commands=["rcmact train calibrated"],
                           offline=offline_file(tmp_path / f"{name}-off.json", [0.01, 0.03, None]),
                           deployment=deployment_file(tmp_path / f"{name}-dep.json", 12, 15, success, 20),
                           failures=failures_file(tmp_path / f"{name}-fail.json"))
@@ -82,10 +83,10 @@ def make_record(tmp_path, name="rcm-act--s0", row="RCM-ACT", success=11, runtime
 
 def test_record_round_trip_and_contents(tmp_path):
     rec = make_record(tmp_path)
-    R.write_record(tmp_path / "results" / "table1" / "c.json", rec)
-    back = R.read_record(tmp_path / "results" / "table1" / "c.json")
+    R.write_record(tmp_path / "results" / "paper" / "table1" / "c.json", rec)
+    back = R.read_record(tmp_path / "results" / "paper" / "table1" / "c.json")
     assert back == rec
-    assert rec.config_hash == R.config_hash({"scene_set": 1000, "seed": 0, "runtime": "paper",
+    assert rec.config_hash == R.config_hash({"scenes": 1000, "seed": 0, "runtime": "paper", "row": "rcm-act",
                                              "training": "rcm-act"})  # key order does not matter
     assert rec.code_version.startswith("0.1.0")
     d = rec.metrics["deployment"]
@@ -97,7 +98,7 @@ def test_record_round_trip_and_contents(tmp_path):
     assert [i["path"] for i in rec.inputs] == [str(tmp_path / f"rcm-act--s0-{k}.json") for k in ("off", "dep", "fail")]
     # rebuilt from the same files: the same bytes (the bootstrap is seeded by the config hash)
     R.write_record(tmp_path / "again.json", make_record(tmp_path))
-    assert (tmp_path / "again.json").read_bytes() == (tmp_path / "results" / "table1" / "c.json").read_bytes()
+    assert (tmp_path / "again.json").read_bytes() == (tmp_path / "results" / "paper" / "table1" / "c.json").read_bytes()
     assert R.read_records(tmp_path / "results") == [rec]
 
 
@@ -121,19 +122,6 @@ def test_bad_records_and_inputs_name_file_and_field(tmp_path):
         R.build_record("t", "c", "r", {}, "default", [], deployment=tmp_path / "short.json")
     with pytest.raises(InputError, match="at least one evaluation file"):
         R.build_record("t", "c", "r", {}, "default", [])
-
-
-def test_markdown_pools_cells_and_states_separation(tmp_path):
-    recs = [make_record(tmp_path, "rcm-act--s0", success=11), make_record(tmp_path, "rcm-act--s1", success=13),
-            make_record(tmp_path, "act--s0", row="ACT", success=0), make_record(tmp_path, "act--s1", row="ACT", success=1)]
-    md = R.records_to_markdown(recs)
-    assert "| **RCM-ACT** | pooled (2 cells) | paper | 24/40" in md
-    assert "| **ACT** | pooled (2 cells) | paper | 24/40" in md  # grasps: 12 + 12
-    lo, hi = wilson_interval(1, 40)
-    assert f"1/40 [{lo * 40:.1f}, {hi * 40:.1f}]" in md
-    assert "ACT vs RCM-ACT: the 95 % intervals separate" in md
-    close = [make_record(tmp_path, "a", row="A", success=10), make_record(tmp_path, "b", row="B", success=12)]
-    assert "A vs B: the 95 % intervals overlap" in R.records_to_markdown(close)
 
 
 def test_calibration_metrics_from_a_real_calibration(tmp_path, raw_dir):

@@ -62,7 +62,9 @@ def test_smoke_grid_writes_every_record_and_a_rerun_recomputes_nothing(tmp_path)
     assert by_cell["table1/act--s0--paper--scenes1000"].config["episodes"] == {"sync": "resample"}
     assert "calibration" not in by_cell["table1/act--s0--paper--scenes1000"].metrics
     assert by_cell["table2/f1--s0--paper--scenes1000"].metrics["calibration"]["fiducials"] == 1
-    assert "| **RCM-ACT** | pooled (1 cells) | rcmact |" in R.records_to_markdown(records)
+    from rcmact_cli.report.records import record_tables
+    assert any(r[:2] == ["RCM-ACT", "rcmact"] for t in record_tables(records) if t["name"] == "table1-paper"
+               for r in t["rows"])
     stamps = {p: p.stat().st_mtime_ns for p in (tmp_path / "results").rglob("*.json")}
     again = snakemake(tmp_path, "smoke.yaml", "--cores", "2")
     assert again.returncode == 0, again.stderr[-3000:]

@@ -19,7 +19,7 @@ import json
 import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Optional, Sequence
+from typing import Any, Optional, Sequence
 
 import numpy as np
 
@@ -27,7 +27,7 @@ from rcmact_cli import __version__
 from rcmact_cli.core import formats as F
 from rcmact_cli.core.config import to_jsonable
 from rcmact_cli.core.errors import InputError
-from rcmact_cli.core.stats import bootstrap_interval, intervals_separate, wilson_interval
+from rcmact_cli.core.stats import bootstrap_interval, wilson_interval
 
 RECORD_FORMAT = "rcmact-record"
 STAGE = "record"
@@ -37,7 +37,6 @@ DEPLOYMENT_FORMAT = "rcmact-eval-deployment"  # rcmact evaluate --rollouts
 FAILURES_FORMAT = "rcmact-failures"  # rcmact failure-classify
 CALIBRATION_FORMAT = "rcmact-calibration"  # rcmact calibrate (DIR/calibration.json)
 COUNTS = ("grasp", "reach", "success")  # deployment totals that get a Wilson interval
-GRASP_DEVIATIONS = ("grasp_deviation_mm", "grasp_deviation_xy_mm", "grasp_deviation_z_mm")
 MISREACH = "lateral_misreach"  # failure-classify's mis-reach label
 REQUIRED = ("experiment", "cell", "row", "config", "config_hash", "code_version", "rig", "metrics",
             "commands", F.A_INPUTS)
@@ -115,12 +114,17 @@ def read_record(path: str | Path) -> Record:
                   config_hash=d["config_hash"])
 
 
-def read_records(root: str | Path) -> list[Record]:
-    """Every record under `root` (results/<rig>/<experiment>/<cell>.json), sorted by rig, experiment, cell."""
+def record_paths(root: str | Path) -> list[Path]:
+    """The record files under `root` (results/<rig>/<experiment>/<cell>.json), sorted."""
     root = Path(root)
     if not root.is_dir():
         raise InputError("results directory not found", root)
-    recs = [read_record(p) for p in sorted(root.glob("*/*/*.json"))]
+    return sorted(p for p in root.glob("*/*/*.json") if not p.name.startswith("."))
+
+
+def read_records(root: str | Path) -> list[Record]:
+    """Every record under `root`, sorted by rig, experiment and cell."""
+    recs = [read_record(p) for p in record_paths(root)]
     return sorted(recs, key=lambda r: (r.rig, r.experiment, r.cell))
 
 
@@ -220,81 +224,3 @@ def build_record(experiment: str, cell: str, row: str, config: dict[str, Any], r
                   code_version=code_version(), metrics=metrics, commands=tuple(commands),
                   inputs=tuple(inputs), config_hash=h)
 
-
-# --- rendering (for `rcmact report`) --------------------------------------------------
-def pool(records: Iterable[Record]) -> dict[str, Any]:
-    """Deployment counts summed over records (seeds, scene sets), with pooled Wilson intervals."""
-    dep = [r.metrics["deployment"] for r in records if "deployment" in r.metrics]
-    return {k: success_count(sum(d[k]["k"] for d in dep), sum(d[k]["n"] for d in dep)) for k in COUNTS}
-
-
-def _count(c: Optional[dict]) -> str:
-    if not c or not c["n"]:
-        return "–"
-    lo, hi = c["ci95"]
-    return f"{c['k']}/{c['n']} [{lo * c['n']:.1f}, {hi * c['n']:.1f}]"
-
-
-def _mean(m: Optional[dict], digits: int = 3) -> str:
-    if not m or m.get("mean") is None:
-        return "–"
-    ci = m.get("ci95")
-    return f"{m['mean']:.{digits}f}" + (f" [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]" if ci else "")
-
-
-def _completion(d: dict) -> str:
-    c = d.get("completion_time_s") or {}
-    if c.get("median") is None:
-        return "–"
-    return f"{c['median']:.1f} ({c['q1']:.1f}–{c['q3']:.1f})"
-
-
-def _residual(r: Record) -> str:
-    loo = r.metrics.get("calibration", {}).get("loo_mm") or {}
-    return "–" if loo.get("median") is None else f"{loo['median']:.3f} / {loo['p95']:.3f}"
-
-
-def _runtime(r: Record) -> str:
-    return str(r.config.get("runtime") or "offline")
-
-
-def records_to_markdown(records: Sequence[Record]) -> str:
-    """Every experiment as a markdown table: one line per cell, a pooled line per row and
-    runtime, and whether the pooled full-task intervals of each pair of rows separate.
-    Counts read k/n [Wilson 95 % interval, in trials]; means [bootstrap 95 % over episodes]."""
-    out: list[str] = []
-    by_exp: dict[str, list[Record]] = {}
-    for r in records:
-        by_exp.setdefault(r.experiment, []).append(r)
-    for exp, recs in sorted(by_exp.items()):
-        cal = any("calibration" in r.metrics for r in recs)
-        cols = ["row", "cell", "runtime", "grasp", "reach", "full task", "completion s median (IQR)",
-                "MSE", "grasp dev mm", "xy mm", "z mm", "latency frames"] + (
-                    ["LOO residual mm median / p95"] if cal else [])
-        out += [f"### {exp}", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-        groups: dict[tuple[str, str], list[Record]] = {}
-        for r in recs:
-            groups.setdefault((r.row, _runtime(r)), []).append(r)
-        pooled = {}
-        for (row, rt), members in groups.items():
-            for r in sorted(members, key=lambda r: r.cell):
-                d, o = r.metrics.get("deployment", {}), r.metrics.get("offline", {})
-                line = [row, r.cell, rt, *(_count(d.get(k)) for k in COUNTS), _completion(d),
-                        _mean(o.get("mse"), 4), *(_mean(o.get(k)) for k in GRASP_DEVIATIONS),
-                        _mean(o.get("grasping_latency_frames"), 1)] + ([_residual(r)] if cal else [])
-                out.append("| " + " | ".join(line) + " |")
-            if any("deployment" in r.metrics for r in members):
-                pooled[(row, rt)] = p = pool(members)
-                line = [f"**{row}**", f"pooled ({len(members)} cells)", rt, *(_count(p[k]) for k in COUNTS)]
-                out.append("| " + " | ".join(line + [""] * (len(cols) - len(line))) + " |")
-        keys = sorted(pooled)
-        pairs = [(a, b) for i, a in enumerate(keys) for b in keys[i + 1:] if a[1] == b[1]]
-        if pairs:
-            out.append("")
-        for a, b in pairs:
-            sep = intervals_separate(pooled[a]["success"]["ci95"], pooled[b]["success"]["ci95"])
-            verdict = {True: "separate", False: "overlap (not separable at this sample size)",
-                       None: "no trials"}[sep]
-            out.append(f"- full task, {a[1]} runtime: {a[0]} vs {b[0]}: the 95 % intervals {verdict}")
-        out.append("")
-    return "\n".join(out)

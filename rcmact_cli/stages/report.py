@@ -19,6 +19,10 @@ Each deployment is one entry, named by the runtime it ran under. It builds:
   failures     when failures.json exists: the failure modes of `rcmact failure-classify`
   safety       when the rollouts recorded them: per trial, the safety filter's interventions
                (by reason), the least true tool-retina clearance and the retina contact steps
+With --results DIR it reads the experiment grid's records instead (results/<rig>/<experiment>/
+<cell>.json, workflow/Snakefile) and builds the paper's Tables I-III, the chunk sweep, the
+comparisons and failure modes from them, the paper's values beside ours (report/records.py),
+plus chunk_sensitivity.png where the chunk sweep has records.
 Numbers are rounded once, here, so every output format carries the same digits.
 """
 
@@ -47,16 +51,21 @@ STAGE = "report"
 class ReportConfig:
     """Options of `rcmact report`."""
 
-    runs: tuple[Path, ...] = doc(help="Training run directories (each with config.json and eval/).")
+    runs: tuple[Path, ...] = doc((), help="Training run directories (each with config.json and eval/).")
     format: str = doc("table", help="table (terminal only), markdown, csv, latex or json (also written to --out).")
     out: Optional[Path] = doc(None, help="Output directory for figures and the report file "
                                          "(default RUN/report for one run, ./report for several).")
     figures: bool = doc(True, help="Draw the PNG figures.")
     selection: Optional[Path] = doc(None, help="A select.json (rcmact select) whose ranking is added "
                                                "as the model-selection table.")
+    results: Optional[Path] = doc(None, help="A results directory of the experiment grid "
+                                             "(workflow/Snakefile): report its records instead of runs.")
 
     def __post_init__(self) -> None:
-        if not self.runs:
+        if self.results is not None:
+            if self.runs or self.selection is not None:
+                raise ConfigError("results", str(self.results), "give run directories or --results, not both")
+        elif not self.runs:
             raise ConfigError("runs", self.runs, "give at least one run directory")
         if self.format not in RF.FORMATS:
             raise ConfigError("format", self.format, f"use one of {', '.join(RF.FORMATS)}")
@@ -67,7 +76,7 @@ class ReportConfig:
     def out_dir(self) -> Path:
         if self.out is not None:
             return self.out
-        return self.runs[0] / "report" if len(self.runs) == 1 else Path("report")
+        return self.runs[0] / "report" if len(self.runs) == 1 and self.results is None else Path("report")
 
 
 @dataclass
@@ -395,9 +404,43 @@ def draw_figures(out: Path, runs, cals, labels) -> list[Path]:
 
 
 # --- the stage --------------------------------------------------------------------------
+def run_records(cfg: ReportConfig, progress: ProgressFn) -> tuple[ReportResult, list, list[str]]:
+    """The tables of a results directory's records, the records as inputs, the chunk figure."""
+    from rcmact_cli.core import records as REC
+    from rcmact_cli.report import records as RR
+
+    paths = REC.record_paths(cfg.results)
+    if not paths:
+        raise InputError("no records (results/<rig>/<experiment>/<cell>.json); run the workflow first",
+                         cfg.results)
+    recs = []
+    for k, p in enumerate(paths):
+        progress("reading records", k, len(paths))
+        recs.append(REC.read_record(p))
+    progress("reading records", len(paths), len(paths))
+    recs.sort(key=lambda r: (r.rig, r.experiment, r.cell))
+    result = ReportResult(out=cfg.out_dir, format=cfg.format, tables=RR.record_tables(recs))
+    if cfg.figures:
+        for rig in sorted({r.rig for r in recs}):
+            chunk = [r for r in recs if r.rig == rig and r.experiment == "chunk"]
+            chunks, series = RR.chunk_series(chunk)
+            if len(chunks) > 1:
+                from rcmact_cli.report import plots
+
+                result.figures.append(plots.chunk_sensitivity(
+                    cfg.out_dir / f"chunk_sensitivity-{rig}.png", chunks,
+                    {"MSE": series["mse"], "grasp deviation": series["grasp_deviation_mm"],
+                     "grasping latency": series["grasping_latency_frames"]}))
+    return result, [F.input_record(p) for p in paths], [str(cfg.results)]
+
+
 def run(cfg: ReportConfig, progress: Optional[ProgressFn] = None) -> ReportResult:
-    """Build the report tables (and figures) of cfg.runs; write them into cfg.out_dir."""
+    """Build the report tables (and figures) of cfg.runs, or of cfg.results' records; write
+    them into cfg.out_dir."""
     progress = progress_or_default(progress)
+    if cfg.results is not None:
+        result, inputs, sources = run_records(cfg, progress)
+        return write_report(cfg, result, inputs, sources)
     loaded = []
     for k, r in enumerate(cfg.runs):
         progress("reading runs", k, len(cfg.runs))
@@ -423,9 +466,15 @@ def run(cfg: ReportConfig, progress: Optional[ProgressFn] = None) -> ReportResul
         progress("drawing figures", 0, 1)
         result.figures = draw_figures(out, runs, cals, tags_of(runs))
         progress("drawing figures", 1, 1)
+    return write_report(cfg, result, inputs, [str(r["run"]) for r in loaded])
+
+
+def write_report(cfg: ReportConfig, result: ReportResult, inputs: list, sources: list[str]) -> ReportResult:
+    """report.json (tables and provenance) and, for a text format, the report file."""
+    out = cfg.out_dir
     docu = {F.A_FORMAT: RN.REPORT_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
             F.A_RCMACT_VERSION: __version__, F.A_CONFIG: to_jsonable(cfg), F.A_INPUTS: inputs,
-            "runs": [str(r["run"]) for r in loaded], "tables": tables,
+            "runs" if cfg.results is None else "results": sources, "tables": result.tables,
             "figures": [p.name for p in result.figures]}
     docu = json.loads(json.dumps(to_jsonable(docu)))
     F.write_json(out / "report.json", docu)

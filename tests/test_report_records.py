@@ -1,0 +1,140 @@
+"""`rcmact report --results`: the paper's tables from results records, in every format."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from rcmact_cli.cli import app
+from rcmact_cli.core import formats as F
+from rcmact_cli.core import records as R
+from rcmact_cli.core.errors import ConfigError, InputError
+from rcmact_cli.core.stats import wilson_interval
+from rcmact_cli.report import records as RR
+from rcmact_cli.stages import report
+from tests.test_records import make_record
+
+
+def write_grid(tmp_path):
+    """Table I: RCM-ACT at two seeds x two scene sets, ACT at one seed; a chunk sweep."""
+    root = tmp_path / "results"
+    recs = []
+    for seed, scenes, k in ((0, 1000, 11), (0, 2000, 13), (1, 1000, 9), (1, 2000, 12)):
+        recs.append(make_record(tmp_path, f"rcm-act--s{seed}--paper--scenes{scenes}", success=k, seed=seed,
+                                scenes=scenes))
+    recs.append(make_record(tmp_path, "act--s0--paper--scenes1000", row="ACT", row_id="act", success=0))
+    recs.append(make_record(tmp_path, "act--s0--paper--scenes2000", row="ACT", row_id="act", success=1,
+                            scenes=2000))
+    for r in recs:
+        R.write_record(root / r.rig / r.experiment / f"{r.cell}.json", r)
+    return root, recs
+
+
+def table(tables, name):
+    (t,) = [t for t in tables if t["name"] == name]
+    return [dict(zip(t["columns"], row)) for row in t["rows"]]
+
+
+def test_table1_pools_seeds_and_scene_sets_with_the_paper_beside(tmp_path):
+    _, recs = write_grid(tmp_path)
+    tables = RR.record_tables(recs)
+    rows = table(tables, "table1-paper")
+    ours = [r for r in rows if r["runtime"] == "paper"]
+    assert [r["Method"] for r in rows] == ["RCM-ACT", "paper: RCM-ACT", "ACT", "paper: ACT"]
+    lo, hi = wilson_interval(45, 80)  # 11 + 13 + 9 + 12 of 4 x 20
+    assert ours[0]["full task"] == f"45/80 [{lo * 80:.1f}, {hi * 80:.1f}]"
+    assert ours[0]["cells (seeds; scene sets)"] == "4 (0, 1; 1000, 2000)"
+    lo, hi = wilson_interval(11, 20)
+    assert rows[1]["full task"] == f"11/20 [{lo * 20:.1f}, {hi * 20:.1f}]" and rows[1]["MSE"] == "0.01499"
+    # offline: one evaluation per seed (both seeds have mean 0.02): mean of the seeds [min, max]
+    assert ours[0]["MSE"] == "0.02000 [0.02000, 0.02000]"
+    seeds = table(tables, "table1-seeds-paper")
+    assert [(r["Method"], r["seed"], r["full task"].split(" ")[0]) for r in seeds] == [
+        ("RCM-ACT", 0, "24/40"), ("RCM-ACT", 1, "21/40"), ("ACT", 0, "1/40")]
+    assert seeds[0]["MSE"].startswith("0.02000 [")  # one seed: the bootstrap interval
+    (cmp,) = table(tables, "comparisons-paper")
+    assert (cmp["row A"], cmp["row B"], cmp["intervals"]) == ("RCM-ACT", "ACT", "separate")
+    (fl,) = [r for r in table(tables, "failures-paper") if r["Method"] == "RCM-ACT"]
+    assert fl["failed"] == "8/12" and fl["mis-reach"] == 4 and fl["mis-reach drift at closing mm"] == "0.27 0.27 0.27 0.27"
+
+
+def test_close_rows_are_called_not_separable_and_rigs_stay_apart(tmp_path):
+    recs = [make_record(tmp_path, "a", row="A", row_id="a", success=10),
+            make_record(tmp_path, "b", row="B", row_id="b", success=12),
+            make_record(tmp_path, "c", row="A", row_id="a", success=3, rig="ideal")]
+    tables = RR.record_tables(recs)
+    (cmp,) = table(tables, "comparisons-paper")
+    assert cmp["intervals"] == "overlap: not separable at this sample size"
+    assert [r["Method"] for r in table(tables, "table1-ideal")] == ["A"]
+    assert not [t for t in tables if t["name"] == "comparisons-ideal"]  # one row: nothing to compare
+
+
+def test_table2_table3_and_the_chunk_sweep(tmp_path):
+    from tests.test_records import deployment_file, offline_file
+
+    def rec(exp, cell, row_id, label, config=None, calibration=None, **files):
+        cfg = {"row": row_id, "seed": 0, "runtime": "paper", "scenes": 1000, **(config or {})}
+        return R.build_record(exp, cell, label, cfg, rig="paper", commands=[], calibration=calibration, **files)
+
+    cal = tmp_path / "calibration.json"
+    F.write_json(cal, {"format": R.CALIBRATION_FORMAT, "format_version": 1, "config": {"fiducials": 2},
+                       "episodes": [{"episode_id": "e0", "offset_mm": 1.0, "offset_deg": 2.0, "fre_rms_mm": 0.1,
+                                     "loo_mm": [0.2]}],
+                       "holdout": {"2": {"median": 0.25, "p95": 0.5, "median_mm": 0.2, "p95_mm": 0.4}}})
+    off = offline_file(tmp_path / "o.json", [0.01, 0.03])
+    dep = deployment_file(tmp_path / "d.json", 5, 6, 4, 20)
+    recs = [rec("table2", "f2--s0", "f2", "2 fiducials", calibration=cal, offline=off, deployment=dep),
+            rec("table3", "m0.6-n3--s0", "m0.6-n3", "m = 0.6, N = 3", offline=off, deployment=dep)]
+    for c, vals in ((30, [0.01, 0.01]), (90, [0.02, 0.04]), (150, [0.03, 0.03])):
+        recs.append(rec("chunk", f"c{c}--s0", f"c{c}", f"chunk {c}",
+                        config={"runtime": None, "train_args": [] if c == 90 else ["--chunk", str(c)]},
+                        offline=offline_file(tmp_path / f"o{c}.json", vals)))
+    tables = RR.record_tables(recs)
+    (t2,) = table(tables, "table2-paper")
+    assert t2["N_fid"] == "2" and t2["hold-out residual median / p95 (fraction of baseline)"] == "0.250 / 0.500"
+    assert t2["paper's"] == f"{76.3 * 0.207 / 82.4:.3f} / {154.9 * 0.207 / 82.4:.3f}"
+    (t3,) = table(tables, "table3-paper")
+    assert t3["buffer"] == "m = 0.6, N = 3" and t3["latency frames"] is None and t3["full task"].startswith("4/20")
+    chunk = table(tables, "chunk-paper")
+    assert [r["chunk"] for r in chunk] == [30, 90, 150]
+    assert [r["MSE norm"] for r in chunk] == [0.0, 1.0, 1.0]  # means 0.01, 0.03, 0.03
+
+
+def test_stage_writes_every_format_and_the_chunk_figure(tmp_path):
+    root, _ = write_grid(tmp_path)
+    for fmt, name in (("markdown", "report.md"), ("csv", "report.csv"), ("latex", "report.tex")):
+        res = report.run(report.ReportConfig(results=root, format=fmt, out=tmp_path / fmt))
+        assert (tmp_path / fmt / name).read_text() == res.text and "RCM-ACT" in res.text
+    doc = json.loads((tmp_path / "markdown" / "report.json").read_text())
+    assert doc["results"] == [str(root)] and len(doc["inputs"]) == 6
+    assert {t["name"] for t in doc["tables"]} >= {"table1-paper", "comparisons-paper"}
+
+
+def test_bad_results_input(tmp_path):
+    with pytest.raises(InputError, match="results directory not found"):
+        report.run(report.ReportConfig(results=tmp_path / "none", out=tmp_path / "o"))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="no records"):
+        report.run(report.ReportConfig(results=tmp_path / "empty", out=tmp_path / "o"))
+    with pytest.raises(ConfigError, match="not both"):
+        report.ReportConfig(runs=(tmp_path,), results=tmp_path)
+    root, recs = write_grid(tmp_path)
+    p = root / "paper" / "table1" / f"{recs[0].cell}.json"
+    d = json.loads(p.read_text())
+    d["metrics"]["deployment"]["success"]["k"] = 20
+    d["config"]["seed"] = 7  # an edited record no longer matches its hash
+    p.write_text(json.dumps(d))
+    with pytest.raises(InputError, match="config_hash"):
+        report.run(report.ReportConfig(results=root, out=tmp_path / "o"))
+
+
+def test_cli_report_results(tmp_path):
+    root, _ = write_grid(tmp_path)
+    res = CliRunner().invoke(app, ["report", "--results", str(root), "--format", "markdown",
+                                   "--out", str(tmp_path / "r")])
+    assert res.exit_code == 0, res.output
+    assert "### Table I: deployment pooled" in res.output and "paper: RCM-ACT" in res.output
+    res = CliRunner().invoke(app, ["report", "--results", str(tmp_path / "missing")])
+    assert res.exit_code == 2 and "results directory not found" in res.output
