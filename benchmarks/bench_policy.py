@@ -14,7 +14,7 @@ of every global batch), the way `torchrun --nproc-per-node 2 -m rcmact_cli train
 on 30 synthetic 128x96 stereo episodes whose tool goes to a 1.5 mm dark ring at a random
 place, then reports the held-out error of the predicted final target in mm.
 `share` states one-thread training throughput of the cpu preset at the recipe's configuration
-(chunk 90, relative-xy targets, image shift 3, scene shift 0.126 mm/px: docs/reproduce.sh) and
+(chunk 90, relative-xy targets, image shift 3, scene shift 0.126 mm/px: `rcmact train`'s defaults) and
 batch-1 chunk latency as a share of this machine's fp32 matmul peak, measured in the same run:
 the model's FLOPs come from torch.utils.flop_counter, and the peak is the GFLOP/s of the very
 matrix products the step does (every mm/addmm/bmm at its own shape, each convolution as its
@@ -121,7 +121,7 @@ def throughput(name: str, steps: int, procs: int = 1) -> None:
 
 
 # --- share of the matmul peak ----------------------------------------------------------
-# The recipe (docs/reproduce.sh, the defaults): chunk 90, relative-xy targets, 3-px image shift, read as
+# The recipe (`rcmact train`'s defaults): chunk 90, relative-xy targets, 3-px image shift, read as
 # a move of the scene at the simulated rig's 0.126 mm/px (the synthetic episodes carry no camera
 # matrices for `auto` to read it from).
 RECIPE = dict(chunk=90, action_mode="relative-xy", image_shift=3)
