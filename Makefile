@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test install install-dev clean bench
+.PHONY: demo test install install-dev clean bench results
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -26,6 +26,10 @@ demo: install
 
 test: install-dev
 	$(BIN)/python -m pytest
+
+# docs/tables/: the paper's tables rendered from the grid's records in results/ (docs/reproduce.md)
+results: install
+	$(BIN)/rcmact report --results results --format markdown --out docs/tables
 
 bench: install
 	$(BIN)/python benchmarks/bench_data_stages.py

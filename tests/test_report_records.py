@@ -138,3 +138,18 @@ def test_cli_report_results(tmp_path):
     assert "### Table I: deployment pooled" in res.output and "paper: RCM-ACT" in res.output
     res = CliRunner().invoke(app, ["report", "--results", str(tmp_path / "missing")])
     assert res.exit_code == 2 and "results directory not found" in res.output
+
+
+def test_docs_tables_are_the_committed_records_rendered(tmp_path):
+    """docs/tables/report.md is `make results` over results/: regenerated, never typed."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    committed = root / "docs" / "tables" / "report.md"
+    has_records = (root / "results").is_dir() and bool(R.record_paths(root / "results"))
+    if not has_records:
+        assert not committed.exists(), "docs/tables/report.md without records in results/"
+        return
+    res = report.run(report.ReportConfig(results=root / "results", format="markdown", out=tmp_path,
+                                         figures=False))
+    assert committed.read_text() == res.text, "docs/tables/report.md is stale: run `make results`"
