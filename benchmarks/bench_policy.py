@@ -230,8 +230,9 @@ def _inference(cfg) -> dict:
     m = ACTModel(cfg, 5, 5, 2).eval().requires_grad_(False)
     q = torch.zeros(1, 5)
     img = torch.zeros(1, 2, cfg.image_height, cfg.image_width, 3, dtype=torch.uint8)
+    z = torch.zeros(1, cfg.latent_dim)
     frozen = frozen_chunk(m)
-    return {"eager model": lambda: m(q, img), "frozen (runtime.frozen_chunk)": lambda: frozen(q, img)}
+    return {"eager model": lambda: m(q, img), "frozen (runtime.frozen_chunk)": lambda: frozen(q, img, z)}
 
 
 def _spread(x: list[float], scale: float = 1.0, fmt: str = ".0f") -> str:

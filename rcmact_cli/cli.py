@@ -382,19 +382,23 @@ def evaluate(
     run: Path = typer.Argument(..., help=fh(EC, "run"), show_default=False),
     episodes: Optional[Path] = typer.Option(None, "--episodes", help=fh(EC, "episodes")),
     rollouts: Optional[Path] = typer.Option(None, "--rollouts", help=fh(EC, "rollouts")),
-    query_hz: float = typer.Option(5.0, "--query-hz", help=fh(EC, "query_hz")),
-    weighting: str = typer.Option("exp", "--weighting", help=fh(EC, "weighting")),
-    m: float = typer.Option(0.8, "--buffer-m", help=fh(EC, "m")),
-    n_chunks: int = typer.Option(3, "--buffer-n", help=fh(EC, "n_chunks")),
+    config_file: Optional[Path] = typer.Option(None, "--config", metavar="FILE.toml", help=CONFIG_HELP),
+    query_hz: Optional[float] = typer.Option(None, "--query-hz", help=fh(EC, "query_hz", True)),
+    weighting: Optional[str] = typer.Option(None, "--weighting", help=fh(EC, "weighting", True)),
+    m: Optional[float] = typer.Option(None, "--buffer-m", help=fh(EC, "m", True)),
+    n_chunks: Optional[int] = typer.Option(None, "--buffer-n", help=fh(EC, "n_chunks", True)),
     all_episodes: bool = typer.Option(False, "--all-episodes", help=fh(EC, "all_episodes")),
-    checkpoint: str = typer.Option("best", "--checkpoint", help=fh(EC, "checkpoint")),
+    checkpoint: Optional[str] = typer.Option(None, "--checkpoint", help=fh(EC, "checkpoint", True)),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help=fh(EC, "out")),
     json_out: bool = JSON_OPT,
 ) -> None:
-    """Score a run offline against held-out expert episodes and/or its closed-loop rollouts."""
-    cfg = EC(run=run, episodes=episodes, rollouts=rollouts, query_hz=query_hz,
-             weighting=weighting, m=m, n_chunks=n_chunks, all_episodes=all_episodes,
-             checkpoint=checkpoint, out=out)
+    """Score a run offline against held-out expert episodes and/or its closed-loop rollouts.
+
+    The replay's other settings (`latent = "sample"`, its `seed`) are set through --config FILE.toml."""
+    base = EC(run=run, episodes=episodes, rollouts=rollouts, out=out)
+    cfg = replace_given(load_overrides(base, config_file, skip=("run", "episodes", "rollouts", "out")),
+                        query_hz=query_hz, weighting=weighting, m=m, n_chunks=n_chunks,
+                        all_episodes=all_episodes or None, checkpoint=checkpoint)
     run_stage(evaluate_stage.run, cfg, json_out, print_evaluation)
 
 

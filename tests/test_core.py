@@ -39,6 +39,16 @@ def test_so3_exp_log_round_trip(rng):
         np.testing.assert_allclose(G.so3_exp(G.so3_log(R)), R, atol=1e-6)
 
 
+def test_rotate_xy_is_the_in_plane_part_of_a_rotation_about_z(rng):
+    v, angle = rng.normal(size=(4, 3, 2)), rng.uniform(-np.pi, np.pi, size=(4, 1))
+    out = G.rotate_xy(v, angle)
+    for i in range(4):
+        R = G.so3_exp(np.array([0.0, 0.0, angle[i, 0]]))
+        np.testing.assert_allclose(out[i], v[i] @ R[:2, :2].T, atol=1e-12)
+    np.testing.assert_allclose(G.rotate_xy(out, -angle), v, atol=1e-12)  # Rz(-a) Rz(a) = I
+    np.testing.assert_allclose(G.rotate_xy([1.0, 0.0], np.pi / 2), [0.0, 1.0], atol=1e-15)
+
+
 def test_kabsch_recovers_transform_including_reflection_cases(rng):
     reflections = 0
     for _ in range(50):

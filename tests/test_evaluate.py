@@ -92,7 +92,7 @@ def test_rollouts_record_every_trial_and_score(chain):
     assert d["totals"]["success"] == sum(t["success"] for t in d["trials"])
     assert ev.written == [chain / "run" / "eval" / "deploy-roll.json"]
     assert d["runtime"] == {"runtime": "rcmact", "gripper": "binary", "weighting": "act", "m": 0.8,
-                            "n_chunks": 15}
+                            "n_chunks": 15, "latent": "zero"}
     # a second runtime on the same run is a second file beside the first, or where --out says
     other = evaluate.run(evaluate.EvaluateConfig(run=chain / "run", rollouts=out, out=chain / "elsewhere.json"))
     assert other.written == [chain / "elsewhere.json"] and (chain / "run" / "eval" / "deploy-roll.json").is_file()
@@ -203,6 +203,33 @@ def test_checkpoint_option_picks_best_or_last(chain, tmp_path):
         r = runner.invoke(app, cmd + ["--checkpoint", "final"])
         assert r.exit_code == 2 and "checkpoint" in r.output, r.output
     assert not (tmp_path / "bad").exists()
+
+
+def test_offline_replay_samples_the_latent_as_a_config_file_says(chain, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(chain / "run", run)
+    conf = tmp_path / "encoder.toml"
+
+    def replay(text):
+        conf.write_text(text)
+        r = runner.invoke(app, ["evaluate", str(run), "--episodes", str(chain / "cal"), "--all-episodes",
+                                "--config", str(conf), "--json"])
+        assert r.exit_code == 0, r.output
+        return json.loads((run / "eval" / "offline.json").read_text())
+
+    zero = replay("")
+    sample = replay('latent = "sample"\n')
+    assert (zero["latent"], sample["latent"]) == ("zero", "sample") and sample["config"]["seed"] == 0
+    assert sample["buffer"] == zero["buffer"] == {"weighting": "exp", "m": 0.8, "n_chunks": 3}
+    mse = lambda off: [e["mse"] for e in off["episodes"]]  # noqa: E731
+    assert mse(replay('latent = "sample"\n')) == mse(sample)  # seeded: the same numbers again
+    assert mse(sample) != mse(zero)
+    assert mse(replay('latent = "sample"\nseed = 5\n')) != mse(sample)
+    assert replay('latent = "sample"\nm = 0.6\n')["buffer"]["m"] == 0.6
+    for text, where in (('latent = "mean"\n', "encoder.toml: latent"), ("run = \"x\"\n", "encoder.toml: run")):
+        conf.write_text(text)
+        r = runner.invoke(app, ["evaluate", str(run), "--episodes", str(chain / "cal"), "--config", str(conf)])
+        assert r.exit_code == 2 and where in r.output, r.output
 
 
 def test_binary_gripper_state_has_hysteresis_and_an_armed_release():

@@ -12,7 +12,7 @@ from rcmact_cli.core.geometry import random_rotation
 from rcmact_cli.policy.checkpoint import save_checkpoint
 from rcmact_cli.policy.data import from_targets
 from rcmact_cli.policy.modeling import ACTModel
-from rcmact_cli.policy.runtime import RUNTIMES, Policy, RuntimeConfig, frozen_chunk
+from rcmact_cli.policy.runtime import RUNTIMES, Policy, RuntimeConfig, frozen_chunk, latent_generator
 
 # The paper's runtime without inference delay: the buffer's mechanics alone.
 PLAIN = dataclasses.replace(RUNTIMES["paper"], inference_delay_ms=0.0)
@@ -62,7 +62,7 @@ def test_query_rate_is_separate_from_the_control_rate(ckpt):
     pol = Policy.load(ckpt, PLAIN)
     calls = []
     real = pol.predict_chunk
-    pol.predict_chunk = lambda q, im: calls.append(1) or real(q, im)
+    pol.predict_chunk = lambda q, im, z=None: calls.append(1) or real(q, im, z)
     pol.reset()
     for i in range(9):  # 15 Hz control for 0.6 s -> queries at 0, 0.2, 0.4
         pol.act(obs([5, 4, 3, 0, 0]), i / 15.0)
@@ -131,13 +131,18 @@ def test_the_frozen_chunk_gives_the_eager_models_numbers_at_any_batch_size(keypo
     for b in (1, 3):
         q = torch.randn(b, 5, generator=g)
         img = torch.randint(0, 256, (b, 2, 24, 32, 3), generator=g, dtype=torch.uint8)
+        z = torch.zeros(b, TINY.latent_dim)
         with torch.no_grad():
-            want = m(q, img)[0]  # (B, K, A)
-        got = frozen(q, img)
+            want = m(q, img)[0]  # (B, K, A) at z = 0
+            drawn = torch.randn(b, TINY.latent_dim, generator=g)
+            want_drawn = m(q, img, latent=drawn)[0]
+        got = frozen(q, img, z)
         assert got.shape == want.shape
         torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(frozen(q, img, drawn), want_drawn, rtol=1e-6, atol=1e-6)
+        assert not torch.allclose(want_drawn, want)  # the latent reaches the chunk
     q[0, 0] += 1.0  # a different input gives a different chunk: the trace did not bake its example in
-    assert not torch.allclose(frozen(q, img), want)
+    assert not torch.allclose(frozen(q, img, z), want)
 
 
 def test_predict_chunk_is_the_models_chunk_denormalised(ckpt):
@@ -151,3 +156,39 @@ def test_predict_chunk_is_the_models_chunk_denormalised(ckpt):
         raw = pol.model(qn, img)[0].double().numpy()
     want = from_targets(raw * pol.a_std + pol.a_mean, q, pol.config.action_mode)  # (2, K, 5) in C0
     np.testing.assert_allclose(pred, want, rtol=1e-5, atol=1e-5)
+
+
+def test_a_sampled_latent_is_drawn_per_query_from_the_episode_seed(ckpt):
+    sample = dataclasses.replace(PLAIN, latent="sample")
+    assert RUNTIMES["paper"].latent == RUNTIMES["rcmact"].latent == "zero"
+    assert sample.label() == "paper (inference_delay_ms 0, latent sample)"
+    with pytest.raises(InputError, match="latent"):
+        dataclasses.replace(PLAIN, latent="mean")
+
+    def targets(runtime, seed, record=None):
+        pol = Policy.load(ckpt, runtime)
+        if record is not None:
+            real = pol.predict_chunk
+            pol.predict_chunk = lambda q, im, z=None: record.append(z) or real(q, im, z)
+        pol.reset(seed=seed)
+        return np.stack([pol.act(obs([5, 4, 3, 0, 0], seed=i), i / 15.0) for i in range(7)])
+
+    drawn = []
+    a = targets(sample, [1000, 3], drawn)
+    assert np.array_equal(a, targets(sample, [1000, 3]))  # the same episode seed: the same targets
+    assert not np.allclose(a, targets(sample, [1000, 4]))
+    assert not np.allclose(a, targets(PLAIN, [1000, 3]))  # z = 0 is another policy's answer
+    zeros = []
+    assert np.array_equal(targets(PLAIN, [1000, 3], zeros), targets(PLAIN, None))  # z = 0 ignores the seed
+    assert zeros == [None] * 3  # queries at 0, 0.2, 0.4 s, each at z = 0
+    # one standard-normal draw (1, L) per query, in order, from the seed's own stream
+    rng = latent_generator([1000, 3])
+    assert len(drawn) == 3
+    for z in drawn:
+        np.testing.assert_array_equal(z, rng.standard_normal((1, TINY.latent_dim)))
+    assert not np.array_equal(drawn[0], np.random.default_rng([1000, 3]).standard_normal((1, TINY.latent_dim)))
+    pol = Policy.load(ckpt, sample)
+    pol.reset(seed=[1000, 3])
+    first = pol.act(obs([5, 4, 3, 0, 0]), 0.0)
+    pol.reset(seed=[1000, 3])  # reset restarts the stream
+    assert np.array_equal(pol.act(obs([5, 4, 3, 0, 0]), 0.0), first)

@@ -10,10 +10,11 @@ from typer.testing import CliRunner
 
 from policy_helpers import TINY, make_episodes, seal_episodes, tiny_weights
 from rcmact_cli.cli import app
+from rcmact_cli.core import formats as F
 from rcmact_cli.core.errors import ConfigError
 from rcmact_cli.policy import data as D
 from rcmact_cli.policy.checkpoint import load_checkpoint
-from rcmact_cli.policy.runtime import Policy
+from rcmact_cli.policy.runtime import RUNTIMES, Policy
 from rcmact_cli.stages import train as T
 
 
@@ -65,21 +66,32 @@ def test_shift_images_moves_content_with_edge_padding_and_is_seeded():
     assert moved.min() == 0 and moved.max() == 11  # replicated edge, never wrapped-around content
 
 
-def test_relative_policy_predicts_offsets_and_the_runtime_adds_the_state(tmp_path):
-    eps = make_episodes(tmp_path / "eps", n=3)
-    cfg = dataclasses.replace(TINY, action_mode="relative-xy", image_shift=2)
+def train_tiny(tmp_path, mode: str, **episodes) -> tuple[dict, Policy]:
+    """A tiny policy of action mode `mode` trained for 4 steps: its best.pt and the deployed policy."""
+    eps = make_episodes(tmp_path / "eps", n=3, **episodes)
+    cfg = dataclasses.replace(TINY, action_mode=mode, image_shift=2)
     T.run(T.TrainConfig(episodes=eps, out=tmp_path / "run", policy=cfg, steps=4, val_fraction=0))
-    data = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
-    assert data["policy_config"]["action_mode"] == "relative-xy"
-    pol = Policy.load(tmp_path / "run" / "checkpoints" / "best.pt")
+    best = tmp_path / "run" / "checkpoints" / "best.pt"
+    return load_checkpoint(best), Policy.load(best)
+
+
+def query_two_states(pol: Policy, q: np.ndarray, state: slice) -> tuple[dict, np.ndarray, np.ndarray]:
+    """Random frames for two states q (2, 5); `predict_chunk`'s (2, K, 5) and the model's own chunk,
+    fed the normalised state's `state` entries, denormalised (the targets)."""
     rng = np.random.default_rng(0)
     images = {c: rng.integers(0, 256, (2, 24, 32, 3), dtype=np.uint8) for c in ("left", "right")}
-    q = np.array([[1.0, 2.0, 3.0, 0.1, 0.0], [6.0, 5.0, 4.0, -0.2, 1.0]])
     chunk = pol.predict_chunk(q, images)  # (B, K, 5) absolute
     with torch.no_grad():
-        qn = torch.as_tensor((q - pol.q_mean) / pol.q_std, dtype=torch.float32)
-        img = torch.as_tensor(pol._images(images, batched=True))
-        raw = pol.model(qn, img)[0].double().numpy() * pol.a_std + pol.a_mean  # offsets
+        qn = torch.as_tensor(((q - pol.q_mean) / pol.q_std)[:, state], dtype=torch.float32)
+        raw = pol.model(qn, torch.as_tensor(pol._images(images, batched=True)))[0].double().numpy()
+    return images, chunk, raw * pol.a_std + pol.a_mean
+
+
+def test_relative_policy_predicts_offsets_and_the_runtime_adds_the_state(tmp_path):
+    data, pol = train_tiny(tmp_path, "relative-xy")
+    assert data["policy_config"]["action_mode"] == "relative-xy"
+    q = np.array([[1.0, 2.0, 3.0, 0.1, 0.0], [6.0, 5.0, 4.0, -0.2, 1.0]])
+    _, chunk, raw = query_two_states(pol, q, slice(None))  # raw: offsets
     assert np.allclose(chunk[..., :2], raw[..., :2] + q[:, None, :2])
     assert np.allclose(chunk[..., 2:], raw[..., 2:])
 
@@ -265,3 +277,92 @@ def test_shift_scene_auto_reads_the_floor_scale_from_the_camera_matrices(tmp_pat
     with pytest.raises(InputError, match="image axes"):
         T.run(T.TrainConfig(episodes=eps, out=tmp_path / "badax", policy=aug, steps=1, val_fraction=0))
     assert not (tmp_path / "badax" / "checkpoints").exists()
+
+
+def test_tool_frame_targets_are_offsets_in_the_tools_frame_and_invert_exactly():
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=(4, 5)) * [3, 3, 2, 2, 0.5]  # (B, S)
+    a = rng.normal(size=(4, 6, 5)) * [3, 3, 2, 2, 0.5]  # (B, K, A)
+    t = D.to_targets(a, q, "relative-tool")
+    c, s = np.cos(q[:, 3])[:, None], np.sin(q[:, 3])[:, None]
+    dx, dy = a[..., 0] - q[:, None, 0], a[..., 1] - q[:, None, 1]
+    np.testing.assert_allclose(t[..., 0], c * dx + s * dy, atol=1e-12)  # Rz(-theta_t) (a_xy - q_xy)
+    np.testing.assert_allclose(t[..., 1], -s * dx + c * dy, atol=1e-12)
+    np.testing.assert_allclose(t[..., 2:4], a[..., 2:4] - q[:, None, 2:4], atol=1e-12)
+    assert np.array_equal(t[..., 4], a[..., 4])  # the gripper stays absolute
+    np.testing.assert_allclose(D.from_targets(t, q, "relative-tool"), a, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(D.to_targets(D.from_targets(a, q, "relative-tool"), q, "relative-tool"), a,
+                               rtol=0, atol=1e-12)
+    assert D.state_input(q, "relative-tool").shape == (4, 1) and np.array_equal(D.state_input(q, "relative-tool")[:, 0], q[:, 4])
+    assert D.state_input(q, "relative-xy") is q and D.state_input_dim(5, "relative-tool") == 1
+
+
+def _moved(e, R, d, phi):
+    """Episode e with its robot frame changed: p -> R p + d, theta -> theta + phi (states and actions)."""
+    out = {}
+    for name in ("qpos", "action"):
+        v = getattr(e, name).copy()
+        v[:, :3] = v[:, :3] @ R.T + d
+        v[:, 3] += phi
+        out[name] = v
+    return dataclasses.replace(e, **out)
+
+
+def test_a_change_of_robot_frame_leaves_tool_frame_inputs_and_targets_unchanged(tmp_path):
+    from rcmact_cli.core.geometry import so3_exp
+
+    paths = sorted(make_episodes(tmp_path / "eps", n=2, rows=30).glob("*.h5"))
+    eps = [D.load_episode(D.read_episode_info(p), TINY.image_size, tmp_path / "cache") for p in paths]
+    idx, k = [0, 7, 25, 31, 50], 8  # 25 and 50 run past their episode's end: padded entries
+    rng = np.random.default_rng(2)
+
+    def batch(episodes, mode):
+        return D.ChunkDataset(episodes, k, D.compute_stats(episodes, chunk=k, action_mode=mode), mode).batch(idx)
+
+    for _ in range(4):  # a rotation about the vertical and a translation, as a whole-episode frame change
+        phi = rng.uniform(-np.pi, np.pi)
+        R, d = so3_exp(np.array([0.0, 0.0, phi])), rng.normal(size=3) * 5.0
+        moved = [_moved(e, R, d, phi) for e in eps]
+        a, b = batch(eps, "relative-tool"), batch(moved, "relative-tool")
+        assert a["qpos"].shape == (5, 1)
+        np.testing.assert_allclose(b["qpos"], a["qpos"], atol=1e-6)
+        np.testing.assert_allclose(b["action"], a["action"], atol=1e-5)
+        assert np.array_equal(a["is_pad"], b["is_pad"]) and np.array_equal(a["images"], b["images"])
+        # the other modes see the frame: the same change moves their inputs or targets
+        for mode in ("relative-xy", "absolute"):
+            x, y = batch(eps, mode), batch(moved, mode)
+            assert not (np.allclose(x["qpos"], y["qpos"], atol=1e-3) and np.allclose(x["action"], y["action"], atol=1e-3))
+    # a tilt of the frame (a rotation about a horizontal axis) mixes z into x, y: no 4-DoF pose cancels it
+    tilted = [_moved(e, so3_exp(np.array([0.3, 0.0, 0.0])), np.zeros(3), 0.0) for e in eps]
+    assert not np.allclose(batch(eps, "relative-tool")["action"], batch(tilted, "relative-tool")["action"], atol=1e-3)
+
+
+def test_a_tool_frame_policy_is_fed_the_gripper_and_deploys_absolute_commands(tmp_path):
+    data, pol = train_tiny(tmp_path, "relative-tool", fmt=F.SYNCED_FORMAT)
+    assert data["state_dim"] == 5 and data["model"]["state_proj.weight"].shape[1] == 1
+    assert data["model"]["vae_state.weight"].shape[1] == 1
+    q = np.array([[1.0, 2.0, 3.0, 0.7, 0.0], [6.0, 5.0, 4.0, -0.2, 1.0]])
+    images, chunk, raw = query_two_states(pol, q, slice(4, 5))  # fed the gripper alone; raw: tool-frame offsets
+    np.testing.assert_allclose(chunk, D.from_targets(raw, q, "relative-tool"), atol=1e-5)
+    np.testing.assert_allclose(D.to_targets(chunk, q, "relative-tool"), raw, atol=1e-5)  # and back
+    # the same observation at another x, y, z and theta: the same offsets, so the commands move with the tool
+    q2 = q.copy()
+    q2[:, :4] += [2.0, -1.0, 0.5, 0.4]
+    np.testing.assert_allclose(D.to_targets(pol.predict_chunk(q2, images), q2, "relative-tool"), raw, atol=1e-5)
+    # uncalibrated (identity transform): the first robot-frame command is the chunk's first entry
+    o = {"qpos": q[0], "images": {c: v[0] for c, v in images.items()}}
+    plain = Policy.load(tmp_path / "run" / "checkpoints" / "best.pt",
+                        dataclasses.replace(RUNTIMES["paper"], inference_delay_ms=0.0))
+    np.testing.assert_allclose(plain.act(o, 0.0), chunk[0, 0], atol=1e-9)
+
+
+def test_move_scene_leaves_a_tool_frame_batch_unchanged(tmp_path):
+    eps = [D.load_episode(D.read_episode_info(p), TINY.image_size, tmp_path / "cache")
+           for p in sorted(make_episodes(tmp_path / "eps", n=2, rows=30).glob("*.h5"))]
+    ds = D.ChunkDataset(eps, 8, D.compute_stats(eps, chunk=8, action_mode="relative-tool"), "relative-tool")
+    batch = ds.batch([0, 5, 23])
+    before = {key: v.copy() for key, v in batch.items()}
+    t = ds.move_scene(batch, np.full((3, 2, 2), 3.0, np.float32), 0.1)
+    assert np.allclose(t, [[0.3, -0.3]] * 3)
+    for key in before:
+        assert np.array_equal(batch[key], before[key])

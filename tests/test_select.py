@@ -146,6 +146,9 @@ def test_refuses_what_cannot_be_compared(folds, tmp_path):
     evaluate.run(evaluate.EvaluateConfig(run=buf, episodes=eps, weighting="act", n_chunks=5))
     with pytest.raises(InputError, match="not comparable"):
         select.run(select.SelectConfig(runs=(runs[1], buf), out=tmp_path / "s.json"))
+    evaluate.run(evaluate.EvaluateConfig(run=buf, episodes=eps, latent="sample"))  # the buffer, z sampled
+    with pytest.raises(InputError, match="latent than .*'sample'"):
+        select.run(select.SelectConfig(runs=(runs[1], buf), out=tmp_path / "s.json"))
     # trained from other demonstrations
     other_eps = make_episodes(tmp_path / "other_eps", n=6, seed=5, fmt=F.SYNCED_FORMAT)
     other = tmp_path / "other"

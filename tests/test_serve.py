@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import signal
 import subprocess
@@ -51,6 +52,39 @@ def test_rollout_through_server_equals_in_process(chain, server):  # noqa: F811
             assert len(qa) > 20 and np.ptp(qa[:, :3], axis=0).max() > 0  # the policy moved the tool
             np.testing.assert_array_equal(qa, qb)  # every target the same, bit for bit
             np.testing.assert_array_equal(fa["truth/tip"][()], fb["truth/tip"][()])
+
+
+def test_a_sampled_latent_through_the_server_equals_in_process(chain):  # noqa: F811
+    sample = dataclasses.replace(RUNTIMES["rcmact"], latent="sample")
+    srv = serve.make_server(serve.ServeConfig(run=chain / "run", port=0, runtime=sample))
+    thread = threading.Thread(target=srv.serve_forever, daemon=True)
+    thread.start()
+    host, port = srv.socket.getsockname()[:2]
+    url = f"ws://{host}:{port}"
+    try:
+        runs = {name: rollout.run(rollout.RolloutConfig(run=chain / "run", out=chain / f"latent-{name}", **opts, **ROLL))
+                for name, opts in (("local", {"runtime": sample}), ("remote", {"runtime": sample, "server": url}),
+                                   ("zero", {}))}
+        with pytest.raises(InputError, match="latent 'sample' .here 'zero'."):
+            rollout.run(rollout.RolloutConfig(run=chain / "run", out=chain / "x", server=url, **ROLL))
+        with W.PolicyClient(url) as c:
+            assert c.hello["runtime"]["latent"] == "sample"
+            with pytest.raises(InputError, match="reset.seed must be an integer"):
+                c.request({"type": W.RESET, "transform": {"R": np.eye(3), "d": np.zeros(3)}, "seed": "s"})
+    finally:
+        srv.shutdown()
+        thread.join(10)
+    index = json.loads((chain / "latent-local" / "rollouts.json").read_text())
+    assert index["runtime"] == "rcmact (latent sample)" and index["config"]["runtime"]["latent"] == "sample"
+    moved = False
+    for a, b, z in zip(*(runs[n].trials for n in ("local", "remote", "zero"))):
+        assert not (a["crashed"] or b["crashed"]), b
+        with h5py.File(chain / "latent-local" / a["file"]) as fa, h5py.File(chain / "latent-remote" / b["file"]) as fb, \
+                h5py.File(chain / "latent-zero" / z["file"]) as fz:
+            qa, qb, qz = (f[f"{F.COMMAND}/{F.Q}"][()] for f in (fa, fb, fz))
+            np.testing.assert_array_equal(qa, qb)  # the trial's seed reached the server: the same draws
+            moved |= qa.shape != qz.shape or not np.array_equal(qa, qz)
+    assert moved  # the sampled latent changed what was sent
 
 
 def test_protocol_hello_and_errors(chain, server):  # noqa: F811

@@ -35,6 +35,13 @@ def compose(R1, d1, R2, d2) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(R1) @ np.asarray(R2), np.asarray(R1) @ np.asarray(d2) + np.asarray(d1)
 
 
+def rotate_xy(v: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """In-plane vectors v (..., 2) rotated by Rz(angle) (rad; broadcast over the leading axes)."""
+    v, angle = np.asarray(v, dtype=np.float64), np.asarray(angle, dtype=np.float64)
+    c, s = np.cos(angle), np.sin(angle)
+    return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], axis=-1)
+
+
 def so3_exp(rotvec: np.ndarray) -> np.ndarray:
     """Rotation matrix of an axis-angle vector (Rodrigues)."""
     w = np.asarray(rotvec, dtype=np.float64)

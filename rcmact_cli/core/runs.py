@@ -205,7 +205,7 @@ def episode_calibration(run_info: dict[str, Any], touches: dict[int, np.ndarray]
 
 
 # --- the runtime a deployment ran under -----------------------------------------------------
-RUNTIME_KEYS = ("runtime", "gripper", "weighting", "m", "n_chunks")
+RUNTIME_KEYS = ("runtime", "gripper", "weighting", "m", "n_chunks", "latent")
 
 
 def runtime_of(index: dict[str, Any]) -> dict[str, Any]:

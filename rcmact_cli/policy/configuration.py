@@ -26,7 +26,7 @@ from rcmact_cli.core.errors import ConfigError
 
 BACKBONES = ("small", "resnet18")
 LOSSES = ("mse", "l1")
-ACTION_MODES = ("relative-xy", "absolute")
+ACTION_MODES = ("relative-xy", "absolute", "relative-tool")
 PRECISIONS = ("fp32", "bf16")
 
 
@@ -70,7 +70,10 @@ class PolicyConfig:
     action_mode: str = doc("relative-xy", "Chunk targets: 'relative-xy' (the recipe) states a_{t+i} with x, y as "
                                           "offsets a_{t+i} - q_t from the current tip, so the approach is steered "
                                           "by where the ring is relative to the tip; 'absolute' states a_{t+i} "
-                                          "(paper, ACT).")
+                                          "(paper, ACT); 'relative-tool' states x, y, z and theta as offsets "
+                                          "from the current tool pose in the tool's frame (xy rotated by "
+                                          "-theta_t; Kim et al. 2024) and feeds the model the gripper alone "
+                                          "as its state, so that no input or target depends on the robot frame.")
     image_shift: int = doc(3, "Training augmentation: shift each sample's frames by up to this many pixels "
                               "(edge-replicated; all cameras alike, keeping stereo disparity); 0 = off.")
     shift_scene: float = doc(0.0, "With image_shift: the frames' scale at the floor in mm per pixel (the simulated "

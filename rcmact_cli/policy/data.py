@@ -212,17 +212,48 @@ def load_episode(info: EpisodeInfo, size: tuple[int, int], cache_dir: Path) -> E
     return Episode(info, qpos, action, frames, info.task_start)
 
 
-# --- normalisation ---------------------------------------------------------------------------
+# --- targets and state input -----------------------------------------------------------------
+# State and action layout (docs/policy.md): x, y, z (mm), theta (rad), gripper (0 open .. 1 closed).
+XY, POSE, THETA, GRIPPER = slice(0, 2), slice(0, 4), 3, 4
 # The action entries each mode predicts as offsets from q_t (the rest stay absolute):
 # `relative-xy` the in-plane position, where the ring's place varies between scenes (grasp
-# height and gripper are the same in every scene).
-RELATIVE = {"relative-xy": slice(0, 2)}
+# height and gripper are the same in every scene). `relative-tool` is not listed: its
+# offsets are also rotated into the tool's frame (`tool_offsets`).
+RELATIVE = {"relative-xy": XY}
+TOOL = "relative-tool"
+# The state entries the model is fed, per mode (all of them where a mode is not listed):
+# `relative-tool` feeds only the gripper opening, the one entry no choice of robot frame
+# changes; x, y, z and theta would carry the frame the targets were made free of.
+STATE_INPUT = {TOOL: (GRIPPER,)}
+
+
+def tool_offsets(actions: np.ndarray, qpos_t: np.ndarray) -> np.ndarray:
+    """Actions (..., K, A) as offsets from the tool pose q_t (..., S) in the tool's own frame
+    (Kim et al. 2024, SRT): (x, y) of a_{t+i} - q_t rotated by -theta_t, z and theta as
+    differences, the gripper absolute. With pose T = (Rz(theta), p), this is T_t^-1 T_{t+i}:
+    unchanged by any change of robot frame p -> Rz(phi) p + d, theta -> theta + phi."""
+    q = np.asarray(qpos_t, dtype=np.float64)[..., None, :]  # (..., 1, S)
+    out = np.array(actions, dtype=np.float64)
+    out[..., POSE] -= q[..., POSE]
+    out[..., XY] = G.rotate_xy(out[..., XY], -q[..., THETA])
+    return out
+
+
+def tool_offsets_inverse(targets: np.ndarray, qpos_t: np.ndarray) -> np.ndarray:
+    """Inverse of `tool_offsets`: tool-frame offsets (..., K, A) back to absolute actions."""
+    q = np.asarray(qpos_t, dtype=np.float64)[..., None, :]  # (..., 1, S)
+    out = np.array(targets, dtype=np.float64)
+    out[..., XY] = G.rotate_xy(out[..., XY], q[..., THETA])
+    out[..., POSE] += q[..., POSE]
+    return out
 
 
 def to_targets(actions: np.ndarray, qpos_t: np.ndarray, mode: str) -> np.ndarray:
     """Chunk rows (..., K, A) of absolute actions as the model's targets for state q_t (..., S)."""
     if mode == "absolute":
         return actions
+    if mode == TOOL:
+        return tool_offsets(actions, qpos_t)
     out = np.array(actions, dtype=np.float64)
     rel = RELATIVE[mode]
     out[..., rel] -= np.asarray(qpos_t, dtype=np.float64)[..., None, rel]
@@ -233,10 +264,26 @@ def from_targets(targets: np.ndarray, qpos_t: np.ndarray, mode: str) -> np.ndarr
     """Inverse of `to_targets`: model targets (..., K, A) back to absolute actions."""
     if mode == "absolute":
         return targets
+    if mode == TOOL:
+        return tool_offsets_inverse(targets, qpos_t)
     out = np.array(targets, dtype=np.float64)
     rel = RELATIVE[mode]
     out[..., rel] += np.asarray(qpos_t, dtype=np.float64)[..., None, rel]
     return out
+
+
+def state_input(qpos: np.ndarray, mode: str) -> np.ndarray:
+    """The entries (..., S_in) of states (..., S) that the model of `mode` is fed."""
+    cols = STATE_INPUT.get(mode)
+    return qpos if cols is None else np.asarray(qpos)[..., list(cols)]
+
+
+def state_input_dim(state_dim: int, mode: str) -> int:
+    """S_in, the width of the model's state input, for a state of `state_dim` entries."""
+    return len(STATE_INPUT.get(mode, range(state_dim)))
+
+
+# --- normalisation ---------------------------------------------------------------------------
 
 
 def compute_stats(episodes: Sequence[Episode], max_frames: int = 2000, chunk: int = 1,
@@ -312,19 +359,20 @@ class ChunkDataset:
         return len(self.index)
 
     def batch(self, indices: Sequence[int]) -> dict[str, np.ndarray]:
-        """qpos (B, S) f32, images (B, N, H, W, 3) u8, action (B, K, A) f32, is_pad (B, K) bool."""
+        """qpos (B, S_in) f32 (the state input, `state_input`), images (B, N, H, W, 3) u8, action
+        (B, K, A) f32, is_pad (B, K) bool."""
         b, k = len(indices), self.chunk
         e0 = self.episodes[0]
         n_cam = len(e0.frames)
         h, w = e0.frames[0].shape[1:3]
-        qpos = np.empty((b, e0.qpos.shape[1]), np.float32)
+        qpos = np.empty((b, state_input_dim(e0.qpos.shape[1], self.action_mode)), np.float32)
         images = np.empty((b, n_cam, h, w, 3), np.uint8)
         action = np.zeros((b, k, e0.action.shape[1]), np.float32)  # padded entries stay 0 (normalised mean)
         is_pad = np.ones((b, k), bool)
         for j, s in enumerate(indices):
             ei, t = self.index[s]
             e = self.episodes[ei]
-            qpos[j] = (e.qpos[t] - self.q_mean) / self.q_std
+            qpos[j] = state_input((e.qpos[t] - self.q_mean) / self.q_std, self.action_mode)
             for c in range(n_cam):
                 images[j, c] = e.frames[c][e.offset + t]
             a = to_targets(e.action[t:t + k][None], e.qpos[t][None], self.action_mode)[0]  # (k', A), k' <= k
@@ -337,10 +385,12 @@ class ChunkDataset:
         +y down; every camera alike, as `shift_images` draws them): the task scene moved in C0 under
         a fixed microscope by t = (dx, -dy) * mm_per_px (image x = C0 x, image up = C0 y). The state's
         x, y move by t, absolute in-plane targets too; offsets from the tip ('relative-xy') and
-        height, roll and gripper stay. Returns t (B, 2) in mm."""
+        height, roll and gripper stay. A state input without x, y ('relative-tool': offsets in the
+        tool frame, which a translation leaves as they are) is not changed. Returns t (B, 2) in mm."""
         t = np.stack([shift_px[:, 0, 0], -shift_px[:, 0, 1]], axis=-1) * mm_per_px  # (B, 2)
         qs, ast = self.q_std[:2], self.a_std[:2]
-        batch["qpos"][:, :2] += (t / qs).astype(np.float32)
+        if self.action_mode not in STATE_INPUT:  # the full state: its x, y move with the scene
+            batch["qpos"][:, :2] += (t / qs).astype(np.float32)
         if self.action_mode == "absolute":
             act = batch["action"][..., :2] + (t / ast)[:, None, :]
             batch["action"][..., :2] = np.where(batch["is_pad"][..., None], batch["action"][..., :2], act)

@@ -324,10 +324,10 @@ class ACTModel(nn.Module):
         return stats.chunk(2, dim=1)  # (B, L), (B, L)
 
     def forward(self, qpos: torch.Tensor, images: torch.Tensor, actions: torch.Tensor | None = None,
-                is_pad: torch.Tensor | None = None
+                is_pad: torch.Tensor | None = None, latent: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """Predict the chunk (B, K, A); with `actions` (training) also return mu, logvar of z
-        (None, None at inference)."""
+        (None, None at inference). At inference z is `latent` (B, L) if given, else 0."""
         b = qpos.shape[0]  # qpos (B, A_state), images (B, N, H, W, 3), actions (B, K, A)
         if actions is not None:
             if is_pad is None:
@@ -336,7 +336,8 @@ class ACTModel(nn.Module):
             z = mu + torch.randn_like(mu) * (0.5 * logvar).exp()  # (B, L) reparameterised
         else:
             mu = logvar = None
-            z = qpos.new_zeros(b, self.cfg.latent_dim)  # z = 0 at inference (ACT)
+            # z = 0 at inference (ACT), or a given draw (the runtime's `latent = "sample"`)
+            z = qpos.new_zeros(b, self.cfg.latent_dim) if latent is None else latent  # (B, L)
         img, img_pos = self.image_tokens(images)
         x = torch.cat([self.latent_proj(z)[:, None], self.state_proj(qpos)[:, None], img], dim=1)  # (B, S, D)
         pos = torch.cat([self.token_pos.weight[None], img_pos], dim=1)  # (1, S, D)

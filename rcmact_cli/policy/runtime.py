@@ -18,6 +18,10 @@ How the policy is deployed is a `RuntimeConfig`, named presets in `RUNTIMES`:
            the 15 chunks that cover each time, and the gripper sent as an open/close state with
            an early close (above 0.15) and an armed release (below 0.5, `gripper_state`).
 
+Both presets query the model at z = 0, the CVAE latent's prior mean (paper Alg. 2); `latent =
+"sample"` draws z ~ N(0, I) at every query instead (the paper's "RCM-ACT w. Encoder", Table I),
+from a generator seeded by `reset(seed=...)`, so a seeded episode is the same wherever it runs.
+
 The safety filter (policy/safety.py; the caller runs it) is off in both presets: its retina zone
 comes from the episode-start fit, and on the paper rig that fit's error is larger than the
 filter's floor margin (docs/results.md, open problems); `safety = true` turns it on.
@@ -28,7 +32,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -38,13 +42,17 @@ from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.policy.buffer import WEIGHTINGS, ActionBuffer
 from rcmact_cli.policy.checkpoint import first_words, load_checkpoint
 from rcmact_cli.policy.configuration import PolicyConfig, policy_config_from_dict
-from rcmact_cli.policy.data import from_targets
+from rcmact_cli.policy.data import from_targets, state_input, state_input_dim
 from rcmact_cli.core.images import resize
 from rcmact_cli.policy.modeling import ACTModel
 
 POS = slice(0, 3)  # x, y, z (mm) are the entries the RCM transform acts on; theta, gripper pass through
 GRIPPER_MODES = ("binary", "continuous")
 GRIPPER_SHUT = ("closed", "armed")  # binary gripper states in which the jaws are sent shut
+LATENTS = ("zero", "sample")
+# The latent draws' own stream of an episode seed (numpy SeedSequence spawn key): the simulator
+# seeds its scene with the same (seed, trial), and the draws must not repeat its numbers.
+LATENT_STREAM = 1
 
 
 @dataclass(frozen=True)
@@ -67,6 +75,9 @@ class RuntimeConfig:
                                               "been at or above this while shut, falls below it.")
     safety: bool = doc(False, help="Pass every target through the safety filter (policy/safety.py: retina no-go "
                                   "zone, workspace, speed and acceleration limits, watchdog); the paper has none.")
+    latent: str = doc("zero", help="The CVAE latent z of each query: zero (z = 0, the prior's mean; ACT, paper "
+                                   "Alg. 2) or sample (z ~ N(0, I) drawn per query, the paper's 'w. Encoder'; "
+                                   "seeded per episode from its seed).")
 
     def __post_init__(self) -> None:
         if self.name not in ("paper", "rcmact"):
@@ -87,6 +98,8 @@ class RuntimeConfig:
         for name in ("gripper_close_above", "gripper_open_below"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(name, getattr(self, name), "must be in 0..1")
+        if self.latent not in LATENTS:
+            raise ConfigError("latent", self.latent, f"use one of {', '.join(LATENTS)}")
 
     def label(self) -> str:
         """The preset's name, with the settings that differ from it: 'paper', 'paper (m 0.6, n_chunks 5)'."""
@@ -128,21 +141,22 @@ def build_model(data: Mapping[str, Any]) -> tuple[ACTModel, PolicyConfig]:
     """The model of a loaded checkpoint dict, with its weights, in eval mode."""
     cfg = policy_config_from_dict(dict(data["policy_config"]))
     stats = data["stats"]
-    model = ACTModel(cfg, int(data["state_dim"]), int(data["action_dim"]), len(data["cameras"]),
+    model = ACTModel(cfg, state_input_dim(int(data["state_dim"]), cfg.action_mode), int(data["action_dim"]),
+                     len(data["cameras"]),
                      tuple(stats["image_mean"]), tuple(stats["image_std"]))
     model.load_state_dict(data["model"])
     return model.eval(), cfg
 
 
 class _Chunk(torch.nn.Module):
-    """The eval-mode model's chunk at z = 0 alone: (qpos (B, S), images (B, N, H, W, 3)) -> (B, K, A)."""
+    """The eval-mode model's chunk alone: (state input (B, S_in), images (B, N, H, W, 3), z (B, L)) -> (B, K, A)."""
 
     def __init__(self, model: ACTModel):
         super().__init__()
         self.model = model
 
-    def forward(self, qpos: torch.Tensor, images: torch.Tensor) -> torch.Tensor:
-        return self.model(qpos, images)[0]
+    def forward(self, qpos: torch.Tensor, images: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        return self.model(qpos, images, latent=z)[0]
 
 
 def frozen_chunk(model: ACTModel, device: torch.device | str = "cpu") -> torch.jit.ScriptModule:
@@ -152,18 +166,19 @@ def frozen_chunk(model: ACTModel, device: torch.device | str = "cpu") -> torch.j
     about three quarters of its batch-1 time on one CPU thread: the weights become constants and
     the Python of the forward and of its module calls is gone (docs/performance.md). Traced once,
     on a batch of one; the inference config takes no data-dependent branch, so the trace is the
-    model. Costs ~1-2 s at load, including two warm-up calls of TorchScript's profiling executor."""
+    model. z is an input (0 unless the runtime samples it). Costs ~1-2 s at load, including two warm-up calls of TorchScript's profiling executor."""
     cfg = model.cfg
     q = torch.zeros(1, model.state_dim, device=device)
     img = torch.zeros(1, model.n_cameras, cfg.image_height, cfg.image_width, 3, dtype=torch.uint8, device=device)
+    z = torch.zeros(1, cfg.latent_dim, device=device)
     with torch.no_grad(), warnings.catch_warnings():
         # The trace warns of values it records as constants (sizes fixed by the config's image size),
         # and torch 2.x marks TorchScript deprecated; the pinned torch has it and it pays here.
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
         warnings.filterwarnings("ignore", r"`torch\.jit\.\w+` is deprecated", DeprecationWarning)
-        frozen = torch.jit.freeze(torch.jit.trace(_Chunk(model.eval()).eval(), (q, img), check_trace=False))
+        frozen = torch.jit.freeze(torch.jit.trace(_Chunk(model.eval()).eval(), (q, img, z), check_trace=False))
         for _ in range(2):
-            frozen(q, img)
+            frozen(q, img, z)
     return frozen
 
 
@@ -178,6 +193,7 @@ class Policy:
         self.chunk_fn = frozen_chunk(self.model, self.device)  # what predict_chunk calls: the same numbers, faster
         self.cameras: tuple[str, ...] = tuple(data["cameras"])
         self.rate_hz = float(data["rate_hz"])
+        self.state_dim = int(data["state_dim"])  # the robot state's entries (the model may be fed fewer)
         self.method = str(data.get("method", ""))
         s = data["stats"]
         self.q_mean, self.q_std = np.asarray(s["qpos_mean"]), np.asarray(s["qpos_std"])
@@ -209,8 +225,11 @@ class Policy:
     def image_size(self) -> tuple[int, int]:
         return self.config.image_size
 
-    def reset(self, transform: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-        """Start an episode: empty the buffer; `transform` = (R, d) with p_robot = R p_C0 + d, None = identity."""
+    def reset(self, transform: tuple[np.ndarray, np.ndarray] | None = None,
+              seed: int | Sequence[int] | None = None) -> None:
+        """Start an episode: empty the buffer; `transform` = (R, d) with p_robot = R p_C0 + d, None = identity;
+        `seed` (an int or a list of ints: a rollout's (seed, trial)) seeds the latent draws of
+        `latent = "sample"` (None: seed 0)."""
         if transform is None:
             self.R, self.d = np.eye(3), np.zeros(3)
         else:
@@ -220,6 +239,7 @@ class Policy:
         self.gripper = "open"
         self.last_query_t: float | None = None
         self.n_calls = 0
+        self.latent_rng = latent_generator(seed) if self.runtime.latent == "sample" else None
 
     def to_c0(self, q: np.ndarray) -> np.ndarray:
         """Robot-frame state(s) (..., 5) into C0: p' = R^T (p - d)."""
@@ -249,14 +269,19 @@ class Policy:
         return np.stack(per_cam, axis=1)  # (B, N, H, W, 3)
 
     @torch.no_grad()
-    def predict_chunk(self, qpos_c0: np.ndarray, images: Mapping[str, np.ndarray]) -> np.ndarray:
-        """Batched chunk prediction in C0: qpos (B, 5), images {cam: (B, H, W, 3)} -> (B, K, 5), z = 0."""
+    def predict_chunk(self, qpos_c0: np.ndarray, images: Mapping[str, np.ndarray],
+                      z: np.ndarray | None = None) -> np.ndarray:
+        """Batched chunk prediction in C0: qpos (B, 5), images {cam: (B, H, W, 3)}, latent z (B, L)
+        (None: z = 0) -> (B, K, 5)."""
         qpos_c0 = np.asarray(qpos_c0, dtype=np.float64)
-        if qpos_c0.ndim != 2 or qpos_c0.shape[1] != len(self.q_mean):
-            raise InputError(f"qpos must be (B, {len(self.q_mean)}), got {qpos_c0.shape}", field="qpos")
+        if qpos_c0.ndim != 2 or qpos_c0.shape[1] != self.state_dim:
+            raise InputError(f"qpos must be (B, {self.state_dim}), got {qpos_c0.shape}", field="qpos")
         img = torch.as_tensor(self._images(images, batched=True), device=self.device)  # (B, N, H, W, 3)
-        q = torch.as_tensor((qpos_c0 - self.q_mean) / self.q_std, dtype=torch.float32, device=self.device)  # (B, S)
-        pred = self.chunk_fn(q, img).double().cpu().numpy()  # (B, K, A) normalised
+        q = state_input((qpos_c0 - self.q_mean) / self.q_std, self.config.action_mode)  # (B, S_in)
+        q = torch.as_tensor(q, dtype=torch.float32, device=self.device)
+        latent = (torch.zeros(len(q), self.config.latent_dim, device=self.device) if z is None else
+                  torch.as_tensor(z, dtype=torch.float32, device=self.device))  # (B, L)
+        pred = self.chunk_fn(q, img, latent).double().cpu().numpy()  # (B, K, A) normalised
         return from_targets(pred * self.a_std + self.a_mean, qpos_c0, self.config.action_mode)  # (B, K, A) in C0
 
     def act(self, observation: Mapping[str, Any], t_s: float | None = None) -> np.ndarray:
@@ -279,10 +304,18 @@ class Policy:
             q_c0 = self.to_c0(q_robot)
             images = {c: np.asarray(observation["images"][c])[None] for c in self.cameras
                       if c in observation["images"]}
-            chunk = self.predict_chunk(q_c0[None], images)[0]  # (K, A) in C0
+            z = None if self.latent_rng is None else self.latent_rng.standard_normal((1, self.config.latent_dim))
+            chunk = self.predict_chunk(q_c0[None], images, z)[0]  # (K, A) in C0
             self.buffer.add(chunk, t)
             self.last_query_t = t
         a_c0 = self.buffer.action(t)
         if a_c0 is None:  # the first chunk is still "in flight" (inference_delay_s): hold the pose
             return q_robot.copy()
         return self.to_robot(a_c0)
+
+
+def latent_generator(seed: int | Sequence[int] | None) -> np.random.Generator:
+    """The generator of an episode's latent draws: `seed`'s own stream (LATENT_STREAM), seed 0 for None."""
+    entropy = 0 if seed is None else ([int(v) for v in seed] if isinstance(seed, (list, tuple, np.ndarray))
+                                      else int(seed))
+    return np.random.default_rng(np.random.SeedSequence(entropy, spawn_key=(LATENT_STREAM,)))

@@ -4,8 +4,9 @@ Messages are msgpack maps over a websocket, one request, one reply, each with a 
 numpy arrays travel as {"__ndarray__": True, "dtype", "shape", "data": raw bytes}, the
 convention openpi's msgpack-numpy uses. On connecting, the server sends "hello" (what the
 policy expects); then the client sends "reset" at each episode start (its fiducial touches:
-the server solves the episode's calibration) and "act" at its control rate (time, proprio,
-stereo frames), and gets back the target for that time. A bad request is answered with
+the server solves the episode's calibration; its seed, if any, seeds a sampled latent) and
+"act" at its control rate (time, proprio, stereo frames), and gets back the target for that
+time. A bad request is answered with
 {"type": "error", "error": text} and the connection stays open.
 
     with PolicyClient("ws://laptop:8765") as policy:
@@ -16,7 +17,7 @@ stereo frames), and gets back the target for that time. A bad request is answere
 from __future__ import annotations
 
 import socket
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import msgpack
 import numpy as np
@@ -92,11 +93,15 @@ class PolicyClient:
         return reply
 
     def reset(self, fiducials: Mapping[int, np.ndarray] | None = None, n_fiducials: int | None = None,
-              transform: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any] | None:
+              transform: tuple[np.ndarray, np.ndarray] | None = None,
+              seed: int | Sequence[int] | None = None) -> dict[str, Any] | None:
         """Start an episode: the server solves (R, d) from the robot-frame fiducial touches
-        {id: (3,) mm} against the run's C0 reference (or takes `transform` as given); returns the
-        calibration it will use (None for a run trained without calibration)."""
+        {id: (3,) mm} against the run's C0 reference (or takes `transform` as given); `seed` seeds
+        the episode's latent draws (`Policy.reset`); returns the calibration it will use (None for
+        a run trained without calibration)."""
         msg: dict[str, Any] = {"type": RESET, "n_fiducials": n_fiducials}
+        if seed is not None:
+            msg["seed"] = np.atleast_1d(np.asarray(seed, np.int64))
         if fiducials is not None:
             ids = sorted(fiducials)
             msg["fiducials"] = {"ids": np.asarray(ids, np.int64),

@@ -9,7 +9,10 @@ deployment, and its executed action trajectory is compared with the expert's:
              grasp frame, the first frame its gripper command exceeds 0.5 (eq. 6), with its
              in-plane (xy) and depth (z) parts;
   grasping latency |t_policy,grasp - t_expert,grasp| in frames (eq. 7).
-Positions are compared in the frame of the episode file (C0 for calibrated episodes).
+Positions are compared in the frame of the episode file (C0 for calibrated episodes). Each
+query's latent is z = 0, or with `latent = "sample"` (a --config file) a draw z ~ N(0, I) as
+the runtime of the same name makes it (the paper's "w. Encoder" row), seeded by (seed, k) for
+the k-th replayed episode; the first-frame probe stays at z = 0.
 
 Deployment (`--rollouts DIR`): from the trial files' /truth: black-ring grasps, orange-ring
 reaches, full-task successes and completion time (median, IQR over successes), written to
@@ -39,6 +42,7 @@ from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.core.runs import CHECKPOINTS, read_run
 from rcmact_cli.policy.data import grasp_frame
 from rcmact_cli.policy.buffer import WEIGHTINGS
+from rcmact_cli.policy.runtime import LATENTS
 
 STAGE = "evaluate"
 REACH_MAX_Z_MM = 1.5
@@ -56,6 +60,10 @@ class EvaluateConfig:
     weighting: str = doc("exp", help="Buffer weighting: exp, act or none.")
     m: float = doc(0.8, help="Buffer decay m.")
     n_chunks: int = doc(3, help="Chunks kept in the buffer, N.")
+    latent: str = doc("zero", help="The latent z of each replayed query: zero (z = 0, as deployed by both "
+                                   "runtime presets) or sample (z ~ N(0, I), the runtime's latent = sample).")
+    seed: int = doc(0, help="Seed of the sampled latents: replayed episode k draws from (seed, k), as "
+                            "rollout trial k does from (its seed, k).")
     all_episodes: bool = doc(False, help="Evaluate every episode found, not only the held-out "
                                          "ones (flagged in-sample in the output).")
     checkpoint: str = doc("best", help="Which checkpoint is evaluated offline: best or last.")
@@ -69,6 +77,8 @@ class EvaluateConfig:
             raise ConfigError("weighting", self.weighting, f"use one of {', '.join(WEIGHTINGS)}")
         if self.checkpoint not in CHECKPOINTS:
             raise ConfigError("checkpoint", self.checkpoint, f"use one of {', '.join(CHECKPOINTS)}")
+        if self.latent not in LATENTS:
+            raise ConfigError("latent", self.latent, f"use one of {', '.join(LATENTS)}")
 
 
 @dataclass
@@ -127,8 +137,8 @@ def first_frame_error(policy, path: Path) -> float:
                                     f[F.S_ACTION][s:])
 
 
-def replay_episode(policy, path: Path, progress: ProgressFn, task: str) -> dict[str, Any]:
-    """Run the policy along one recorded episode; returns its metrics."""
+def replay_episode(policy, path: Path, progress: ProgressFn, task: str, seed: Any = None) -> dict[str, Any]:
+    """Run the policy along one recorded episode (`seed` seeds a sampled latent); returns its metrics."""
     with F.open_h5(path, [F.SYNCED_FORMAT, F.CALIBRATED_FORMAT]) as f:
         cams = F.camera_list(f, path)
         missing = [c for c in policy.cameras if c not in cams or F.image_key(c) not in f]
@@ -141,7 +151,7 @@ def replay_episode(policy, path: Path, progress: ProgressFn, task: str) -> dict[
         s = int(f.attrs.get(F.A_TASK_START, 0))
         qpos, expert = f[F.S_QPOS][s:], f[F.S_ACTION][s:]
         images = {c: f[F.image_key(c)] for c in policy.cameras}
-        policy.reset(None)  # the file's own frame: C0 for calibrated, robot for synced files
+        policy.reset(None, seed)  # the file's own frame: C0 for calibrated, robot for synced files
         pred = np.empty_like(expert)
         for i in range(len(qpos)):
             obs = {"qpos": qpos[i], "images": {c: images[c][s + i] for c in policy.cameras}}
@@ -182,9 +192,10 @@ def evaluate_offline(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -> d
                              "(use --all-episodes to evaluate in-sample)", cfg.episodes)
     # Offline replay: the buffer as configured, no inference delay, the gripper entry as predicted.
     runtime = RuntimeConfig(name="paper", query_hz=cfg.query_hz, weighting=cfg.weighting, m=cfg.m,
-                            n_chunks=cfg.n_chunks, inference_delay_ms=0.0, gripper="continuous")
+                            n_chunks=cfg.n_chunks, inference_delay_ms=0.0, gripper="continuous",
+                            latent=cfg.latent)
     policy = Policy.load(info["checkpoint"], runtime)
-    rows = [replay_episode(policy, files[e], progress, f"offline {k + 1}/{len(chosen)} {e}")
+    rows = [replay_episode(policy, files[e], progress, f"offline {k + 1}/{len(chosen)} {e}", [cfg.seed, k])
             for k, e in enumerate(chosen)]
     trained = [e for e in split.get("train", []) if e in files]
     agg = {k: stats([r[k] for r in rows]) for k in METRICS + ("first_frame_endpoint_mm",)}
@@ -194,7 +205,7 @@ def evaluate_offline(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -> d
             F.A_FORMAT: RN.OFFLINE_FORMAT, "run": str(cfg.run), "method": run_cfg.get("method"),
             "checkpoint": checkpoint,
             "buffer": {"weighting": cfg.weighting, "m": cfg.m, "n_chunks": cfg.n_chunks},
-            "query_hz": cfg.query_hz, "fiducials": info["fiducials"],
+            "query_hz": cfg.query_hz, "latent": cfg.latent, "fiducials": info["fiducials"],
             "chunk": run_cfg.get("policy", {}).get("chunk"), "in_sample": in_sample,
             "n_no_grasp": sum(r["policy_grasp_frame"] is None for r in rows),
             "episode_files": [F.input_record(files[e], source["sha256"].get(files[e].name)) for e in chosen],

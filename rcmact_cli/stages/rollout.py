@@ -150,10 +150,10 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
         fids = env.touch_fiducials(rng, cfg.fiducial_noise_mm)
         touches = {i: p for i, (p, _) in fids.items()}
         if cfg.server:
-            calibration = policy.reset(fiducials=touches, n_fiducials=cfg.fiducials)
+            calibration = policy.reset(fiducials=touches, n_fiducials=cfg.fiducials, seed=seed)
         else:
             transform, calibration = episode_calibration(run_info, touches, cfg.fiducials, f"trial {trial}")
-            policy.reset(transform)
+            policy.reset(transform, seed)  # the trial's seed also seeds a sampled latent
         if calibration is not None:
             row["calibration"] = calibration
         rec = Recorder(jpeg_quality=cfg.jpeg_quality)

@@ -15,7 +15,7 @@ With the mean, a runner-up within one standard error of the difference from the 
 flagged (`within_noise`, and a note): six held-out episodes often cannot separate two runs
 whose closed loops differ widely (docs/results.md). Candidates must be comparable: trained from the same
 demonstrations (same episode files by SHA-256), evaluated out of sample, with the same
-replay buffer and query rate, on the checkpoint the run holds now. Recipes that differ in
+replay buffer, query rate and latent, on the checkpoint the run holds now. Recipes that differ in
 anything but split and seed are allowed (the paper chose the chunk size this way) but listed
 in the notes.
 
@@ -108,7 +108,7 @@ def _candidate(run: Path, cfg: SelectConfig) -> dict[str, Any]:
             "n_episodes": agg.get(cfg.metric, {}).get("n"), "n_no_grasp": ev.get("n_no_grasp"),
             "checkpoint": ck_path.stem, "evaluation": F.input_record(path),
             "_episodes": sorted(e["sha256"] for e in conf.get("episodes", [])),
-            "_replay": (ev.get("buffer"), ev.get("query_hz")),
+            "_replay": (ev.get("buffer"), ev.get("query_hz"), ev.get("latent", "zero")),
             "_recipe": ({k: v for k, v in train.items() if k not in _FREE_TRAIN_KEYS},
                         conf.get("policy"))}
 
@@ -134,7 +134,7 @@ def run(cfg: SelectConfig) -> SelectResult:
             raise InputError(f"trained from other demonstrations than {first['run']}: candidates "
                              "must share one episode set", c["run"])
         if c["_replay"] != first["_replay"]:
-            raise InputError(f"evaluated with another buffer or query rate than {first['run']} "
+            raise InputError(f"evaluated with another buffer, query rate or latent than {first['run']} "
                              f"({c['_replay']} vs {first['_replay']}): the scores are not comparable",
                              c["run"])
         diff = (_differences(c["_recipe"][0], first["_recipe"][0])

@@ -63,7 +63,7 @@ class PolicyService:
             "type": W.HELLO, "protocol": W.PROTOCOL, "rcmact_version": __version__,
             "run": str(cfg.run), "method": self.run_info["config"].get("method"),
             "checkpoint": self.checkpoint_record, "cameras": list(probe.cameras),
-            "image_size": list(probe.image_size), "state_dim": len(probe.q_mean),
+            "image_size": list(probe.image_size), "state_dim": probe.state_dim,
             "rate_hz": probe.rate_hz, "chunk": probe.chunk, "runtime": to_jsonable(cfg.runtime),
             "calibrated": self.run_info["calibrated"], "fiducials": self.run_info["fiducials"],
             "reference": None if ref is None else {"ids": np.asarray(sorted(ref), np.int64),
@@ -112,7 +112,7 @@ class Connection:
             touches = {int(i): p[k] for k, i in enumerate(np.asarray(fid["ids"]).ravel())}
             transform, calibration = episode_calibration(self.service.run_info, touches, msg.get("n_fiducials"),
                                                          f"episode {self.episodes + 1}")
-        self.policy.reset(transform)
+        self.policy.reset(transform, episode_seed(msg.get("seed")))
         self.started = True
         self.episodes += 1
         return {"type": W.RESET, "calibration": calibration}
@@ -122,11 +122,21 @@ class Connection:
             raise InputError("send 'reset' (the episode's fiducial touches) before 'act'")
         t = float(msg["t"])
         qpos = np.asarray(msg["qpos"], np.float64)
-        if qpos.shape != self.policy.q_mean.shape:
-            raise InputError(f"qpos must have shape {self.policy.q_mean.shape}, got {qpos.shape}")
+        if qpos.shape != (self.policy.state_dim,):
+            raise InputError(f"qpos must have shape {(self.policy.state_dim,)}, got {qpos.shape}")
         before = self.policy.last_query_t
         target = self.policy.act({"qpos": qpos, "images": dict(msg["images"])}, t)
         return {"type": W.ACTION, "t": t, "target": target, "queried": self.policy.last_query_t != before}
+
+
+def episode_seed(seed: Any) -> Optional[list[int]]:
+    """A reset's `seed` (an integer or a list of integers, or absent) as the policy takes it."""
+    if seed is None:
+        return None
+    values = np.asarray(seed).ravel()
+    if values.size == 0 or values.dtype.kind not in "iu":
+        raise InputError(f"reset.seed must be an integer or a list of integers, got {seed!r}")
+    return [int(v) for v in values]
 
 
 def handler(service: PolicyService) -> Callable:

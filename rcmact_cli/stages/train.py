@@ -332,8 +332,8 @@ def build_model(s: Setup, d: Data, resume_data: Optional[dict[str, Any]]):
     returns them with the first step and the best validation loss so far."""
     cfg, ref = d.cfg, d.infos[0]
     torch.manual_seed(s.config.seed)
-    model = ACTModel(cfg, ref.state_dim, ref.action_dim, len(ref.cameras), tuple(d.stats["image_mean"]),
-                     tuple(d.stats["image_std"])).to(s.device)
+    model = ACTModel(cfg, D.state_input_dim(ref.state_dim, cfg.action_mode), ref.action_dim, len(ref.cameras),
+                     tuple(d.stats["image_mean"]), tuple(d.stats["image_std"])).to(s.device)
     # fused: one kernel for the whole update instead of ~10 small ops per parameter tensor, 7.5 ->
     # 1.8 ms a cpu-preset step on one thread (~2 % of it), the same weights within 5e-7 after 60 steps.
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=(cfg.beta1, cfg.beta2),
