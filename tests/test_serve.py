@@ -79,10 +79,12 @@ def test_a_sampled_latent_through_the_server_equals_in_process(chain):  # noqa: 
     moved = False
     for a, b, z in zip(*(runs[n].trials for n in ("local", "remote", "zero"))):
         assert not (a["crashed"] or b["crashed"]), b
+        assert a["seed"] == b["seed"] and a["outcome"] == b["outcome"]
         with h5py.File(chain / "latent-local" / a["file"]) as fa, h5py.File(chain / "latent-remote" / b["file"]) as fb, \
                 h5py.File(chain / "latent-zero" / z["file"]) as fz:
             qa, qb, qz = (f[f"{F.COMMAND}/{F.Q}"][()] for f in (fa, fb, fz))
             np.testing.assert_array_equal(qa, qb)  # the trial's seed reached the server: the same draws
+            np.testing.assert_array_equal(fa["truth/tip"][()], fb["truth/tip"][()])
             moved |= qa.shape != qz.shape or not np.array_equal(qa, qz)
     assert moved  # the sampled latent changed what was sent
 

@@ -43,7 +43,6 @@ def expected_cells(config: dict) -> set[str]:
 def test_smoke_grid_writes_every_record_and_a_rerun_recomputes_nothing(tmp_path):
     res = snakemake(tmp_path, "smoke.yaml", "--cores", "2")
     assert res.returncode == 0, res.stderr[-3000:]
-    assert "table1/encoder" in res.stderr  # the pending row is named, not run
     config = yaml.safe_load((ROOT / "workflow" / "config" / "smoke.yaml").read_text())
     records = R.read_records(tmp_path / "results")
     assert {f"{r.experiment}/{r.cell}" for r in records} == expected_cells(config)
@@ -62,9 +61,18 @@ def test_smoke_grid_writes_every_record_and_a_rerun_recomputes_nothing(tmp_path)
     assert by_cell["table1/act--s0--paper--scenes1000"].config["episodes"] == {"sync": "resample"}
     assert "calibration" not in by_cell["table1/act--s0--paper--scenes1000"].metrics
     assert by_cell["table2/f1--s0--paper--scenes1000"].metrics["calibration"]["fiducials"] == 1
+    # w. Encoder: RCM-ACT's run, replayed and deployed with the latent sampled (the grid's TOML files)
+    enc = by_cell["table1/encoder--s0--paper-encoder--scenes1000"]
+    assert enc.config["replay_config"]["content"] == {"latent": "sample"}
+    assert enc.config["runtime_config"]["content"]["runtime"] == {"name": "paper", "latent": "sample"}
+    assert "replay_config" not in by_cell["table1/rcm-act--s0--paper--scenes1000"].config
+    offline = next(i["path"] for i in enc.inputs if i["path"].endswith("offline.json"))
+    assert json.loads((tmp_path / offline).read_text())["latent"] == "sample"
+    deployment = next(i["path"] for i in enc.inputs if i["path"].endswith("deployment.json"))
+    assert json.loads((tmp_path / deployment).read_text())["runtime"]["runtime"] == "paper (latent sample)"
     from rcmact_cli.report.records import record_tables
-    assert any(r[:2] == ["RCM-ACT", "rcmact"] for t in record_tables(records) if t["name"] == "table1-paper"
-               for r in t["rows"])
+    rows = [r[:2] for t in record_tables(records) if t["name"] == "table1-paper" for r in t["rows"]]
+    assert ["RCM-ACT", "rcmact"] in rows and ["RCM-ACT w. Encoder", "paper-encoder"] in rows
     stamps = {p: p.stat().st_mtime_ns for p in (tmp_path / "results").rglob("*.json")}
     again = snakemake(tmp_path, "smoke.yaml", "--cores", "2")
     assert again.returncode == 0, again.stderr[-3000:]
@@ -90,8 +98,23 @@ def test_paper_grid_plans_every_cell(tmp_path):
     calibrated = {(e["sync"], e["fiducials"]) for e in (config["episodes"][config["trainings"][t]["episodes"]]
                                                      for t in used) if e.get("fiducials")}
     assert counts["calibrate"] == len(calibrated)
-    pending = {row for e in config["experiments"].values() for row, r in e["rows"].items() if r.get("pending")}
-    assert {"encoder", "relative-frame"} <= pending
+    rows = config["experiments"]["table1"]["rows"]
+    assert not any(r.get("pending") for r in rows.values())  # every Table I row runs
+    assert len(expected_cells(config)) == 186  # docs/reproduce.md
+    assert config["trainings"][rows["relative-frame"]["training"]]["config"] == "train/relative-frame.toml"
+    assert rows["encoder"]["training"] == rows["rcm-act"]["training"]  # the same runs, z sampled
+
+
+def test_a_pending_row_is_not_planned(tmp_path):
+    config = yaml.safe_load((ROOT / "workflow" / "config" / "smoke.yaml").read_text())
+    config["experiments"]["table1"]["rows"]["act"] = {"label": "ACT", "training": "act-typo", "pending": "why"}
+    (tmp_path / "pending.yaml").write_text(yaml.safe_dump(config))
+    res = snakemake(tmp_path, str(tmp_path / "pending.yaml"), "--cores", "1", "--dry-run", "--quiet", "rules")
+    assert res.returncode == 0, res.stderr[-3000:]
+    counts = dict(line.split() for line in res.stdout.splitlines() if len(line.split()) == 2
+                  and line.split()[1].isdigit())
+    assert int(counts["record"]) == len(expected_cells(config)) == 9  # the pending row's cell is not one
+    assert int(counts["train"]) == 4  # nor is its training run
 
 
 def test_a_grid_naming_a_missing_training_is_refused(tmp_path):

@@ -51,7 +51,7 @@ class PolicyConfig:
     n_encoder_layers: int = doc(2, "Layers of the observation encoder over [z, q_t, image tokens].")
     n_decoder_layers: int = doc(2, "Decoder layers (all used: original ACT effectively used only the first, act#25).")
     n_vae_layers: int = doc(1, "Layers of the CVAE encoder over [CLS, q_t, a_1..a_k] (training only).")
-    latent_dim: int = doc(32, "Size of the CVAE latent z (z = 0 at inference).")
+    latent_dim: int = doc(32, "Size of the CVAE latent z (z = 0 at inference unless the runtime samples it).")
     dropout: float = doc(0.1, "Dropout on the residual and feed-forward paths of every transformer layer (paper: 0.1).")
     attn_dropout: float = doc(0.0, "Dropout on attention weights (ACT: 0.1); 0 lets CPU attention use the fused kernel, ~2x faster.")
     # --- optimisation

@@ -1,10 +1,10 @@
 # The paper's experimental section (Sec. IV) as a grid for workflow/Snakefile:
-#   Table I    ACT (recipe targets, and the paper's absolute ones), RCM-ACT w/o Resample, RCM-ACT
-#              (+ the encoder variant, pending)
+#   Table I    ACT (recipe targets, and the paper's absolute ones), RCM-ACT w. Encoder,
+#              RCM-ACT w/o Resample, RCM-ACT
 #   Table II   1, 2, 3 fiducials for the realignment of training data and deployment
 #   Table III  the action buffer (m, N)
 #   Fig. 6     the chunk sweep, 30 .. 150 (offline metrics)
-#   and a row the paper does not have: a fully relative action frame (pending).
+#   and a row the paper does not have: a fully relative action frame (Table I).
 # Every Table I row is trained at three seeds and deployed on three scene sets of 20 trials,
 # under both runtimes: the paper's (m = 0.8, N = 3, exponential weights, continuous gripper)
 # and rcmact's (binary gripper with early close and armed release, ACT weights over N = 15).
@@ -36,6 +36,7 @@ episodes:                    # named episode sets: how they were synced, how man
 trainings:                   # name -> episode set, and options (`args`) or a TOML file (`config`)
   act: {episodes: synced}
   act-absolute: {episodes: synced, config: train/absolute.toml}
+  act-relative-frame: {episodes: synced, config: train/relative-frame.toml}
   rcm-act: {episodes: calibrated}
   rcm-act-index: {episodes: calibrated-index}
   rcm-act-f1: {episodes: calibrated-f1}
@@ -50,6 +51,7 @@ replays:                     # offline replay settings of `rcmact evaluate` (the
   m0.6-n3: [--buffer-m, "0.6", --buffer-n, "3"]
   m0.9-n3: [--buffer-m, "0.9", --buffer-n, "3"]
   m0.8-n5: [--buffer-m, "0.8", --buffer-n, "5"]
+  encoder: {config: replay/encoder.toml}    # the paper's buffer, z ~ N(0, I) at every query
 
 runtimes:                    # deployment settings of `rcmact simulate rollout`: a preset or a file
   paper: {args: [--runtime, paper]}     # m = 0.8, N = 3, exponential weights, continuous gripper
@@ -57,6 +59,8 @@ runtimes:                    # deployment settings of `rcmact simulate rollout`:
   m0.6-n3: {config: runtime/m0.6-n3.toml}
   m0.9-n3: {config: runtime/m0.9-n3.toml}
   m0.8-n5: {config: runtime/m0.8-n5.toml}
+  paper-encoder: {config: runtime/paper-encoder.toml}     # paper, z ~ N(0, I) at every query
+  rcmact-encoder: {config: runtime/rcmact-encoder.toml}   # rcmact, z ~ N(0, I) at every query
 
 experiments:
   table1:                    # Table I: grasp, reach, full task /20, completion, MSE, grasp deviation, latency
@@ -65,14 +69,15 @@ experiments:
       act-absolute: {label: "ACT, absolute targets (the paper's ACT)", training: act-absolute, runtimes: [paper, rcmact]}
       wo-resample: {label: RCM-ACT w/o Resample, training: rcm-act-index, runtimes: [paper, rcmact]}
       rcm-act: {label: RCM-ACT, training: rcm-act, runtimes: [paper, rcmact]}
-      encoder:
+      encoder:               # RCM-ACT's runs, the latent sampled at inference instead of z = 0
         label: RCM-ACT w. Encoder
-        pending: "the latent sampled at inference (z ~ N(0, I) instead of z = 0) has no option in the policy runtime yet"
-      relative-frame:
+        training: rcm-act
+        replay: encoder
+        runtimes: [paper-encoder, rcmact-encoder]
+      relative-frame:        # on synced, uncalibrated episodes, next to ACT and RCM-ACT
         label: ACT, fully relative action frame
-        training: act        # on synced, uncalibrated episodes, next to ACT and RCM-ACT
+        training: act-relative-frame
         runtimes: [paper, rcmact]
-        pending: "needs an action mode with x, y, z and theta relative to the current tool pose in the tool/camera frame and a frame-free state input (Kim et al. 2024); not in the policy yet"
   table2:                    # Table II: residuals (calibration), grasp deviation, success
     rows:
       f1: {label: 1 fiducial, training: rcm-act-f1, runtimes: [paper]}

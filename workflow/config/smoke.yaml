@@ -33,11 +33,13 @@ trainings:
 replays:
   paper: []
   m0.6-n3: [--buffer-m, "0.6", --buffer-n, "3"]
+  encoder: {config: replay/encoder.toml}
 
 runtimes:
   paper: {args: [--runtime, paper]}
   rcmact: {args: [--runtime, rcmact]}
   m0.6-n3: {config: runtime/m0.6-n3.toml}
+  paper-encoder: {config: runtime/paper-encoder.toml}
 
 experiments:
   table1:
@@ -45,7 +47,7 @@ experiments:
       act: {label: ACT, training: act, runtimes: [paper]}
       wo-resample: {label: RCM-ACT w/o Resample, training: rcm-act-index, runtimes: [paper]}
       rcm-act: {label: RCM-ACT, training: rcm-act, runtimes: [paper, rcmact]}
-      encoder: {label: RCM-ACT w. Encoder, pending: "the latent sampled at inference (z ~ N(0, I) instead of z = 0) has no option in the policy runtime yet"}
+      encoder: {label: RCM-ACT w. Encoder, training: rcm-act, replay: encoder, runtimes: [paper-encoder]}
   table2:
     rows:
       f1: {label: 1 fiducial, training: rcm-act-f1, runtimes: [paper]}
