@@ -105,6 +105,27 @@ def test_paper_grid_plans_every_cell(tmp_path):
     assert rows["encoder"]["training"] == rows["rcm-act"]["training"]  # the same runs, z sampled
 
 
+def test_the_grids_config_files_load_through_their_stages(tmp_path):
+    """Every TOML a grid names is read by the stage loader its job runs, and says what its row needs."""
+    from rcmact_cli.core.config import load_overrides
+    from rcmact_cli.stages import evaluate, rollout, train
+
+    config = yaml.safe_load((ROOT / "workflow" / "config" / "paper.yaml").read_text())
+    files = ROOT / "workflow" / "config"
+    policies = {n: train.resolve_config(tmp_path, tmp_path, files / t["config"]).policy
+                for n, t in config["trainings"].items() if t.get("config")}
+    assert policies["act-relative-frame"].action_mode == "relative-tool"
+    assert policies["act-absolute"].action_mode == "absolute"
+    runtimes = {n: rollout.resolve_config(tmp_path, files / r["config"]).runtime
+                for n, r in config["runtimes"].items() if r.get("config")}
+    assert (runtimes["paper-encoder"].name, runtimes["paper-encoder"].latent) == ("paper", "sample")
+    assert (runtimes["rcmact-encoder"].name, runtimes["rcmact-encoder"].latent) == ("rcmact", "sample")
+    assert runtimes["m0.6-n3"].latent == "zero"
+    replay = load_overrides(evaluate.EvaluateConfig(run=tmp_path, episodes=tmp_path),
+                            files / config["replays"]["encoder"]["config"], skip=("run", "episodes", "rollouts", "out"))
+    assert replay == evaluate.EvaluateConfig(run=tmp_path, episodes=tmp_path, latent="sample")
+
+
 def test_a_pending_row_is_not_planned(tmp_path):
     config = yaml.safe_load((ROOT / "workflow" / "config" / "smoke.yaml").read_text())
     config["experiments"]["table1"]["rows"]["act"] = {"label": "ACT", "training": "act-typo", "pending": "why"}
