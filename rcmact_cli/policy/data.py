@@ -284,8 +284,6 @@ def state_input_dim(state_dim: int, mode: str) -> int:
 
 
 # --- normalisation ---------------------------------------------------------------------------
-
-
 def compute_stats(episodes: Sequence[Episode], max_frames: int = 2000, chunk: int = 1,
                   action_mode: str = "absolute") -> dict[str, list[float]]:
     """Per-dimension mean/std of qpos and of the model's action targets over the training frames

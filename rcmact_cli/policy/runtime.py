@@ -142,8 +142,7 @@ def build_model(data: Mapping[str, Any]) -> tuple[ACTModel, PolicyConfig]:
     cfg = policy_config_from_dict(dict(data["policy_config"]))
     stats = data["stats"]
     model = ACTModel(cfg, state_input_dim(int(data["state_dim"]), cfg.action_mode), int(data["action_dim"]),
-                     len(data["cameras"]),
-                     tuple(stats["image_mean"]), tuple(stats["image_std"]))
+                     len(data["cameras"]), tuple(stats["image_mean"]), tuple(stats["image_std"]))
     model.load_state_dict(data["model"])
     return model.eval(), cfg
 
@@ -166,7 +165,8 @@ def frozen_chunk(model: ACTModel, device: torch.device | str = "cpu") -> torch.j
     about three quarters of its batch-1 time on one CPU thread: the weights become constants and
     the Python of the forward and of its module calls is gone (docs/performance.md). Traced once,
     on a batch of one; the inference config takes no data-dependent branch, so the trace is the
-    model. z is an input (0 unless the runtime samples it). Costs ~1-2 s at load, including two warm-up calls of TorchScript's profiling executor."""
+    model. The latent z is an input (0 unless the runtime samples it). Costs ~1-2 s at load,
+    including two warm-up calls of TorchScript's profiling executor."""
     cfg = model.cfg
     q = torch.zeros(1, model.state_dim, device=device)
     img = torch.zeros(1, model.n_cameras, cfg.image_height, cfg.image_width, 3, dtype=torch.uint8, device=device)
