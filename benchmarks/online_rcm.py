@@ -1,13 +1,16 @@
 """Online re-calibration under --drift against the simulator's truth, with a stand-in tip detector.
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/online_rcm.py [--trials 10] [--px 0.1 0.3 1.0] [--size 128x96]
+        [--fit anisotropic|isotropic] [--rig ideal|paper]
 
 No tip detector is built here: the stand-in is the true tip projected through each camera's P
 (as written to the recordings) plus N(0, px) pixel noise per coordinate, and 5% of frames 10 px
 off (a mis-detection; --outliers). It answers what a detector of a given accuracy would buy. The scripted
 expert plan (tests/safety_helpers.py) runs under drift, through the safety filter; at every 15 Hz
 target the tip pair (kinematics, triangulated) goes to policy/recalibrate.OnlineFit, whose
-estimate maps the filter's zones. Printed per detector accuracy: the RMS over all targets of the
+estimate maps the filter's zones. --fit anisotropic (the default) gives each pair the
+triangulation's covariance for the detector's pixel error (policy/recalibrate.triangulation_cov);
+isotropic weights every axis alike by the depth error (sample_sigma_mm). Printed per detector accuracy: the RMS over all targets of the
 tip-position error |T^-1(p_robot) - p_C0,true| for the episode-start fit and the online fit, the
 largest per-trial RMS, and the trials with any retina contact.
 """
@@ -24,14 +27,15 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from rcmact_cli.policy.recalibrate import OnlineConfig, OnlineFit, project, triangulate  # noqa: E402
+from rcmact_cli.policy.recalibrate import (OnlineConfig, OnlineFit, project, triangulate,  # noqa: E402
+                                           triangulation_cov)
 from rcmact_cli.policy.safety import SafetyConfig  # noqa: E402
 from rcmact_cli.core.geometry import calibrate_points  # noqa: E402
 from tests.safety_helpers import scripted_trial  # noqa: E402
 
 
 def tracker(px: float, size: tuple[int, int], rng: np.random.Generator, errors: dict[str, list[float]],
-            outliers: float = 0.05, tau_s: float = 3.0):
+            outliers: float = 0.05, tau_s: float = 3.0, fit: str = "anisotropic"):
     """The track(env, t) hook of scripted_trial: detect, triangulate, fit; log both fits' errors."""
     state: dict = {}
 
@@ -48,7 +52,9 @@ def tracker(px: float, size: tuple[int, int], rng: np.random.Generator, errors: 
         robot = env.qpos_robot()[:3]
         uvs = [project(P, tip) + rng.normal(size=2) * px + (rng.uniform(-10, 10, 2) if rng.random() < outliers else 0)
                for P in state["Ps"]]
-        state["fit"].add(t, robot, triangulate(state["Ps"], uvs))
+        p_c0 = triangulate(state["Ps"], uvs)
+        cov = triangulation_cov(state["Ps"], p_c0, px) if fit == "anisotropic" and np.isfinite(p_c0).all() else None
+        state["fit"].add(t, robot, p_c0, cov)
         est = state["fit"].estimate(t)
         for name, (R, d) in (("start", state["start"]), ("online", (est["R"], est["d"]))):
             errors[name].append(R.T @ (robot - d) - tip)  # (3,) C0 mm
@@ -64,11 +70,16 @@ def main() -> None:
     ap.add_argument("--size", default="128x96", help="Image size the detector works at (WxH).")
     ap.add_argument("--tau", type=float, default=3.0, help="OnlineConfig.tau_s (s).")
     ap.add_argument("--outliers", type=float, default=0.05, help="Fraction of frames mis-detected by up to 10 px.")
+    ap.add_argument("--rig", default="ideal", help="Rig profile (sim/rig.py): ideal (10 um touches, random-walk "
+                                                  "drift) or paper (its touch error and creep).")
+    ap.add_argument("--fit", choices=("anisotropic", "isotropic"), default="anisotropic",
+                    help="Weight pairs by the triangulation's covariance, or alike in every axis.")
     args = ap.parse_args()
     from rcmact_cli.sim.env import EnvConfig, EyeSimEnv
+    from rcmact_cli.sim.rig import rig_profile
 
     size = tuple(int(v) for v in args.size.split("x"))
-    env = EyeSimEnv(EnvConfig(render=False))
+    env = EyeSimEnv(EnvConfig(render=False, rig=rig_profile(args.rig)))
     for px in args.px:
         rms = {"start": [], "online": []}
         every = {"start": [], "online": []}
@@ -76,14 +87,15 @@ def main() -> None:
         for s in range(args.trials):
             errors = {"start": [], "online": []}
             r = scripted_trial(env, 100 + s, safety=SafetyConfig(), drift=True,
-                               track=tracker(px, size, np.random.default_rng([s, 2]), errors, args.outliers, args.tau))
+                               track=tracker(px, size, np.random.default_rng([s, 2]), errors, args.outliers, args.tau,
+                                             args.fit))
             for k in rms:
                 e = np.asarray(errors[k])  # (n, 3)
                 rms[k].append(float(np.sqrt((e ** 2).sum(1).mean())))
                 every[k].append(e)
             contacts += r["contact_steps"] > 0
             success += bool(r["outcome"]["success"])
-        line = [f"{args.size} detector {px} px:"]
+        line = [f"{args.rig} rig, {args.size} detector {px} px, {args.fit} fit:"]
         for k in ("start", "online"):
             e = np.concatenate(every[k])
             line.append(f"{k} fit RMS {np.sqrt((e ** 2).sum(1).mean()):.3f} mm (xy {np.sqrt((e[:, :2] ** 2).sum(1).mean()):.3f}, "

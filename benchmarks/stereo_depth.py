@@ -5,7 +5,7 @@
 For a point near the grasp (C0 (0.5, 0.3, 0.3) mm) it takes the Jacobian of both cameras'
 projections (PhantomGeometry.projection, the P written to every recording) and prints the
 pixels per mm along x, y, z and the triangulated point's standard deviation per axis for a
-detection error of --px pixels per image coordinate (linearised least squares). Online
+detection error of --px pixels per image coordinate (linearised least squares, policy/recalibrate.triangulation_cov). Online
 re-calibration from the tip seen in both views can be no better than this per sample.
 """
 
@@ -15,7 +15,7 @@ import argparse
 
 import numpy as np
 
-from rcmact_cli.policy.recalibrate import project
+from rcmact_cli.policy.recalibrate import projection_jacobian, triangulation_cov
 from rcmact_cli.sim.scene import PhantomGeometry
 
 
@@ -27,13 +27,9 @@ def main() -> None:
     g, p = PhantomGeometry(), np.array([0.5, 0.3, 0.3])
     for size in args.sizes:
         w, h = (int(v) for v in size.split("x"))
-        rows = []
-        for cam in g.cameras:
-            P = g.projection(cam, w, h)
-            rows.append(np.stack([(project(P, p + e) - project(P, p - e)) / 2e-4
-                                  for e in np.eye(3) * 1e-4], axis=1))  # (2, 3) px/mm
-        J = np.vstack(rows)  # (4, 3)
-        std = args.px * np.sqrt(np.diag(np.linalg.inv(J.T @ J)))
+        Ps = [g.projection(cam, w, h) for cam in g.cameras]
+        J = np.vstack([projection_jacobian(P, p) for P in Ps])  # (4, 3) px/mm
+        std = np.sqrt(np.diag(triangulation_cov(Ps, p, args.px)))
         print(f"{size}: left camera px/mm x {J[0, 0]:.2f}, y {abs(J[1, 1]):.2f}; disparity px/mm of z "
               f"{J[0, 2] - J[2, 2]:.3f}; triangulated std for {args.px} px: x {std[0]:.3f}, y {std[1]:.3f}, "
               f"z {std[2]:.3f} mm")

@@ -8,7 +8,7 @@ import pytest
 
 from rcmact_cli.core import geometry as G
 from rcmact_cli.core.errors import ConfigError
-from rcmact_cli.policy.recalibrate import OnlineConfig, OnlineFit, project, triangulate
+from rcmact_cli.policy.recalibrate import OnlineConfig, OnlineFit, project, triangulate, triangulation_cov
 from rcmact_cli.sim.scene import PhantomGeometry
 
 GEO = PhantomGeometry()
@@ -126,3 +126,56 @@ def test_a_prior_already_off_is_left_behind(rng):
         fit.add(k / 15, y, x)
         est = fit.estimate(k / 15)
     assert est["n_rejected"] == 0 and centroid_error(est, R1, D1) < 0.03
+
+
+def test_covariance_weighted_fit_by_hand():
+    # the cube's corners, their measured z sheared by 0.5 x (a depth error that grows across the
+    # view): the isotropic fit takes the shear's rotation part, atan(0.5 / 2) = 14.04 deg about y
+    # (the polar factor of [[1, 0], [0.5, 1]]); with z trusted 100x less than x, y it does not
+    x_true = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+    y = G.apply(R1, D1, x_true)
+    x = x_true + np.outer(0.5 * x_true[:, 0], [0, 0, 1])
+    R_iso, _ = G.kabsch(x, y)
+    assert G.rotation_angle_deg(R_iso.T @ R1) == pytest.approx(np.degrees(np.arctan(0.25)), abs=1e-6)
+    info = np.broadcast_to(np.diag([1e4, 1e4, 1.0]), (8, 3, 3))
+    R, d, cov = G.kabsch_cov(x, y, info, R_iso, D1)
+    assert G.rotation_angle_deg(R.T @ R1) < 0.02 and np.linalg.norm(d - D1) < 1e-3
+    # isotropic information: the weighted Kabsch minimiser itself, and the covariance of a
+    # translation from n equal points is sigma^2 / n per axis
+    R2, d2, cov2 = G.kabsch_cov(x, y, np.broadcast_to(np.eye(3) * 4.0, (8, 3, 3)), R0, D0)
+    assert np.allclose(R2, R_iso, atol=1e-9) and np.allclose(d2, G.kabsch(x, y)[1], atol=1e-9)
+    J = np.hstack([G.skew(x.mean(0)), -np.eye(3)])
+    assert np.allclose(np.diag(J @ cov2 @ J.T), 0.25 / 8)
+
+
+def test_triangulation_covariance_is_the_linearised_spread():
+    Ps = [GEO.projection(c, 128, 96) for c in GEO.cameras]
+    p = np.array([0.5, 0.3, 0.3])
+    J = np.vstack([np.stack([(project(P, p + e) - project(P, p - e)) / 2e-4 for e in np.eye(3) * 1e-4], axis=1)
+                   for P in Ps])  # (4, 3) px/mm by central differences
+    cov = triangulation_cov(Ps, p, 0.5)
+    assert np.allclose(cov, 0.25 * np.linalg.inv(J.T @ J), rtol=1e-5)
+    std = np.sqrt(np.diag(cov))
+    assert std[2] > 20 * std[0]  # a 5 mm baseline at 80 mm: depth is the poor axis
+
+
+def test_the_anisotropic_window_keeps_depth_noise_out_of_x_y_and_the_rotation(rng):
+    # tips triangulated from 0.3 px detections through the simulator's cameras (depth ~30x worse
+    # than x, y): the isotropic fit lets the depth noise tilt the rotation and so move x, y; weighted
+    # by each pair's own covariance it does not. Depth itself is as well known either way.
+    Ps = [GEO.projection(c, 128, 96) for c in GEO.cameras]
+    xy, tilt = {"iso": [], "aniso": []}, {"iso": [], "aniso": []}
+    for trial in range(6):
+        y, _ = pairs(rng, n=45)
+        x_true = G.apply_inverse(R1, D1, y)
+        meas = [triangulate(Ps, [project(P, p) + rng.normal(size=2) * 0.3 for P in Ps]) for p in x_true]
+        for name in xy:
+            fit = OnlineFit(OnlineConfig(sample_sigma_mm=0.6, tau_s=100.0, drift_mm_per_sqrt_s=1.0), (R0, D0), ANCHORS)
+            for k in range(45):
+                fit.add(k / 15, y[k], meas[k], triangulation_cov(Ps, meas[k], 0.3) if name == "aniso" else None)
+            est = fit.estimate(3.0)
+            e = G.apply_inverse(est["R"], est["d"], y) - x_true  # (45, 3) C0
+            xy[name].append(np.sqrt((e[:, :2] ** 2).sum(1).mean()))
+            tilt[name].append(G.rotation_angle_deg(est["R"].T @ R1))
+    assert np.mean(xy["aniso"]) < 0.2 * np.mean(xy["iso"]) and np.mean(tilt["aniso"]) < 0.2 * np.mean(tilt["iso"])
+    assert est["sigma_xyz_mm"][2] > 10 * est["sigma_xyz_mm"][0]  # the estimate knows which axis is poor

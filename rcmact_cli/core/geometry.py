@@ -146,6 +146,45 @@ def kabsch(x: np.ndarray, y: np.ndarray, w: np.ndarray | None = None) -> tuple[n
     return R, my - R @ mx
 
 
+def skew(v: np.ndarray) -> np.ndarray:
+    """[v]x (3, 3), the matrix of the cross product v x ."""
+    v = np.asarray(v, dtype=np.float64)
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def kabsch_cov(x: np.ndarray, y: np.ndarray, info: np.ndarray, R: np.ndarray, d: np.ndarray,
+               steps: int = 10) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rigid (R, d) with y ~ R x + d where each x_i has its own error covariance: the minimiser of
+    sum_i e_i^T W_i e_i, e_i = R^T (y_i - d) - x_i (the residual in x's frame), W_i = info[i]
+    (n, 3, 3), by Gauss-Newton from (R, d). Returns (R, d, cov): cov (6, 6) is the inverse of
+    the normal matrix for the step (rotation delta, translation tau) with R <- R exp([delta]x),
+    d <- d + R tau, the covariance of that step when info is the inverse error covariance.
+
+    The problem is nearly linear near a Kabsch start, so a few steps converge; with isotropic
+    W_i = w_i I it has the weighted Kabsch minimiser.
+    """
+    x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+    y = np.asarray(y, dtype=np.float64).reshape(-1, 3)
+    W = np.asarray(info, dtype=np.float64).reshape(-1, 3, 3)
+    R, d = np.asarray(R, dtype=np.float64).copy(), np.asarray(d, dtype=np.float64).copy()
+    H = np.eye(6)
+    for _ in range(steps):
+        u = (y - d) @ R  # (n, 3) R^T (y - d)
+        e = u - x  # (n, 3)
+        # de/d(delta) = [u]x (e ~ exp(-[delta]x) u - x), de/d(tau) = -I
+        J = np.concatenate([np.stack([skew(v) for v in u]), np.broadcast_to(-np.eye(3), (len(u), 3, 3))],
+                           axis=2)  # (n, 3, 6)
+        JtW = np.einsum("nki,nkl->nil", J, W)  # (n, 6, 3)
+        H = np.einsum("nil,nlj->ij", JtW, J)  # (6, 6)
+        g = np.einsum("nil,nl->i", JtW, e)  # (6,)
+        step = -np.linalg.solve(H, g)
+        d = d + R @ step[3:]
+        R = R @ so3_exp(step[:3])
+        if np.abs(step).max() < 1e-13:
+            break
+    return R, d, np.linalg.inv(H)
+
+
 def fit_rigid(x: np.ndarray, y: np.ndarray, R_prior: np.ndarray | None = None
               ) -> tuple[np.ndarray, np.ndarray]:
     """Rigid (R, d) with y ~ R x + d from 1, 2 or >= 3 point pairs.
