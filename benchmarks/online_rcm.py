@@ -1,9 +1,11 @@
 """Online re-calibration under --drift against the simulator's truth, with a stand-in tip detector.
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/online_rcm.py [--trials 10] [--px 0.1 0.3 1.0] [--size 128x96]
-        [--fit anisotropic|isotropic] [--rig ideal|paper]
+        [--fit anisotropic|isotropic] [--rig ideal|paper] [--detector standin|grey]
 
-No tip detector is built here: the stand-in is the true tip projected through each camera's P
+--detector grey renders both cameras at every target and runs the classical detector
+(policy/tipdetect.py), hinted by the kinematics through the current estimate; the pair is then
+the jaws' distal end, and --px is the pixel error its covariance assumes. The stand-in is the true tip projected through each camera's P
 (as written to the recordings) plus N(0, px) pixel noise per coordinate, and 5% of frames 10 px
 off (a mis-detection; --outliers). It answers what a detector of a given accuracy would buy. The scripted
 expert plan (tests/safety_helpers.py) runs under drift, through the safety filter; at every 15 Hz
@@ -30,12 +32,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from rcmact_cli.policy.recalibrate import (OnlineConfig, OnlineFit, project, triangulate,  # noqa: E402
                                            triangulation_cov)
 from rcmact_cli.policy.safety import SafetyConfig  # noqa: E402
+from rcmact_cli.policy.tipdetect import detect_tip, hint, jaw_end, shaft_axis  # noqa: E402
 from rcmact_cli.core.geometry import calibrate_points  # noqa: E402
 from tests.safety_helpers import scripted_trial  # noqa: E402
 
 
 def tracker(px: float, size: tuple[int, int], rng: np.random.Generator, errors: dict[str, list[float]],
-            outliers: float = 0.05, tau_s: float = 3.0, fit: str = "anisotropic"):
+            outliers: float = 0.05, tau_s: float = 3.0, fit: str = "anisotropic", detector: str = "standin",
+            prior_sigma_mm: float = 0.02):
     """The track(env, t) hook of scripted_trial: detect, triangulate, fit; log both fits' errors."""
     state: dict = {}
 
@@ -45,17 +49,26 @@ def tracker(px: float, size: tuple[int, int], rng: np.random.Generator, errors: 
                                     3, Path("online_rcm"))
             state["start"] = (fit0["R"], fit0["d"])
             # weights as the per-sample error: depth dominates (benchmarks/stereo_depth.py, 2.1 mm per px)
-            cfg = OnlineConfig(sample_sigma_mm=max(0.05, 2.1 * px * 128 / size[0]), tau_s=tau_s)
+            cfg = OnlineConfig(sample_sigma_mm=max(0.05, 2.1 * px * 128 / size[0]), tau_s=tau_s,
+                               prior_sigma_mm=prior_sigma_mm)
             state["fit"] = OnlineFit(cfg, state["start"], np.stack(list(env.g.fiducials().values())), t)
             state["Ps"] = [env.g.projection(c, *size) for c in env.g.cameras]
         tip = env.tip_pose_c0()[0]
         robot = env.qpos_robot()[:3]
-        uvs = [project(P, tip) + rng.normal(size=2) * px + (rng.uniform(-10, 10, 2) if rng.random() < outliers else 0)
-               for P in state["Ps"]]
+        if detector == "grey":
+            images = env.render()
+            R, d, _ = state["fit"].last
+            axis = shaft_axis(robot, env.rcm_robot)
+            robot = jaw_end(robot, env.rcm_robot, env.g.pad_length / 2)
+            uvs = [detect_tip(images[c], *hint(P, R, d, robot, axis)) for c, P in zip(env.g.cameras, state["Ps"])]
+        else:
+            uvs = [project(P, tip) + rng.normal(size=2) * px + (rng.uniform(-10, 10, 2) if rng.random() < outliers else 0)
+                   for P in state["Ps"]]
         p_c0 = triangulate(state["Ps"], uvs)
         cov = triangulation_cov(state["Ps"], p_c0, px) if fit == "anisotropic" and np.isfinite(p_c0).all() else None
         state["fit"].add(t, robot, p_c0, cov)
         est = state["fit"].estimate(t)
+        robot = env.qpos_robot()[:3]
         for name, (R, d) in (("start", state["start"]), ("online", (est["R"], est["d"]))):
             errors[name].append(R.T @ (robot - d) - tip)  # (3,) C0 mm
         return est["R"], est["d"]
@@ -72,6 +85,10 @@ def main() -> None:
     ap.add_argument("--outliers", type=float, default=0.05, help="Fraction of frames mis-detected by up to 10 px.")
     ap.add_argument("--rig", default="ideal", help="Rig profile (sim/rig.py): ideal (10 um touches, random-walk "
                                                   "drift) or paper (its touch error and creep).")
+    ap.add_argument("--prior-sigma", type=float, default=0.02,
+                    help="OnlineConfig.prior_sigma_mm: the start fit's error (mm; the paper rig's touches are coarser).")
+    ap.add_argument("--detector", choices=("standin", "grey"), default="standin",
+                    help="The true tip plus noise, or the classical detector on rendered frames.")
     ap.add_argument("--fit", choices=("anisotropic", "isotropic"), default="anisotropic",
                     help="Weight pairs by the triangulation's covariance, or alike in every axis.")
     args = ap.parse_args()
@@ -79,7 +96,8 @@ def main() -> None:
     from rcmact_cli.sim.rig import rig_profile
 
     size = tuple(int(v) for v in args.size.split("x"))
-    env = EyeSimEnv(EnvConfig(render=False, rig=rig_profile(args.rig)))
+    env = EyeSimEnv(EnvConfig(render=args.detector == "grey", image_width=size[0], image_height=size[1],
+                              rig=rig_profile(args.rig)))
     for px in args.px:
         rms = {"start": [], "online": []}
         every = {"start": [], "online": []}
@@ -88,14 +106,14 @@ def main() -> None:
             errors = {"start": [], "online": []}
             r = scripted_trial(env, 100 + s, safety=SafetyConfig(), drift=True,
                                track=tracker(px, size, np.random.default_rng([s, 2]), errors, args.outliers, args.tau,
-                                             args.fit))
+                                             args.fit, args.detector, args.prior_sigma))
             for k in rms:
                 e = np.asarray(errors[k])  # (n, 3)
                 rms[k].append(float(np.sqrt((e ** 2).sum(1).mean())))
                 every[k].append(e)
             contacts += r["contact_steps"] > 0
             success += bool(r["outcome"]["success"])
-        line = [f"{args.rig} rig, {args.size} detector {px} px, {args.fit} fit:"]
+        line = [f"{args.rig} rig, {args.size} {args.detector} detector {px} px, {args.fit} fit:"]
         for k in ("start", "online"):
             e = np.concatenate(every[k])
             line.append(f"{k} fit RMS {np.sqrt((e ** 2).sum(1).mean()):.3f} mm (xy {np.sqrt((e[:, :2] ** 2).sum(1).mean()):.3f}, "
