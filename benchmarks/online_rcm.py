@@ -11,7 +11,8 @@ off (a mis-detection; --outliers). It answers what a detector of a given accurac
 expert plan (tests/safety_helpers.py) runs under drift, through the safety filter; at every 15 Hz
 target the tip pair (kinematics, triangulated) goes to policy/recalibrate.OnlineFit, whose
 estimate maps the filter's zones. --fit anisotropic (the default) gives each pair the
-triangulation's covariance for the detector's pixel error (policy/recalibrate.triangulation_cov);
+triangulation's covariance for the detector's pixel error, at least 0.05 px (policy/recalibrate.triangulation_cov;
+the floor, 0.05 mm in depth, matches the isotropic fit's);
 isotropic weights every axis alike by the depth error (sample_sigma_mm). Printed per detector accuracy: the RMS over all targets of the
 tip-position error |T^-1(p_robot) - p_C0,true| for the episode-start fit and the online fit, the
 largest per-trial RMS, and the trials with any retina contact.
@@ -65,7 +66,7 @@ def tracker(px: float, size: tuple[int, int], rng: np.random.Generator, errors: 
             uvs = [project(P, tip) + rng.normal(size=2) * px + (rng.uniform(-10, 10, 2) if rng.random() < outliers else 0)
                    for P in state["Ps"]]
         p_c0 = triangulate(state["Ps"], uvs)
-        cov = triangulation_cov(state["Ps"], p_c0, px) if fit == "anisotropic" and np.isfinite(p_c0).all() else None
+        cov = triangulation_cov(state["Ps"], p_c0, max(px, 0.05)) if fit == "anisotropic" and np.isfinite(p_c0).all() else None
         state["fit"].add(t, robot, p_c0, cov)
         est = state["fit"].estimate(t)
         robot = env.qpos_robot()[:3]

@@ -371,3 +371,46 @@ def test_cli_rollout_safety_option(chain, tmp_path):
     assert "safety" not in json.loads(r.stdout)["trials"][0]  # the paper's runtime has no filter either
     r = runner.invoke(app, base + ["--out", str(tmp_path / "bad"), "--safety", "maybe"])
     assert r.exit_code == 2 and "--safety" in r.output
+
+
+def test_recalibration_off_never_runs_and_online_records_the_transform(chain, tmp_path, monkeypatch):
+    from rcmact_cli.policy import online as O
+    from rcmact_cli.policy.runtime import Policy
+
+    acted, good = [], Policy.act
+    monkeypatch.setattr(Policy, "act", lambda self, o, t=None: acted.append(good(self, o, t)) or acted[-1])
+    real = O.OnlineRecalibration
+    monkeypatch.setattr(O, "OnlineRecalibration", lambda *a, **k: pytest.fail("re-calibration ran with it off"))
+    kw = dict(run=chain / "run", trials=1, time_limit_s=1.5, rig="ideal", drift=True)
+    off = rollout.run(rollout.RolloutConfig(out=tmp_path / "off", runtime=RUNTIMES["paper"], **kw))
+    sent = _targets(tmp_path / "off" / off.trials[0]["file"])[1:]
+    assert np.array_equal(sent[::4], np.stack(acted))  # the policy's targets as sent without the option
+    with h5py.File(tmp_path / "off" / off.trials[0]["file"]) as f:
+        assert "runtime" not in f and "recalibration" not in off.trials[0]
+        assert "online" not in json.loads(f.attrs["config"])["rollout"]
+    monkeypatch.setattr(O, "OnlineRecalibration", real)
+    on_rt = dataclasses.replace(RUNTIMES["paper"], recalibrate="online")
+    on = rollout.run(rollout.RolloutConfig(out=tmp_path / "on", runtime=on_rt, **kw))
+    row = on.trials[0]
+    assert not row["crashed"], row.get("reason")
+    with h5py.File(tmp_path / "on" / row["file"]) as f:
+        tr = O.read_transform(f)
+        truth_t = f["truth/t_ns"][()]
+        assert json.loads(f.attrs["config"])["rollout"]["online"]["tau_s"] == 3.0
+    n = len(tr["t_ns"])
+    assert n == len(sent[::4]) and tr["R"].shape == (n, 3, 3) and tr["sigma_mm"].shape == (n, 3)
+    assert np.isin(tr["t_ns"], truth_t).all()  # one row per control period, on the trial's clock
+    assert not np.allclose(tr["d_true"][0], tr["d_true"][-1])  # drift: the truth moved
+    assert row["recalibration"]["frames"] == tr["frames"] > 0 and tr["pairs"] > 0
+    assert 0 < row["recalibration"]["tip_error_rms_mm"] < 2.0
+
+
+def test_online_recalibration_needs_a_calibrated_run(chain, tmp_path, monkeypatch):
+    from rcmact_cli.core import runs
+    from rcmact_cli.core.errors import ConfigError
+
+    real = runs.read_run
+    monkeypatch.setattr(rollout, "read_run", lambda *a: {**real(*a), "calibrated": False})
+    with pytest.raises(ConfigError, match="without calibration"):
+        rollout.run(rollout.RolloutConfig(run=chain / "run", out=tmp_path / "r", trials=1,
+                                          runtime=dataclasses.replace(RUNTIMES["rcmact"], recalibrate="online")))

@@ -401,4 +401,5 @@ A_TASK_START = "task_start_index"  # int: first row after the last fiducial touc
 
 # --- rollout runtime records (rcmact simulate rollout; docs/formats.md "Rollouts") ---
 RUNTIME_SAFETY = "runtime/safety"  # group: every safety-filter intervention of a trial
+RUNTIME_TRANSFORM = "runtime/transform"  # group: the online robot/eye estimate per target, with the truth
 TRUTH_CLEARANCE = "truth/floor_clearance"  # (T,) mm: lowest tool point above the retina plane

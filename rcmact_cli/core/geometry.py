@@ -167,19 +167,34 @@ def kabsch_cov(x: np.ndarray, y: np.ndarray, info: np.ndarray, R: np.ndarray, d:
     y = np.asarray(y, dtype=np.float64).reshape(-1, 3)
     W = np.asarray(info, dtype=np.float64).reshape(-1, 3, 3)
     R, d = np.asarray(R, dtype=np.float64).copy(), np.asarray(d, dtype=np.float64).copy()
+    def residual(R, d):
+        u = (y - d) @ R  # (n, 3) R^T (y - d)
+        return u, u - x
+
+    def cost(e):
+        return float(np.einsum("ni,nij,nj->", e, W, e))
+
+    u, e = residual(R, d)
     H = np.eye(6)
     for _ in range(steps):
-        u = (y - d) @ R  # (n, 3) R^T (y - d)
-        e = u - x  # (n, 3)
         # de/d(delta) = [u]x (e ~ exp(-[delta]x) u - x), de/d(tau) = -I
         J = np.concatenate([np.stack([skew(v) for v in u]), np.broadcast_to(-np.eye(3), (len(u), 3, 3))],
                            axis=2)  # (n, 3, 6)
         JtW = np.einsum("nki,nkl->nil", J, W)  # (n, 6, 3)
         H = np.einsum("nil,nlj->ij", JtW, J)  # (6, 6)
-        g = np.einsum("nil,nl->i", JtW, e)  # (6,)
-        step = -np.linalg.solve(H, g)
-        d = d + R @ step[3:]
-        R = R @ so3_exp(step[:3])
+        step = -np.linalg.solve(H, np.einsum("nil,nl->i", JtW, e))  # (6,)
+        # A step that does not lower the cost (far from the minimum, a few gross outliers among
+        # pairs of tiny covariance) is halved until it does: the fit cannot run away.
+        c0 = cost(e)
+        for _ in range(20):
+            R_new, d_new = R @ so3_exp(step[:3]), d + R @ step[3:]
+            u_new, e_new = residual(R_new, d_new)
+            if cost(e_new) <= c0:
+                break
+            step = step / 2
+        else:
+            break
+        R, d, u, e = R_new, d_new, u_new, e_new
         if np.abs(step).max() < 1e-13:
             break
     return R, d, np.linalg.inv(H)

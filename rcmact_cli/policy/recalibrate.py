@@ -87,11 +87,15 @@ class OnlineConfig:
     prior_sigma_mm: float = doc(0.02, "Error of the episode-start fit at the anchors (mm).")
     drift_mm_per_sqrt_s: float = doc(0.06, "Random-walk rate of the drift the prior cannot follow (mm/sqrt(s)).")
     outlier_k: float = doc(3.0, "Drop pairs whose residual exceeds k times the residual scale.")
+    detector_px: float = doc(0.6, "Pixel error per image coordinate of the tip detector at 128 px wide, scaled "
+                                  "with the width: each pair's covariance (benchmarks/tip_detector.py: the "
+                                  "grey detector's error is 0.6 px RMS per coordinate on the paper rig).")
     floor_sigma_mm: float = doc(0.01, "Error added in quadrature to a pair given with its own covariance (mm): "
                                       "the kinematics, and a bound on how far any one detection is trusted.")
 
     def __post_init__(self) -> None:
-        for name in ("window_s", "tau_s", "sample_sigma_mm", "prior_sigma_mm", "outlier_k", "floor_sigma_mm"):
+        for name in ("window_s", "tau_s", "sample_sigma_mm", "prior_sigma_mm", "outlier_k", "floor_sigma_mm",
+                     "detector_px"):
             if not getattr(self, name) > 0:
                 raise ConfigError(name, getattr(self, name), "must be positive")
         if not self.drift_mm_per_sqrt_s >= 0:

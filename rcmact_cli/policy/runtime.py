@@ -25,6 +25,9 @@ from a generator seeded by `reset(seed=...)`, so a seeded episode is the same wh
 The safety filter (policy/safety.py; the caller runs it) is off in both presets: its retina zone
 comes from the episode-start fit, and on the paper rig that fit's error is larger than the
 filter's floor margin (docs/results.md, open problems); `safety = true` turns it on.
+Online re-calibration (policy/online.py; the caller runs it and calls `set_transform`) is off
+in both presets too, as in the paper: `recalibrate = "online"` keeps (R, d) current during the
+trial from the instrument tip seen by both cameras.
 """
 
 from __future__ import annotations
@@ -48,6 +51,7 @@ from rcmact_cli.policy.modeling import ACTModel
 
 POS = slice(0, 3)  # x, y, z (mm) are the entries the RCM transform acts on; theta, gripper pass through
 GRIPPER_MODES = ("binary", "continuous")
+RECALIBRATE_MODES = ("off", "online")
 GRIPPER_SHUT = ("closed", "armed")  # binary gripper states in which the jaws are sent shut
 LATENTS = ("zero", "sample")
 # The latent draws' own stream of an episode seed (numpy SeedSequence spawn key): the simulator
@@ -78,6 +82,9 @@ class RuntimeConfig:
     latent: str = doc("zero", help="The CVAE latent z of each query: zero (z = 0, the prior's mean; ACT, paper "
                                    "Alg. 2) or sample (z ~ N(0, I) drawn per query, the paper's 'w. Encoder'; "
                                    "seeded per episode from its seed).")
+    recalibrate: str = doc("off", help="The robot/eye transform during the trial: off (the episode-start fit; paper) "
+                                       "or online (re-fitted every control period from the tip detected in both "
+                                       "cameras and the kinematics, policy/online.py).")
 
     def __post_init__(self) -> None:
         if self.name not in ("paper", "rcmact"):
@@ -100,6 +107,8 @@ class RuntimeConfig:
                 raise ConfigError(name, getattr(self, name), "must be in 0..1")
         if self.latent not in LATENTS:
             raise ConfigError("latent", self.latent, f"use one of {', '.join(LATENTS)}")
+        if self.recalibrate not in RECALIBRATE_MODES:
+            raise ConfigError("recalibrate", self.recalibrate, f"use one of {', '.join(RECALIBRATE_MODES)}")
 
     def label(self) -> str:
         """The preset's name, with the settings that differ from it: 'paper', 'paper (m 0.6, n_chunks 5)'."""
@@ -111,7 +120,8 @@ class RuntimeConfig:
 
 RUNTIMES: dict[str, RuntimeConfig] = {
     "paper": RuntimeConfig(name="paper", weighting="exp", m=0.8, n_chunks=3, gripper="continuous",
-                           gripper_close_above=0.5, gripper_open_below=0.3, safety=False),
+                           gripper_close_above=0.5, gripper_open_below=0.3, safety=False,
+                           recalibrate="off"),
     "rcmact": RuntimeConfig(),
 }
 
@@ -230,16 +240,17 @@ class Policy:
         """Start an episode: empty the buffer; `transform` = (R, d) with p_robot = R p_C0 + d, None = identity;
         `seed` (an int or a list of ints: a rollout's (seed, trial)) seeds the latent draws of
         `latent = "sample"` (None: seed 0)."""
-        if transform is None:
-            self.R, self.d = np.eye(3), np.zeros(3)
-        else:
-            self.R = np.asarray(transform[0], dtype=np.float64).reshape(3, 3)
-            self.d = np.asarray(transform[1], dtype=np.float64).reshape(3)
+        self.set_transform((np.eye(3), np.zeros(3)) if transform is None else transform)
         self.buffer.reset()
         self.gripper = "open"
         self.last_query_t: float | None = None
         self.n_calls = 0
         self.latent_rng = latent_generator(seed) if self.runtime.latent == "sample" else None
+
+    def set_transform(self, transform: tuple[np.ndarray, np.ndarray]) -> None:
+        """Map targets and observations with a newer (R, d) from now on, the buffer kept (its chunks are in C0)."""
+        self.R = np.asarray(transform[0], dtype=np.float64).reshape(3, 3)
+        self.d = np.asarray(transform[1], dtype=np.float64).reshape(3)
 
     def to_c0(self, q: np.ndarray) -> np.ndarray:
         """Robot-frame state(s) (..., 5) into C0: p' = R^T (p - d)."""

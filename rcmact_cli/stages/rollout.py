@@ -8,7 +8,11 @@ thread sends a target at `control_hz` and the robot controller runs at 60 Hz; a 
 queried at t becomes usable at t + inference delay. Unless `safety` is off, every target
 passes the safety filter (policy/safety.py) first, its zones mapped with a fit of the touches
 to the phantom model's fiducials. The trial ends at the time limit, 1 s after the black ring
-rests inside the orange ring with the gripper open, or when the filter stops it. Every trial is
+rests inside the orange ring with the gripper open, or when the filter stops it. With
+`runtime.recalibrate = "online"` every frame pair both cameras expose goes to online
+re-calibration (policy/online.py) once the camera latency has passed, and at every control
+period the policy (and the filter's zones) map with its current estimate; the estimate, its
+uncertainty and the true transform go to /runtime/transform. Every trial is
 recorded in the raw format with /truth; a trial that crashes is recorded in
 rollouts.json as a failure with its reason, never dropped.
 """
@@ -35,7 +39,9 @@ from rcmact_cli.core.images import decode, encode_jpeg
 from rcmact_cli.core.runs import CHECKPOINTS, episode_calibration, read_run
 from rcmact_cli.policy.runtime import RUNTIMES, RuntimeConfig
 from rcmact_cli.sim.rig import rig_profile
+from rcmact_cli.policy import online as O
 from rcmact_cli.policy import safety as S
+from rcmact_cli.policy.recalibrate import OnlineConfig
 
 STAGE = "rollout"
 @dataclass(frozen=True)
@@ -66,6 +72,8 @@ class RolloutConfig:
     force: bool = doc(False, help="Replace an existing --out that is not a complete rollout output.")
     safety_limits: S.SafetyConfig = doc(default_factory=S.SafetyConfig, help="The safety filter's limits "
                                         "(runtime.safety turns it on).")
+    online: OnlineConfig = doc(default_factory=OnlineConfig, help="The online re-calibration's window fit "
+                               "(runtime.recalibrate = online turns it on).")
 
     @property
     def drift_on(self) -> bool:
@@ -84,6 +92,9 @@ class RolloutConfig:
         rig_profile(self.rig)  # the name must be known
         if self.fiducials not in (None, 1, 2, 3):
             raise ConfigError("fiducials", self.fiducials, "use 1, 2 or 3 fiducials")
+        if self.runtime.recalibrate == "online" and self.server:
+            raise ConfigError("recalibrate", self.runtime.recalibrate,
+                              "online re-calibration needs the policy in this process (no --server)")
 
 
 def resolve_config(run: Path, config_file: Optional[Path] = None, runtime: Optional[str] = None,
@@ -169,6 +180,9 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
             # fiducials (the run's C0 may be its first episode's frame, or none for plain ACT).
             zone_fit = calibrate_points(env.g.fiducials(), touches, min(3, len(touches)), Path(f"trial {trial}"))
             guard.reset((zone_fit["R"], zone_fit["d"]), obs.qpos, 0.0)
+        online = None
+        if cfg.runtime.recalibrate == "online":
+            online, transform_rows = _start_online(cfg, env, touches, trial), _transform_rows()
         clearance = [float(env.surface_clearance(env.tool_points_c0()).min())]  # true lowest tool point per step (mm)
         stop = None
         every = max(1, int(round(env.config.control_hz / cfg.runtime.control_hz)))
@@ -180,6 +194,15 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
             video = _video_writer(run_info["dest"] / f"trial_{trial:03d}.mp4", w, h, env_cfg.camera_hz)
         k = 0
         while env.t - t0 < cfg.time_limit_s:
+            if online is not None:
+                if obs.new_frames:  # frames exposed at this step, with the kinematics now
+                    online.observe(env.t - t0, obs.qpos, {c: im for c, (_, im) in obs.new_frames.items()})
+                if k % every == 0:
+                    est = online.update(env.t - t0)
+                    policy.set_transform(online.policy_transform(transform))
+                    if guard is not None:
+                        guard.set_transform((est["R"], est["d"]), env.t - t0)
+                    _log_transform(transform_rows, est, env, t0)
             if k % every == 0:
                 # Live frames pass through the rig's JPEG encoder: the policy was trained on them.
                 images = {c: decode(encode_jpeg(im, cfg.jpeg_quality)) for c, im in obs.images.items()}
@@ -219,10 +242,15 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
                   extra={"seed": seed, "policy": {"run": str(cfg.run), "method": run_info["config"].get("method"),
                                                   **to_jsonable(cfg.runtime), "runtime": cfg.runtime.label()},
                          "calibration": row.get("calibration")},
-                  more=lambda f: _write_runtime(f, guard, env.t0_ns + int(round(t0 * 1e9)), stop, clearance))
+                  more=lambda f: _write_runtime(f, guard, env.t0_ns + int(round(t0 * 1e9)), stop, clearance,
+                                                None if online is None else (online, transform_rows)))
         row.update(file=name, outcome=outcome)
         if guard is not None:
             row["safety"] = {"interventions": len(guard.log), "counts": guard.counts(), "stop": stop}
+        if online is not None:
+            err = _online_error(transform_rows)
+            row["recalibration"] = {"frames": online.n_frames, "found": online.n_found, "pairs": online.n_pairs,
+                                    "tip_error_rms_mm": err}
     except Exception as e:  # noqa: BLE001 - a crashed trial is a recorded failure
         row.update(crashed=True, reason=f"{type(e).__name__}: {e}",
                    traceback=traceback.format_exc(limit=5))
@@ -231,10 +259,50 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
     return to_jsonable(row)
 
 
-def _write_runtime(f, guard, t0_ns: int, stop: Optional[str], clearance: list[float]) -> None:
+def _write_runtime(f, guard, t0_ns: int, stop: Optional[str], clearance: list[float], online=None) -> None:
     f.create_dataset(F.TRUTH_CLEARANCE, data=np.asarray(clearance, np.float64), track_times=False)
     if guard is not None:
         S.write_log(f, guard, t0_ns, stop)
+    if online is not None:
+        tracker, rows = online
+        O.write_transform(f, {k: np.asarray(v) for k, v in rows.items() if k != "tip_robot"},
+                          {"config": json.dumps(to_jsonable(tracker.config), sort_keys=True),
+                           "detector": json.dumps(to_jsonable(tracker.detector), sort_keys=True),
+                           "frames": tracker.n_frames, "found": tracker.n_found, "pairs": tracker.n_pairs,
+                           "frame": "robot = R p + d, p in the frame of the recording's P (the phantom's C0)"})
+
+
+def _start_online(cfg: RolloutConfig, env, touches: dict[int, np.ndarray], trial: int):
+    """The trial's online re-calibration: its prior the touches fitted to the phantom model's
+    fiducials (the frame of the cameras' P), its delay the slower camera's latency."""
+    from rcmact_cli.core.geometry import calibrate_points
+
+    start = calibrate_points(env.g.fiducials(), touches, min(3, len(touches)), Path(f"trial {trial}"))
+    w, h = env.config.image_width, env.config.image_height
+    return O.OnlineRecalibration(cfg.online, {c: env.g.projection(c, w, h) for c in env.g.cameras},
+                                 env.rcm_robot, env.g.pad_length / 2, (start["R"], start["d"]),
+                                 np.stack(list(env.g.fiducials().values())), 0.0,
+                                 max(env.timing["latency_ms"].values()) / 1000.0, 1.5 / env.config.camera_hz)
+
+
+def _transform_rows() -> dict[str, list]:
+    return {k: [] for k in (*O.TRANSFORM_COLUMNS, "tip_robot")}
+
+
+def _log_transform(rows: dict[str, list], est: dict[str, Any], env, t0: float) -> None:
+    """One row of /runtime/transform: the estimate, its sigma and the truth (the simulator's)."""
+    for k, v in (("t_ns", env.t0_ns + int(round(env.t * 1e9))), ("R", est["R"]), ("d", est["d"]),
+                 ("sigma_mm", est["sigma_xyz_mm"]), ("n_used", est["n_used"]), ("n_rejected", est["n_rejected"]),
+                 ("R_true", env.R.copy()), ("d_true", env.d.copy()), ("tip_robot", env.qpos_robot()[:3])):
+        rows[k].append(v)
+
+
+def _online_error(rows: dict[str, list]) -> Optional[float]:
+    """RMS over the trial's control periods of the estimate's tip-position error (mm)."""
+    if not rows["t_ns"]:
+        return None
+    e = O.tip_error({k: np.asarray(v) for k, v in rows.items()}, np.asarray(rows["tip_robot"]))
+    return float(np.sqrt((e ** 2).sum(1).mean()))
 
 
 def _worker(args) -> dict:
@@ -274,6 +342,9 @@ def run(cfg: RolloutConfig, progress: Optional[ProgressFn] = None) -> RolloutRes
     progress = progress_or_default(progress)
     run_info = read_run(cfg.run, cfg.checkpoint)
     run_info["checkpoint_record"] = F.input_record(run_info["checkpoint"], run_info["checkpoint_sha256"])
+    if cfg.runtime.recalibrate == "online" and not run_info["calibrated"]:
+        raise ConfigError("recalibrate", "online", f"the run {cfg.run} was trained without calibration: "
+                                                   "there is no robot/eye transform to keep current")
     if cfg.server:
         check_server(cfg, run_info)
     else:
@@ -302,8 +373,10 @@ def run(cfg: RolloutConfig, progress: Optional[ProgressFn] = None) -> RolloutRes
 
 def recorded_config(cfg: RolloutConfig) -> dict[str, Any]:
     """The config rollout files record: without --out, --workers and --force, which cannot change
-    a trial, so the same rollouts written anywhere are the same bytes."""
-    recorded = {k: v for k, v in to_jsonable(cfg).items() if k not in ("out", "workers", "force")}
+    a trial, so the same rollouts written anywhere are the same bytes (nor the online fit's
+    settings where re-calibration is off)."""
+    skip = ("out", "workers", "force") + (("online",) if cfg.runtime.recalibrate == "off" else ())
+    recorded = {k: v for k, v in to_jsonable(cfg).items() if k not in skip}
     return {**recorded, "drift": cfg.drift_on}  # the rig's default resolved
 
 
