@@ -349,6 +349,8 @@ def simulate_rollout(
     force: bool = FORCE_OPT,
     safety: Optional[str] = typer.Option(None, "--safety", metavar="on|off",
                                          help=fh(rollout_stage.RuntimeConfig, "safety") + " Default: off."),
+    recalibrate: Optional[str] = typer.Option(None, "--recalibrate", metavar="off|online",
+                                              help=fh(rollout_stage.RuntimeConfig, "recalibrate") + " Default: off."),
     json_out: bool = JSON_OPT,
 ) -> None:
     """Deploy a trained policy in closed loop on the simulated rig, recording every trial.
@@ -363,6 +365,8 @@ def simulate_rollout(
                                        server=server, force=force or None)
     if safety is not None:
         cfg = replace_given(cfg, runtime=replace_given(cfg.runtime, safety=safety == "on"))
+    if recalibrate is not None:
+        cfg = replace_given(cfg, runtime=replace_given(cfg.runtime, recalibrate=recalibrate))
     with progress_bar(not json_out) as bar:
         res = rollout_stage.run(cfg, bar)
     if json_out:

@@ -414,3 +414,19 @@ def test_online_recalibration_needs_a_calibrated_run(chain, tmp_path, monkeypatc
     with pytest.raises(ConfigError, match="without calibration"):
         rollout.run(rollout.RolloutConfig(run=chain / "run", out=tmp_path / "r", trials=1,
                                           runtime=dataclasses.replace(RUNTIMES["rcmact"], recalibrate="online")))
+
+
+def test_cli_rollout_recalibrate_option_and_the_workflow_file(chain, tmp_path):
+    from pathlib import Path
+
+    base = ["simulate", "rollout", str(chain / "run"), "--trials", "1", "--time-limit", "0.5", "--json"]
+    r = runner.invoke(app, base + ["--out", str(tmp_path / "bad"), "--recalibrate", "maybe"])
+    assert r.exit_code == 2 and "recalibrate" in r.output
+    online = Path(__file__).resolve().parents[1] / "workflow/config/runtime/rcmact-online.toml"
+    cfg = rollout.resolve_config(chain / "run", online)
+    assert cfg.runtime.recalibrate == "online" and cfg.runtime.label() == "rcmact (recalibrate online)"
+    small = tmp_path / "small.toml"
+    small.write_text("image_size = [64, 48]\n" + online.read_text())
+    r = runner.invoke(app, base + ["--out", str(tmp_path / "on"), "--config", str(small), "--recalibrate", "online"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["trials"][0]["recalibration"]["frames"] > 0

@@ -61,6 +61,7 @@ runtimes:                    # deployment settings of `rcmact simulate rollout`:
   m0.8-n5: {config: runtime/m0.8-n5.toml}
   paper-encoder: {config: runtime/paper-encoder.toml}     # paper, z ~ N(0, I) at every query
   rcmact-encoder: {config: runtime/rcmact-encoder.toml}   # rcmact, z ~ N(0, I) at every query
+  rcmact-online: {config: runtime/rcmact-online.toml}     # rcmact with online re-calibration (beyond the paper)
 
 experiments:
   table1:                    # Table I: grasp, reach, full task /20, completion, MSE, grasp deviation, latency
