@@ -390,10 +390,10 @@ def test_recalibration_off_never_runs_and_online_records_the_transform(chain, tm
         assert "online" not in json.loads(f.attrs["config"])["rollout"]
     monkeypatch.setattr(O, "OnlineRecalibration", real)
     on_rt = dataclasses.replace(RUNTIMES["paper"], recalibrate="online")
-    on = rollout.run(rollout.RolloutConfig(out=tmp_path / "on", runtime=on_rt, **kw))
+    on = rollout.run(rollout.RolloutConfig(out=tmp_path / "online", runtime=on_rt, **kw))
     row = on.trials[0]
     assert not row["crashed"], row.get("reason")
-    with h5py.File(tmp_path / "on" / row["file"]) as f:
+    with h5py.File(tmp_path / "online" / row["file"]) as f:
         tr = O.read_transform(f)
         truth_t = f["truth/t_ns"][()]
         assert json.loads(f.attrs["config"])["rollout"]["online"]["tau_s"] == 3.0
@@ -403,6 +403,17 @@ def test_recalibration_off_never_runs_and_online_records_the_transform(chain, tm
     assert not np.allclose(tr["d_true"][0], tr["d_true"][-1])  # drift: the truth moved
     assert row["recalibration"]["frames"] == tr["frames"] > 0 and tr["pairs"] > 0
     assert 0 < row["recalibration"]["tip_error_rms_mm"] < 2.0
+    # evaluate scores it, the report tables and draws it
+    from rcmact_cli.stages import report
+
+    ev = evaluate.run(evaluate.EvaluateConfig(run=chain / "run", rollouts=tmp_path / "online"))
+    scored = ev.deployment["trials"][0]["recalibration"]
+    assert scored["tip_error_rms_mm"] == pytest.approx(row["recalibration"]["tip_error_rms_mm"])
+    assert len(scored["series"]["t_s"]) == min(n, 100)
+    rep = report.run(report.ReportConfig(runs=(chain / "run",), out=tmp_path / "rep"))
+    rows = next(t for t in rep.tables if t["name"] == "recalibration")["rows"]
+    assert [r[3] for r in rows] == [round(scored["tip_error_rms_mm"], 3)]
+    assert (tmp_path / "rep" / "online_transform.png").is_file()
 
 
 def test_online_recalibration_needs_a_calibrated_run(chain, tmp_path, monkeypatch):

@@ -12,7 +12,7 @@ import pytest
 
 from rcmact_cli.core import geometry as G
 from rcmact_cli.core.errors import ConfigError, InputError
-from rcmact_cli.policy.online import OnlineRecalibration, read_transform, tip_error, write_transform
+from rcmact_cli.policy.online import OnlineRecalibration, read_transform, summary, tip_error, write_transform
 from rcmact_cli.policy.recalibrate import OnlineConfig
 from rcmact_cli.policy.runtime import RUNTIMES, RuntimeConfig
 
@@ -41,7 +41,7 @@ def test_transform_writer_round_trip(tmp_path):
     n = 4
     rows = {"t_ns": np.arange(n) * 66_666_667, "R": np.stack([RS] * n), "d": np.tile(DS, (n, 1)),
             "sigma_mm": np.full((n, 3), 0.01), "n_used": np.arange(n), "n_rejected": np.zeros(n, int),
-            "R_true": np.stack([RS] * n), "d_true": np.tile(DS + [0.0, 0.0, 0.1], (n, 1))}
+            "R_true": np.stack([RS] * n), "d_true": np.tile(DS + [0.0, 0.0, 0.1], (n, 1)), "tip": np.zeros((n, 3))}
     with h5py.File(tmp_path / "t.h5", "w") as f:
         write_transform(f, rows, {"frames": 7})
     with h5py.File(tmp_path / "t.h5") as f:
@@ -50,8 +50,11 @@ def test_transform_writer_round_trip(tmp_path):
         assert np.array_equal(back[k], v) and back[k].shape == np.shape(v), k
     assert back["frames"] == 7
     # the estimate's d is 0.1 mm above the truth's along robot z: it maps every point 0.1 mm along R^T z
-    e = tip_error(back, np.zeros((n, 3)))
+    e = tip_error(back)
     assert np.allclose(e, np.tile(RS.T @ [0.0, 0.0, 0.1], (n, 1)))
+    s = summary(back, points=3)
+    assert s["tip_error_rms_mm"] == pytest.approx(0.1) == s["start_error_rms_mm"]
+    assert s["series"]["t_s"] == pytest.approx([0.0, 2 / 15, 0.2], abs=1e-6)  # rows 0, 2, 3 of 4 and len(s["series"]["d"]) == 3
     with h5py.File(tmp_path / "none.h5", "w") as f:
         assert read_transform(f) is None
 

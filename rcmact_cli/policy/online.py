@@ -30,7 +30,7 @@ from rcmact_cli.core import geometry as G
 from rcmact_cli.policy.recalibrate import OnlineConfig, OnlineFit, triangulate, triangulation_cov
 from rcmact_cli.policy.tipdetect import DetectorConfig, detect_tip, hint, jaw_end, shaft_axis
 
-TRANSFORM_COLUMNS = ("t_ns", "R", "d", "sigma_mm", "n_used", "n_rejected", "R_true", "d_true")
+TRANSFORM_COLUMNS = ("t_ns", "R", "d", "sigma_mm", "n_used", "n_rejected", "R_true", "d_true", "tip")
 
 
 class OnlineRecalibration:
@@ -110,7 +110,7 @@ def write_transform(f: h5py.File, rows: Mapping[str, np.ndarray], attrs: Mapping
     """/runtime/transform of an open rollout file: one row per control period (docs/formats.md)."""
     grp = f.create_group(F.RUNTIME_TRANSFORM)
     n = len(rows["t_ns"])
-    shapes = {"R": (n, 3, 3), "R_true": (n, 3, 3), "d": (n, 3), "d_true": (n, 3), "sigma_mm": (n, 3)}
+    shapes = {"R": (n, 3, 3), "R_true": (n, 3, 3), "d": (n, 3), "d_true": (n, 3), "sigma_mm": (n, 3), "tip": (n, 3)}
     for k in TRANSFORM_COLUMNS:
         dtype = np.int64 if k in ("t_ns", "n_used", "n_rejected") else np.float64
         grp.create_dataset(k, data=np.asarray(rows[k], dtype).reshape(shapes.get(k, (n,))), track_times=False)
@@ -128,10 +128,30 @@ def read_transform(f: h5py.File) -> dict[str, Any] | None:
     return out
 
 
-def tip_error(rows: Mapping[str, np.ndarray], tip_robot: np.ndarray) -> np.ndarray:
-    """(n, 3) mm: where each row's estimate maps the robot-frame point tip_robot (n, 3) into C0,
-    minus where its true transform does."""
-    tip = np.asarray(tip_robot, float)
-    est = np.einsum("nji,nj->ni", rows["R"], tip - rows["d"])  # R^T (p - d)
+def tip_error(rows: Mapping[str, np.ndarray], R: np.ndarray | None = None, d: np.ndarray | None = None) -> np.ndarray:
+    """(n, 3) mm, C0: where each row's estimate (or the one transform R, d) maps the row's
+    kinematic tip, minus where its true transform does."""
+    tip = np.asarray(rows["tip"], float)
+    R_est = rows["R"] if R is None else np.broadcast_to(R, rows["R"].shape)
+    d_est = rows["d"] if d is None else np.broadcast_to(d, rows["d"].shape)
+    est = np.einsum("nji,nj->ni", R_est, tip - d_est)  # R^T (p - d)
     true = np.einsum("nji,nj->ni", rows["R_true"], tip - rows["d_true"])
     return est - true
+
+
+def summary(rows: Mapping[str, np.ndarray], points: int = 100) -> dict[str, Any]:
+    """A trial's tracking in numbers: the RMS tip-position error of the online estimate and of the
+    episode-start fit (the first row's estimate: no pair has been fitted then), and a series of at
+    most `points` rows for the report's figure (t_s from the first row, mm)."""
+    n = len(rows["t_ns"])
+    if not n:
+        return {"tip_error_rms_mm": None, "start_error_rms_mm": None, "series": None}
+    e, e0 = tip_error(rows), tip_error(rows, rows["R"][0], rows["d"][0])
+    take = np.unique(np.linspace(0, n - 1, min(n, points)).round().astype(int))
+    t = (np.asarray(rows["t_ns"]) - rows["t_ns"][0]) / 1e9
+    return {"tip_error_rms_mm": float(np.sqrt((e ** 2).sum(1).mean())),
+            "start_error_rms_mm": float(np.sqrt((e0 ** 2).sum(1).mean())),
+            "series": {"t_s": t[take].tolist(), "error_mm": np.linalg.norm(e[take], axis=1).tolist(),
+                       "start_error_mm": np.linalg.norm(e0[take], axis=1).tolist(),
+                       "sigma_mm": np.linalg.norm(np.asarray(rows["sigma_mm"])[take], axis=1).tolist(),
+                       "d": np.asarray(rows["d"])[take].tolist(), "d_true": np.asarray(rows["d_true"])[take].tolist()}}

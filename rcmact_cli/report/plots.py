@@ -135,3 +135,34 @@ def chunk_sensitivity(path: Path, chunks: Sequence[int], metrics: dict[str, Sequ
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     return _save(fig, path)
+
+
+def online_transform(path: Path, trials: dict[str, dict[str, Any]]) -> Path:
+    """Online re-calibration against the truth: the first trial's translation d, estimated and
+    true, per axis (top), and every trial's tip-position error, the online estimate's and the
+    episode-start fit's, with the estimate's own sigma (bottom). `trials`: label -> series of
+    policy/online.summary."""
+    plt = _plt()
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(6.0, 5.6), sharex=True)
+    first = next(iter(trials.values()))
+    t = np.asarray(first["t_s"])
+    d, d_true = np.asarray(first["d"]), np.asarray(first["d_true"])  # (n, 3) mm
+    for k, axis in enumerate("xyz"):
+        line, = top.plot(t, d[:, k] - d_true[0, k], label=f"d{axis} estimate")
+        top.plot(t, d_true[:, k] - d_true[0, k], ls="--", color=line.get_color(), label=f"d{axis} truth")
+    top.set_ylabel("d - d_true(0) (mm)")
+    top.set_title(f"online estimate vs truth ({next(iter(trials))})")
+    top.legend(fontsize=6, ncol=3)
+    top.grid(alpha=0.3)
+    for i, (label, s) in enumerate(trials.items()):
+        colour = f"C{i % 10}"
+        bottom.plot(s["t_s"], s["error_mm"], color=colour, lw=1, label=f"{label} online" if i < 6 else None)
+        bottom.plot(s["t_s"], s["start_error_mm"], color=colour, lw=1, ls=":",
+                    label=f"{label} start fit" if i < 6 else None)
+        if i == 0:
+            bottom.fill_between(s["t_s"], 0, s["sigma_mm"], color=colour, alpha=0.15, label=f"{label} sigma")
+    bottom.set_xlabel("time in trial (s)")
+    bottom.set_ylabel("tip-position error (mm)")
+    bottom.legend(fontsize=6, ncol=2)
+    bottom.grid(alpha=0.3)
+    return _save(fig, path)

@@ -221,6 +221,7 @@ def reached_orange(truth: dict[str, np.ndarray], orange_inner_radius: float) -> 
 
 def score_trial(path: Path) -> dict[str, Any]:
     """Deployment columns of one recorded trial, from its /truth."""
+    from rcmact_cli.policy.online import read_transform, summary
     from rcmact_cli.policy.safety import read_log
     from rcmact_cli.sim.recorder import read_truth
 
@@ -230,6 +231,7 @@ def score_trial(path: Path) -> dict[str, Any]:
         truth = read_truth(f)
         geometry = json.loads(F.attr_str(f[F.PHANTOM].attrs.get("geometry", "null")) or "null")
         safety = read_log(f)
+        transform = read_transform(f)
     outcome = truth.get("outcome", {})
     r_orange = _orange_inner_radius(geometry)
     clearance = truth.get("floor_clearance")
@@ -241,7 +243,9 @@ def score_trial(path: Path) -> dict[str, Any]:
             "min_clearance_mm": float(clearance.min()) if clearance is not None and len(clearance) else None,
             "interventions": None if safety is None else len(safety["reason"]),
             "safety_counts": None if safety is None else {k: v for k, v in safety["counts"].items() if v},
-            "safety_stop": None if safety is None else safety["stop"]}
+            "safety_stop": None if safety is None else safety["stop"],
+            # Online re-calibration (/runtime/transform): the estimate's tip-position error against the truth.
+            **({} if transform is None else {"recalibration": summary(transform)})}
 
 
 def _orange_inner_radius(geometry: Optional[dict]) -> float:

@@ -19,6 +19,9 @@ Each deployment is one entry, named by the runtime it ran under. It builds:
   failures     when failures.json exists: the failure modes of `rcmact failure-classify`
   safety       when the rollouts recorded them: per trial, the safety filter's interventions
                (by reason), the least true tool-retina clearance and the retina contact steps
+  recalibration  when the rollouts ran online re-calibration: per trial, the RMS tip-position
+               error of the online estimate and of the episode-start fit against the truth, and
+               online_transform.png (estimate vs truth over the trial)
 With --results DIR it reads the experiment grid's records instead (results/<rig>/<experiment>/
 <cell>.json, workflow/Snakefile) and builds the paper's Tables I-III, the chunk sweep, the
 comparisons and failure modes from them, the paper's values beside ours (report/records.py),
@@ -339,7 +342,21 @@ def build_tables(runs: list[dict[str, Any]], cals: list[list[dict[str, Any]]]) -
         tables.append({"name": "safety", "title": "Safety: filter interventions and tool-retina clearance per trial",
                        "columns": ["Method", "trial", "success", "interventions", "by reason",
                                    "min clearance mm", "retina contact steps", "stop"], "rows": rows})
+    rows = [[lab, t["trial"], t["success"], rnd(t["recalibration"]["tip_error_rms_mm"], 3),
+             rnd(t["recalibration"]["start_error_rms_mm"], 3)]
+            for lab, t in _recalibrated_trials(runs, labels)]
+    if rows:
+        tables.append({"name": "recalibration", "title": "Online re-calibration: RMS tip-position error "
+                                                         "against the truth per trial",
+                       "columns": ["Method", "trial", "success", "online estimate mm", "episode-start fit mm"],
+                       "rows": rows})
     return tables
+
+
+def _recalibrated_trials(runs, labels) -> list[tuple[str, dict[str, Any]]]:
+    """(label, trial) of every deployed trial that ran online re-calibration."""
+    return [(lab, t) for lab, r in zip(labels, runs) for t in (r["deployment"] or {}).get("trials", [])
+            if (t.get("recalibration") or {}).get("series")]
 
 
 def selection_table(sel: dict[str, Any]) -> dict[str, Any]:
@@ -392,6 +409,9 @@ def draw_figures(out: Path, runs, cals, labels) -> list[Path]:
         figs.append(plots.fiducial_residuals(out / "fiducial_residuals.png", fre, loo))
     if len(kf) >= 2:
         figs.append(plots.grasp_keyframes(out / "grasp_keyframes.png", np.asarray(kf)))
+    online = {f"{lab} #{t['trial']}": t["recalibration"]["series"] for lab, t in _recalibrated_trials(runs, labels)}
+    if online:
+        figs.append(plots.online_transform(out / "online_transform.png", online))
     chunks = [r["chunk"] for r in runs]
     if len({c for c in chunks if c is not None}) > 1:
         keep = [i for i, c in enumerate(chunks) if c is not None]

@@ -248,9 +248,10 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
         if guard is not None:
             row["safety"] = {"interventions": len(guard.log), "counts": guard.counts(), "stop": stop}
         if online is not None:
-            err = _online_error(transform_rows)
+            track = O.summary({k: np.asarray(v) for k, v in transform_rows.items()})
             row["recalibration"] = {"frames": online.n_frames, "found": online.n_found, "pairs": online.n_pairs,
-                                    "tip_error_rms_mm": err}
+                                    "tip_error_rms_mm": track["tip_error_rms_mm"],
+                                    "start_error_rms_mm": track["start_error_rms_mm"]}
     except Exception as e:  # noqa: BLE001 - a crashed trial is a recorded failure
         row.update(crashed=True, reason=f"{type(e).__name__}: {e}",
                    traceback=traceback.format_exc(limit=5))
@@ -265,7 +266,7 @@ def _write_runtime(f, guard, t0_ns: int, stop: Optional[str], clearance: list[fl
         S.write_log(f, guard, t0_ns, stop)
     if online is not None:
         tracker, rows = online
-        O.write_transform(f, {k: np.asarray(v) for k, v in rows.items() if k != "tip_robot"},
+        O.write_transform(f, {k: np.asarray(v) for k, v in rows.items()},
                           {"config": json.dumps(to_jsonable(tracker.config), sort_keys=True),
                            "detector": json.dumps(to_jsonable(tracker.detector), sort_keys=True),
                            "frames": tracker.n_frames, "found": tracker.n_found, "pairs": tracker.n_pairs,
@@ -286,23 +287,15 @@ def _start_online(cfg: RolloutConfig, env, touches: dict[int, np.ndarray], trial
 
 
 def _transform_rows() -> dict[str, list]:
-    return {k: [] for k in (*O.TRANSFORM_COLUMNS, "tip_robot")}
+    return {k: [] for k in O.TRANSFORM_COLUMNS}
 
 
 def _log_transform(rows: dict[str, list], est: dict[str, Any], env, t0: float) -> None:
     """One row of /runtime/transform: the estimate, its sigma and the truth (the simulator's)."""
     for k, v in (("t_ns", env.t0_ns + int(round(env.t * 1e9))), ("R", est["R"]), ("d", est["d"]),
                  ("sigma_mm", est["sigma_xyz_mm"]), ("n_used", est["n_used"]), ("n_rejected", est["n_rejected"]),
-                 ("R_true", env.R.copy()), ("d_true", env.d.copy()), ("tip_robot", env.qpos_robot()[:3])):
+                 ("R_true", env.R.copy()), ("d_true", env.d.copy()), ("tip", env.qpos_robot()[:3])):
         rows[k].append(v)
-
-
-def _online_error(rows: dict[str, list]) -> Optional[float]:
-    """RMS over the trial's control periods of the estimate's tip-position error (mm)."""
-    if not rows["t_ns"]:
-        return None
-    e = O.tip_error({k: np.asarray(v) for k, v in rows.items()}, np.asarray(rows["tip_robot"]))
-    return float(np.sqrt((e ** 2).sum(1).mean()))
 
 
 def _worker(args) -> dict:
