@@ -12,7 +12,9 @@ import pytest
 
 from rcmact_cli.core import geometry as G
 from rcmact_cli.core.errors import ConfigError, InputError
-from rcmact_cli.policy.online import OnlineRecalibration, read_transform, summary, tip_error, write_transform
+from rcmact_cli.policy.online import (OnlineRecalibration, moved_camera, read_transform, summary, tip_error,
+                                      write_transform)
+from rcmact_cli.policy.recalibrate import project, triangulate
 from rcmact_cli.policy.recalibrate import OnlineConfig
 from rcmact_cli.policy.runtime import RUNTIMES, RuntimeConfig
 
@@ -35,6 +37,18 @@ def test_the_policy_transform_moves_as_the_estimate_moves():
     online.current = {**online.current, "R": RD @ RS, "d": RD @ DS + DD}
     R, d = online.policy_transform((RB, DB))
     assert np.allclose(R, RD @ RB) and np.allclose(d, RD @ DB + DD)
+
+
+def test_a_camera_moved_by_the_motion_since_its_frame_triangulates_the_point_now():
+    from rcmact_cli.sim.scene import PhantomGeometry
+
+    g = PhantomGeometry()
+    PL, PR = (g.projection(c, 128, 96) for c in g.cameras)
+    now, shift = np.array([0.5, 0.3, 0.4]), np.array([0.2, -0.1, 0.05])  # the tool moved since the left frame
+    uv_left, uv_right = project(PL, now - shift), project(PR, now)
+    assert np.allclose(project(moved_camera(PL, shift), now), uv_left)
+    assert np.allclose(triangulate([moved_camera(PL, shift), PR], [uv_left, uv_right]), now, atol=1e-9)
+    assert np.linalg.norm(triangulate([PL, PR], [uv_left, uv_right]) - now) > 0.5  # unmoved: depth way off
 
 
 def test_transform_writer_round_trip(tmp_path):

@@ -76,13 +76,8 @@ class OnlineRecalibration:
         # Unsynchronised cameras see the tool at different instants: each camera's P is moved by the
         # tool's motion since its frame (kinematics, mapped into C0 with the latest estimate), so that
         # all views triangulate the point where it is now.
-        Ps, uvs = [], []
-        for c, (_, p_c, uv_c) in self.latest.items():
-            shift = (point - p_c) @ R  # (3,) C0: R^T (p_now - p_then)
-            P = self.Ps[c].copy()
-            P[:, 3] -= P[:, :3] @ shift
-            Ps.append(P)
-            uvs.append(uv_c)
+        Ps = [moved_camera(self.Ps[c], (point - p_c) @ R) for c, (_, p_c, _) in self.latest.items()]  # R^T (now - then)
+        uvs = [uv_c for _, _, uv_c in self.latest.values()]
         self.latest = {}
         p = triangulate(Ps, uvs)
         if np.isfinite(p).all():
@@ -104,6 +99,14 @@ class OnlineRecalibration:
         """The policy's transform now: its episode-start `base` moved as the estimate moved since the start."""
         R0i, d0i = G.inverse(*self.start)
         return G.compose(*G.compose(self.current["R"], self.current["d"], R0i, d0i), *base)
+
+
+def moved_camera(P: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """The camera P (3, 4) that sees a point X as P saw X - shift: P with its last column less
+    P[:, :3] shift, for a frame taken before the point moved by shift (3,) (C0, mm)."""
+    out = np.array(P, dtype=np.float64)
+    out[:, 3] -= out[:, :3] @ np.asarray(shift, float)
+    return out
 
 
 def write_transform(f: h5py.File, rows: Mapping[str, np.ndarray], attrs: Mapping[str, Any]) -> None:
