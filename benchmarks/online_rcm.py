@@ -1,21 +1,22 @@
-"""Online re-calibration under --drift against the simulator's truth, with a stand-in tip detector.
+"""Online re-calibration under --drift against the simulator's truth, with a stand-in or the real tip detector.
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/online_rcm.py [--trials 10] [--px 0.1 0.3 1.0] [--size 128x96]
-        [--fit anisotropic|isotropic] [--rig ideal|paper] [--detector standin|grey]
+        [--fit anisotropic|isotropic] [--rig ideal|paper] [--prior-sigma 0.02] [--detector standin|grey]
 
---detector grey renders both cameras at every target and runs the classical detector
+The scripted expert plan (tests/safety_helpers.py) runs under drift, through the safety filter;
+at every 15 Hz target a tip pair (kinematics, triangulated) goes to policy/recalibrate.OnlineFit,
+whose estimate maps the filter's zones. The stand-in detector is the true tip projected through
+each camera's P (as written to the recordings) plus N(0, px) pixel noise per coordinate, and 5%
+of frames 10 px off (a mis-detection; --outliers): what a detector of a given accuracy would
+buy. --detector grey renders both cameras at every target and runs the classical detector
 (policy/tipdetect.py), hinted by the kinematics through the current estimate; the pair is then
-the jaws' distal end, and --px is the pixel error its covariance assumes. The stand-in is the true tip projected through each camera's P
-(as written to the recordings) plus N(0, px) pixel noise per coordinate, and 5% of frames 10 px
-off (a mis-detection; --outliers). It answers what a detector of a given accuracy would buy. The scripted
-expert plan (tests/safety_helpers.py) runs under drift, through the safety filter; at every 15 Hz
-target the tip pair (kinematics, triangulated) goes to policy/recalibrate.OnlineFit, whose
-estimate maps the filter's zones. --fit anisotropic (the default) gives each pair the
-triangulation's covariance for the detector's pixel error, at least 0.05 px (policy/recalibrate.triangulation_cov;
-the floor, 0.05 mm in depth, matches the isotropic fit's);
-isotropic weights every axis alike by the depth error (sample_sigma_mm). Printed per detector accuracy: the RMS over all targets of the
-tip-position error |T^-1(p_robot) - p_C0,true| for the episode-start fit and the online fit, the
-largest per-trial RMS, and the trials with any retina contact.
+the jaws' distal end, and --px is the pixel error its covariance assumes.
+--fit anisotropic (the default) gives each pair the triangulation's covariance for --px, at
+least 0.05 px (policy/recalibrate.triangulation_cov; the floor, 0.05 mm in depth, matches the
+isotropic fit's); isotropic weights every axis alike by the depth error (sample_sigma_mm).
+Printed per detector accuracy: the RMS over all targets of the tip-position error
+|T^-1(p_robot) - p_C0,true| for the episode-start fit and the online fit (3-D, x-y and z), the
+largest per-trial RMS, the trials with any retina contact and the full-task successes.
 """
 
 from __future__ import annotations
