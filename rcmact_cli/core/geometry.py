@@ -147,9 +147,12 @@ def kabsch(x: np.ndarray, y: np.ndarray, w: np.ndarray | None = None) -> tuple[n
 
 
 def skew(v: np.ndarray) -> np.ndarray:
-    """[v]x (3, 3), the matrix of the cross product v x ."""
+    """[v]x (..., 3, 3) of vectors v (..., 3): the matrix of the cross product v x ."""
     v = np.asarray(v, dtype=np.float64)
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    out = np.zeros(v.shape + (3,))
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return out
 
 
 def kabsch_cov(x: np.ndarray, y: np.ndarray, info: np.ndarray, R: np.ndarray, d: np.ndarray,
@@ -178,7 +181,7 @@ def kabsch_cov(x: np.ndarray, y: np.ndarray, info: np.ndarray, R: np.ndarray, d:
     H = np.eye(6)
     for _ in range(steps):
         # de/d(delta) = [u]x (e ~ exp(-[delta]x) u - x), de/d(tau) = -I
-        J = np.concatenate([np.stack([skew(v) for v in u]), np.broadcast_to(-np.eye(3), (len(u), 3, 3))],
+        J = np.concatenate([skew(u), np.broadcast_to(-np.eye(3), (len(u), 3, 3))],
                            axis=2)  # (n, 3, 6)
         JtW = np.einsum("nki,nkl->nil", J, W)  # (n, 6, 3)
         H = np.einsum("nil,nlj->ij", JtW, J)  # (6, 6)
