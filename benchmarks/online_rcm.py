@@ -10,7 +10,9 @@ each camera's P (as written to the recordings) plus N(0, px) pixel noise per coo
 of frames 10 px off (a mis-detection; --outliers): what a detector of a given accuracy would
 buy. --detector grey renders both cameras at every target and runs the classical detector
 (policy/tipdetect.py), hinted by the kinematics through the current estimate; the pair is then
-the jaws' distal end, and --px is the pixel error its covariance assumes.
+the jaws' distal end, and --px is the pixel error its covariance assumes. --detector runtime
+is the rollout's own path (policy/online.OnlineRecalibration): every frame as the cameras
+deliver it, after their latency, the views paired across their exposure times.
 --fit anisotropic (the default) gives each pair the triangulation's covariance for --px, at
 least 0.05 px (policy/recalibrate.triangulation_cov; the floor, 0.05 mm in depth, matches the
 isotropic fit's); isotropic weights every axis alike by the depth error (sample_sigma_mm).
@@ -33,6 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rcmact_cli.policy.recalibrate import (OnlineConfig, OnlineFit, project, triangulate,  # noqa: E402
                                            triangulation_cov)
+from rcmact_cli.policy.online import OnlineRecalibration  # noqa: E402
 from rcmact_cli.policy.safety import SafetyConfig  # noqa: E402
 from rcmact_cli.policy.tipdetect import detect_tip, hint, jaw_end, shaft_axis  # noqa: E402
 from rcmact_cli.core.geometry import calibrate_points  # noqa: E402
@@ -45,11 +48,24 @@ def tracker(px: float, size: tuple[int, int], rng: np.random.Generator, errors: 
     """The track(env, t) hook of scripted_trial: detect, triangulate, fit; log both fits' errors."""
     state: dict = {}
 
+    def on_step(env, obs):
+        if "online" in state and obs.new_frames:  # the frames as the cameras deliver them
+            state["online"].observe(env.t, obs.qpos, {c: im for c, (_, im) in obs.new_frames.items()})
+
     def track(env, t):
+        if detector == "runtime":
+            if "online" not in state:
+                state["start"] = start_fit(env)
+                cfg = OnlineConfig(tau_s=tau_s, prior_sigma_mm=prior_sigma_mm, detector_px=px)
+                state["online"] = OnlineRecalibration(
+                    cfg, {c: env.g.projection(c, *size) for c in env.g.cameras}, env.rcm_robot,
+                    env.g.pad_length / 2, state["start"], np.stack(list(env.g.fiducials().values())), env.t,
+                    max(env.timing["latency_ms"].values()) / 1000.0, 1.5 / env.config.camera_hz)
+            est = state["online"].update(env.t)
+            log_errors(env, errors, state["start"], est)
+            return est["R"], est["d"]
         if not state:
-            fit0 = calibrate_points(env.g.fiducials(), {i: p for i, (p, _) in env.fiducials_measured.items()},
-                                    3, Path("online_rcm"))
-            state["start"] = (fit0["R"], fit0["d"])
+            state["start"] = start_fit(env)
             # weights as the per-sample error: depth dominates (benchmarks/stereo_depth.py, 2.1 mm per px)
             cfg = OnlineConfig(sample_sigma_mm=max(0.05, 2.1 * px * 128 / size[0]), tau_s=tau_s,
                                prior_sigma_mm=prior_sigma_mm)
@@ -70,12 +86,24 @@ def tracker(px: float, size: tuple[int, int], rng: np.random.Generator, errors: 
         cov = triangulation_cov(state["Ps"], p_c0, max(px, 0.05)) if fit == "anisotropic" and np.isfinite(p_c0).all() else None
         state["fit"].add(t, robot, p_c0, cov)
         est = state["fit"].estimate(t)
-        robot = env.qpos_robot()[:3]
-        for name, (R, d) in (("start", state["start"]), ("online", (est["R"], est["d"]))):
-            errors[name].append(R.T @ (robot - d) - tip)  # (3,) C0 mm
+        log_errors(env, errors, state["start"], est)
         return est["R"], est["d"]
 
-    return track
+    return track, on_step
+
+
+def start_fit(env) -> tuple[np.ndarray, np.ndarray]:
+    """The episode-start fit of the touches to the phantom model's fiducials (the frame of P)."""
+    fit0 = calibrate_points(env.g.fiducials(), {i: p for i, (p, _) in env.fiducials_measured.items()},
+                            3, Path("online_rcm"))
+    return fit0["R"], fit0["d"]
+
+
+def log_errors(env, errors: dict[str, list], start, est) -> None:
+    """Both fits' tip-position error now (C0 mm): where each maps the kinematic tip, less the truth."""
+    tip, robot = env.tip_pose_c0()[0], env.qpos_robot()[:3]
+    for name, (R, d) in (("start", start), ("online", (est["R"], est["d"]))):
+        errors[name].append(R.T @ (robot - d) - tip)
 
 
 def main() -> None:
@@ -89,8 +117,10 @@ def main() -> None:
                                                   "drift) or paper (its touch error and creep).")
     ap.add_argument("--prior-sigma", type=float, default=0.02,
                     help="OnlineConfig.prior_sigma_mm: the start fit's error (mm; the paper rig's touches are coarser).")
-    ap.add_argument("--detector", choices=("standin", "grey"), default="standin",
-                    help="The true tip plus noise, or the classical detector on rendered frames.")
+    ap.add_argument("--detector", choices=("standin", "grey", "runtime"), default="standin",
+                    help="The true tip plus noise, the classical detector on both views rendered at each "
+                         "target, or the runtime's re-calibration (policy/online.py) fed every frame the "
+                         "cameras deliver (latency, unsynchronised views; always anisotropic).")
     ap.add_argument("--fit", choices=("anisotropic", "isotropic"), default="anisotropic",
                     help="Weight pairs by the triangulation's covariance, or alike in every axis.")
     args = ap.parse_args()
@@ -98,7 +128,7 @@ def main() -> None:
     from rcmact_cli.sim.rig import rig_profile
 
     size = tuple(int(v) for v in args.size.split("x"))
-    env = EyeSimEnv(EnvConfig(render=args.detector == "grey", image_width=size[0], image_height=size[1],
+    env = EyeSimEnv(EnvConfig(render=args.detector != "standin", image_width=size[0], image_height=size[1],
                               rig=rig_profile(args.rig)))
     for px in args.px:
         rms = {"start": [], "online": []}
@@ -106,9 +136,10 @@ def main() -> None:
         contacts = success = 0
         for s in range(args.trials):
             errors = {"start": [], "online": []}
-            r = scripted_trial(env, 100 + s, safety=SafetyConfig(), drift=True,
-                               track=tracker(px, size, np.random.default_rng([s, 2]), errors, args.outliers, args.tau,
-                                             args.fit, args.detector, args.prior_sigma))
+            track, on_step = tracker(px, size, np.random.default_rng([s, 2]), errors, args.outliers, args.tau,
+                                     args.fit, args.detector, args.prior_sigma)
+            r = scripted_trial(env, 100 + s, safety=SafetyConfig(), drift=True, track=track,
+                               on_step=on_step if args.detector == "runtime" else None)
             for k in rms:
                 e = np.asarray(errors[k])  # (n, 3)
                 rms[k].append(float(np.sqrt((e ** 2).sum(1).mean())))

@@ -51,10 +51,13 @@ def make_policy_bad(monkeypatch, mode: str, seed: int = 0, **kw) -> None:
 
 def scripted_trial(env: EyeSimEnv, seed: int, bad: Optional[str] = None,
                    safety: Optional[SafetyConfig] = None, drift: bool = False, control_hz: float = 15.0,
-                   track: Optional[Callable[[EyeSimEnv, float], Any]] = None, **kw) -> dict[str, Any]:
+                   track: Optional[Callable[[EyeSimEnv, float], Any]] = None,
+                   on_step: Optional[Callable[[EyeSimEnv, Any], None]] = None, **kw) -> dict[str, Any]:
     """One scripted trial; returns its outcome, retina contact steps, least true clearance (mm)
     and the filter's interventions (None without the filter). The filter maps its zones with the
-    episode-start transform; `track(env, t)`, called at every target, may return a newer (R, d)."""
+    episode-start transform; `track(env, t)`, called at every target, may return a newer (R, d).
+    With `on_step(env, observation)` the cameras run (the env must render) and every 60 Hz
+    observation goes to it."""
     rng = np.random.default_rng([seed, 0])
     env.reset(rng, drift=drift)
     fids = env.touch_fiducials(rng, 0.01)
@@ -77,7 +80,9 @@ def scripted_trial(env: EyeSimEnv, seed: int, bad: Optional[str] = None,
                 if new is not None:
                     guard.set_transform(new, k * env.dt_ctrl)
                 target = guard(target, env.qpos_robot(), k * env.dt_ctrl).sent
-        _, info = env.step(target, render=False)
+        obs, info = env.step(target, render=on_step is not None)
+        if on_step is not None:
+            on_step(env, obs)
         contact_steps += info.contacts["floor_count"] > 0
         clear = min(clear, float(env.surface_clearance(env.tool_points_c0()).min()))
     return {"outcome": env.outcome().to_dict(), "contact_steps": int(contact_steps),
