@@ -2,8 +2,9 @@
 
     fit = OnlineFit(OnlineConfig(), prior=(R0, d0), anchors=fiducials_c0, t_s=0.0)
     for t, tip_robot, uv in stream:                         # kinematics; the tip in each camera (px)
-        fit.add(t, tip_robot, triangulate(Ps, uv))           # Ps: the recordings' camera matrices
-        est = fit.estimate(t)                                # {"R", "d", "sigma_mm", "n_used", ...}
+        p = triangulate(Ps, uv)                              # Ps: the recordings' camera matrices
+        fit.add(t, tip_robot, p, triangulation_cov(Ps, p, px))
+        est = fit.estimate(t)                                # {"R", "d", "sigma_mm", "sigma_xyz_mm", ...}
 
 The paper fits (R, d), p_robot = R p_C0 + d, once from the fiducial touches at the episode's
 start, and names mid-episode drift it cannot correct. Here every control period adds a pair:
@@ -16,17 +17,20 @@ line) so keeps the start fit's rotation instead of swinging; recentred, the patt
 arm through which a translation drift would be taken for a rotation (at the fiducial sites
 themselves, 10 mm away, a 0.3 mm shift seen at one point turns the fit by ~0.5 deg).
 
-Weights (1/mm^2): a window pair 1 / sample_sigma_mm^2; an anchor 1 / (prior_sigma_mm^2 +
-drift_mm_per_sqrt_s^2 * (t - t_start)). A pair whose residual exceeds outlier_k times the larger
-of sample_sigma_mm and the window's robust residual scale is dropped and the fit repeated,
-starting from the pairs within outlier_k sigma of the latest estimate.
-What the tip detector must deliver is measured in benchmarks/online_rcm.py: stereo with the
-simulator's 5 mm baseline at 80 mm resolves depth ~30x worse than x, y (benchmarks/stereo_depth.py).
+Weights: a window pair the inverse of its C0 covariance (`triangulation_cov` for the detector's
+pixel error, plus floor_sigma_mm^2 I; sample_sigma_mm^2 I where none is given) times its recency
+exp(-age / tau_s); an anchor 1 / (prior_sigma_mm^2 + drift_mm_per_sqrt_s^2 * (t - t_start)) in
+every axis. Stereo with the simulator's 5 mm baseline at 80 mm resolves depth ~30x worse than
+x, y (benchmarks/stereo_depth.py): weighted by its covariance, a pair's depth counts for what it
+is worth and its noise stays out of x, y and the rotation (core.geometry.kabsch_cov). A pair
+more than outlier_k Mahalanobis units (times the window's robust residual scale) off is
+dropped and the fit repeated, starting from the pairs within outlier_k of the latest estimate.
+What the tip detector delivers and what the fit then achieves is measured in
+benchmarks/tip_detector.py and benchmarks/online_rcm.py (docs/results.md).
 """
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from dataclasses import dataclass
 from typing import Any, Sequence
