@@ -10,7 +10,8 @@ each camera's P (as written to the recordings) plus N(0, px) pixel noise per coo
 of frames 10 px off (a mis-detection; --outliers): what a detector of a given accuracy would
 buy. --detector grey renders both cameras at every target and runs the classical detector
 (policy/tipdetect.py), hinted by the kinematics through the current estimate; the pair is then
-the jaws' distal end, and --px is the pixel error its covariance assumes. --detector runtime
+the jaws' distal end, and --px is the pixel error its covariance assumes (--bias: a per-camera
+offset taken off each detection). --detector runtime
 is the rollout's own path (policy/online.OnlineRecalibration): every frame as the cameras
 deliver it, after their latency, the views paired across their exposure times.
 --fit anisotropic (the default) gives each pair the triangulation's covariance for --px, at
@@ -44,7 +45,7 @@ from tests.safety_helpers import scripted_trial  # noqa: E402
 
 def tracker(px: float, size: tuple[int, int], rng: np.random.Generator, errors: dict[str, list[float]],
             outliers: float = 0.05, tau_s: float = 3.0, fit: str = "anisotropic", detector: str = "standin",
-            prior_sigma_mm: float = 0.02):
+            prior_sigma_mm: float = 0.02, bias: np.ndarray = np.zeros((2, 2))):
     """The track(env, t) hook of scripted_trial: detect, triangulate, fit; log both fits' errors."""
     state: dict = {}
 
@@ -78,7 +79,8 @@ def tracker(px: float, size: tuple[int, int], rng: np.random.Generator, errors: 
             R, d, _ = state["fit"].last
             axis = shaft_axis(robot, env.rcm_robot)
             robot = jaw_end(robot, env.rcm_robot, env.g.pad_length / 2)
-            uvs = [detect_tip(images[c], *hint(P, R, d, robot, axis)) for c, P in zip(env.g.cameras, state["Ps"])]
+            uvs = [detect_tip(images[c], *hint(P, R, d, robot, axis)) - b
+                   for c, P, b in zip(env.g.cameras, state["Ps"], bias)]
         else:
             uvs = [project(P, tip) + rng.normal(size=2) * px + (rng.uniform(-10, 10, 2) if rng.random() < outliers else 0)
                    for P in state["Ps"]]
@@ -121,6 +123,9 @@ def main() -> None:
                     help="The true tip plus noise, the classical detector on both views rendered at each "
                          "target, or the runtime's re-calibration (policy/online.py) fed every frame the "
                          "cameras deliver (latency, unsynchronised views; always anisotropic).")
+    ap.add_argument("--bias", type=float, nargs=4, default=[0.0] * 4, metavar=("LU", "LV", "RU", "RV"),
+                    help="--detector grey: a per-camera pixel bias (u, v of left, right) subtracted from each "
+                         "detection, e.g. the mean errors benchmarks/tip_detector.py prints.")
     ap.add_argument("--fit", choices=("anisotropic", "isotropic"), default="anisotropic",
                     help="Weight pairs by the triangulation's covariance, or alike in every axis.")
     args = ap.parse_args()
@@ -137,7 +142,8 @@ def main() -> None:
         for s in range(args.trials):
             errors = {"start": [], "online": []}
             track, on_step = tracker(px, size, np.random.default_rng([s, 2]), errors, args.outliers, args.tau,
-                                     args.fit, args.detector, args.prior_sigma)
+                                     args.fit, args.detector, args.prior_sigma,
+                                     np.reshape(args.bias, (2, 2)))
             r = scripted_trial(env, 100 + s, safety=SafetyConfig(), drift=True, track=track,
                                on_step=on_step if args.detector == "runtime" else None)
             for k in rms:
