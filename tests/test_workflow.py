@@ -120,7 +120,8 @@ def test_the_grids_config_files_load_through_their_stages(tmp_path):
                 for n, r in config["runtimes"].items() if r.get("config")}
     assert (runtimes["paper-encoder"].name, runtimes["paper-encoder"].latent) == ("paper", "sample")
     assert (runtimes["rcmact-encoder"].name, runtimes["rcmact-encoder"].latent) == ("rcmact", "sample")
-    assert runtimes["m0.6-n3"].latent == "zero"
+    assert runtimes["m0.6-n3"].latent == "zero" and runtimes["m0.6-n3"].recalibrate == "off"
+    assert (runtimes["rcmact-online"].name, runtimes["rcmact-online"].recalibrate) == ("rcmact", "online")
     replay = load_overrides(evaluate.EvaluateConfig(run=tmp_path, episodes=tmp_path),
                             files / config["replays"]["encoder"]["config"], skip=("run", "episodes", "rollouts", "out"))
     assert replay == evaluate.EvaluateConfig(run=tmp_path, episodes=tmp_path, latent="sample")

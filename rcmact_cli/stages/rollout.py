@@ -9,7 +9,7 @@ queried at t becomes usable at t + inference delay. Unless `safety` is off, ever
 passes the safety filter (policy/safety.py) first, its zones mapped with a fit of the touches
 to the phantom model's fiducials. The trial ends at the time limit, 1 s after the black ring
 rests inside the orange ring with the gripper open, or when the filter stops it. With
-`runtime.recalibrate = "online"` every frame pair both cameras expose goes to online
+`runtime.recalibrate = "online"` every frame the cameras expose goes to online
 re-calibration (policy/online.py) once the camera latency has passed, and at every control
 period the policy (and the filter's zones) map with its current estimate; the estimate, its
 uncertainty and the true transform go to /runtime/transform. Every trial is
