@@ -1,4 +1,4 @@
-"""Retina contacts with and without the safety filter: the numbers in docs/results.md ("Safety filter").
+"""Retina contacts with and without the safety filter: the numbers in docs/safety.md.
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/safety_contacts.py scripted [--trials 100] [--baseline-trials 30] [--out FILE.json]
     MUJOCO_GL=egl .venv/bin/python benchmarks/safety_contacts.py rollout RUN [--trials 20] [--time-limit 10]

@@ -26,7 +26,7 @@ is worth and its noise stays out of x, y and the rotation (core.geometry.kabsch_
 more than outlier_k Mahalanobis units (times the window's robust residual scale) off is
 dropped and the fit repeated, starting from the pairs within outlier_k of the latest estimate.
 What the tip detector delivers and what the fit then achieves is measured in
-benchmarks/tip_detector.py and benchmarks/online_rcm.py (docs/results.md).
+benchmarks/tip_detector.py and benchmarks/online_rcm.py (docs/safety.md).
 """
 
 from __future__ import annotations

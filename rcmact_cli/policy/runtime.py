@@ -24,7 +24,7 @@ from a generator seeded by `reset(seed=...)`, so a seeded episode is the same wh
 
 The safety filter (policy/safety.py; the caller runs it) is off in both presets: its retina zone
 comes from the episode-start fit, and on the paper rig that fit's error is larger than the
-filter's floor margin (docs/results.md, open problems); `safety = true` turns it on.
+filter's floor margin (docs/safety.md); `safety = true` turns it on.
 Online re-calibration (policy/online.py; the caller runs it and calls `set_transform`) is off
 in both presets too, as in the paper: `recalibrate = "online"` keeps (R, d) current during the
 trial from the instrument tip seen by both cameras.
