@@ -25,6 +25,7 @@ from rcmact_cli.policy.configuration import PolicyConfig as PC
 from rcmact_cli.stages import calibrate as calibrate_stage
 from rcmact_cli.stages import evaluate as evaluate_stage
 from rcmact_cli.stages import export as export_stage
+from rcmact_cli.stages import export_policy as export_policy_stage
 from rcmact_cli.stages import failure_classify as failure_stage
 from rcmact_cli.stages import ingest as ingest_stage
 from rcmact_cli.stages import report as report_stage
@@ -508,16 +509,18 @@ def report(
     no_figures: bool = typer.Option(False, "--no-figures", help="Skip the PNG figures."),
     selection: Optional[Path] = typer.Option(None, "--selection", help=fh(RPC, "selection")),
     results: Optional[Path] = typer.Option(None, "--results", help=fh(RPC, "results")),
+    video: Optional[Path] = typer.Option(None, "--video", metavar="ROLLOUTS[/trial_XXX.h5]", help=fh(RPC, "video")),
     json_out: bool = JSON_OPT,
 ) -> None:
     """Print the paper's tables (Table I, ablations, calibration) for evaluated runs, or for the
-    experiment grid's records (--results); draw the figures."""
+    experiment grid's records (--results); draw the figures, and with --video one rollout trial
+    as a video and a keyframe strip."""
     if not runs and results is None:
         runs = sorted(p.parent for p in Path("runs").glob("*/config.json"))
         if not runs:
             raise ConfigError("runs", "runs/*", "no run directories given and none under ./runs/")
     cfg = RPC(runs=tuple(runs or ()), format="json" if json_out else fmt, out=out, figures=not no_figures,
-              selection=selection, results=results)
+              selection=selection, results=results, video=video)
     with progress_bar(not json_out) as bar:
         res = report_stage.run(cfg, bar)
     if json_out or fmt == "json":
@@ -606,6 +609,25 @@ def print_export(res) -> None:
                         ["index", "episode", "first row", "frames", "skipped grid steps"],
                         [[e["episode_index"], e["episode_id"], e["first_row"], e["frames"],
                           e["skipped_grid_steps"]] for e in res.episodes]))
+
+
+XPC = export_policy_stage.ExportPolicyConfig
+
+
+@export_app.command("policy")
+@command
+def export_policy(
+    run: Path = typer.Argument(..., help=fh(XPC, "run"), show_default=False),
+    out: Path = typer.Option(Path("policy"), "--out", "-o", help=fh(XPC, "out")),
+    checkpoint: str = typer.Option("best", "--checkpoint", help=fh(XPC, "checkpoint")),
+    force: bool = FORCE_OPT,
+    json_out: bool = JSON_OPT,
+) -> None:
+    """Write a run's deployable part (weights, resolved config, provenance) as a run folder."""
+    cfg = XPC(run=run, out=out, checkpoint=checkpoint, force=force)
+    run_stage(export_policy_stage.run, cfg, json_out, lambda res: console.print(
+        f"exported {res.method} ({res.checkpoint} checkpoint of {res.run}, {res.bytes / 1e6:.1f} MB) -> "
+        f"{res.out}; deploy it with `rcmact simulate rollout {res.out}`", soft_wrap=True))
 
 
 # ==== serve ==========================================================================

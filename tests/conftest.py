@@ -42,3 +42,25 @@ def reseal(folder: Path) -> None:
                                                    "config", "inputs", "files")}
     ignore = {RN.TRAIN_STAGE: RN.RUN_EXTRAS, RN.ROLLOUT_STAGE: (RN.FAILURES_FILE,)}.get(m["stage"], ())
     FD.write_manifest(folder, m["stage"], m["config"], m["inputs"], ignore, **keep)
+
+
+@pytest.fixture(scope="session")
+def sim_run(tmp_path_factory) -> Path:
+    """A tiny policy trained for two steps on two short simulated demos (the whole chain, real
+    files): ROOT/run, and ROOT/rollouts with one closed-loop trial of it (64x48 frames)."""
+    import dataclasses
+
+    from rcmact_cli.stages import calibrate, ingest, rollout, simulate, sync, train
+    from tests.policy_helpers import TINY
+
+    root = tmp_path_factory.mktemp("sim_run")
+    simulate.run(simulate.DemosConfig(out=root / "raw", episodes=2, seed=7, image_width=32, image_height=24,
+                                      camera_hz=10.0))
+    ingest.run(ingest.IngestConfig(inputs=(root / "raw",), out=root / "ing", strict=True))
+    sync.run(sync.SyncConfig(episodes=root / "ing", out=root / "syn", rate=10.0))
+    calibrate.run(calibrate.CalibrateConfig(episodes=root / "syn", out=root / "cal"))
+    train.run(train.TrainConfig(episodes=root / "cal", out=root / "run", policy=dataclasses.replace(TINY, chunk=6),
+                                steps=2, val_fraction=0))
+    rollout.run(rollout.RolloutConfig(run=root / "run", out=root / "rollouts", trials=1, time_limit_s=2.0,
+                                      image_size=(64, 48)))
+    return root

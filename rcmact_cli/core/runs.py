@@ -3,13 +3,16 @@
 A run directory RUN (`rcmact train`) holds `config.json`, `metrics.jsonl`,
 `checkpoints/{best,last}.pt` and `eval/`; `eval/offline.json` is the offline evaluation and
 `eval/deploy-<rollouts folder>.json` one deployment each (`rcmact evaluate`), so one run
-can be scored under several runtimes. A rollout folder (`rcmact simulate rollout`) holds
+can be scored under several runtimes. An exported policy (`rcmact export policy`) is a run
+folder too, cut to what deployment reads: config.json and one checkpoint, without optimiser
+state, under a manifest that names the run it came from. A rollout folder (`rcmact simulate rollout`) holds
 `trial_XXX.h5`, `rollouts.json` and, after `rcmact failure-classify`, `failures.json`.
 Field-by-field layouts: docs/formats.md. Stages name these files only through this module.
 """
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 from typing import Any, Optional
 
@@ -46,6 +49,8 @@ REPORT_DIR = "report"
 # Written into a finished run by later commands, each file self-describing: outside the run's manifest.
 RUN_EXTRAS = (EVAL_DIR, CACHE_DIR, REPORT_DIR)
 TRAIN_STAGE = "train"
+EXPORT_POLICY_STAGE = "export-policy"  # a run folder written by `rcmact export policy`
+RUN_STAGES = (TRAIN_STAGE, EXPORT_POLICY_STAGE)
 ROLLOUT_STAGE = "rollout"
 
 
@@ -107,12 +112,30 @@ def seal_run(run: Path, config: Any, inputs: list[dict[str, str]]) -> dict[str, 
 
 
 def verify_run(run: Path) -> dict[str, Any]:
-    """The manifest of a finished run whose files are as training left them."""
+    """The manifest of a finished run (or an exported policy) whose files are as written."""
     run = Path(run)
     if run.is_dir() and (run / RUN_CONFIG).is_file() and not (run / F.MANIFEST).is_file():
         raise InputError("training has not finished (no manifest.json): finish it with `rcmact train "
                          "--resume` before using the run", run)
-    return FD.verify_folder(run, (TRAIN_STAGE,), RUN_EXTRAS)
+    return FD.verify_folder(run, RUN_STAGES, RUN_EXTRAS)
+
+
+def copy_run(run: Path, dest: Path) -> Path:
+    """A copy of a finished run's manifest-listed files and manifest at `dest` (replacing it):
+    the run itself stays untouched by what later stages write into a run (eval/, report/)."""
+    manifest = verify_run(run)
+    dest = Path(dest)
+    if dest.exists() or dest.is_symlink():
+        shutil.rmtree(dest) if dest.is_dir() and not dest.is_symlink() else dest.unlink()
+    for rel in [*manifest["sha256"], F.MANIFEST]:
+        (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(Path(run) / rel, dest / rel)
+    return dest
+
+
+def is_exported(manifest: dict[str, Any]) -> bool:
+    """Whether a run's verified manifest is an exported policy's (its episodes are not beside it)."""
+    return manifest.get(F.A_STAGE) == EXPORT_POLICY_STAGE
 
 
 _RUN_KEYS = {"method": str, "input_format": str, "policy": dict, "episodes": list, "split": dict,

@@ -26,6 +26,8 @@ With --results DIR it reads the experiment grid's records instead (results/<rig>
 <cell>.json, workflow/Snakefile) and builds the paper's Tables I-III, the chunk sweep, the
 comparisons and failure modes from them, the paper's values beside ours (report/records.py),
 plus chunk_sensitivity.png where the chunk sweep has records.
+With `video`, one rollout trial is drawn as rollout.mp4, rollout_still.png and keyframes.png
+(report/video.py), recorded in report.json as `media`.
 Numbers are rounded once, here, so every output format carries the same digits.
 """
 
@@ -63,11 +65,16 @@ class ReportConfig:
                                                "as the model-selection table.")
     results: Optional[Path] = doc(None, help="A results directory of the experiment grid "
                                              "(workflow/Snakefile): report its records instead of runs.")
+    video: Optional[Path] = doc(None, help="A rollout trial file, or a rollouts folder (its first "
+                                           "successful trial, else its first), drawn as rollout.mp4, "
+                                           "rollout_still.png and keyframes.png.")
 
     def __post_init__(self) -> None:
         if self.results is not None:
             if self.runs or self.selection is not None:
                 raise ConfigError("results", str(self.results), "give run directories or --results, not both")
+            if self.video is not None:
+                raise ConfigError("video", str(self.video), "draws a rollout of runs, not of --results records")
         elif not self.runs:
             raise ConfigError("runs", self.runs, "give at least one run directory")
         if self.format not in RF.FORMATS:
@@ -91,13 +98,14 @@ class ReportResult:
     written: list[Path] = field(default_factory=list)
     text: Optional[str] = None  # the report file's text (markdown/csv/latex/json)
     notes: list[str] = field(default_factory=list)
+    media: Optional[dict[str, Any]] = None  # the rollout video's record (report/video.py)
 
 
 # --- reading ----------------------------------------------------------------------------
 def load_run(run: Path) -> dict[str, Any]:
     """A finished run's config, its offline evaluation and every deployment evaluation, checked."""
     cfg = RN.read_run_config(run)
-    RN.verify_run(run)
+    manifest = RN.verify_run(run)
     offline = RN.read_eval(RN.offline_path(run), RN.OFFLINE_FORMAT)
     deployments = [RN.read_eval(p, RN.DEPLOYMENT_FORMAT) for p in RN.deployment_paths(run)]
     if offline is None and not deployments:
@@ -105,7 +113,7 @@ def load_run(run: Path) -> dict[str, Any]:
                          "run `rcmact evaluate` first", run)
     inputs = [F.input_record(p) for p in [run / RN.RUN_CONFIG, RN.offline_path(run),
                                           *RN.deployment_paths(run)] if p.is_file()]
-    return {"run": run, "name": run.name, "config": cfg, "offline": offline,
+    return {"run": run, "name": run.name, "config": cfg, "offline": offline, "exported": RN.is_exported(manifest),
             "deployments": deployments, "inputs": inputs,
             "method": cfg.get("method", "?"), "chunk": (cfg.get("policy") or {}).get("chunk")}
 
@@ -461,6 +469,11 @@ def run(cfg: ReportConfig, progress: Optional[ProgressFn] = None) -> ReportResul
     if cfg.results is not None:
         result, inputs, sources = run_records(cfg, progress)
         return write_report(cfg, result, inputs, sources)
+    trial = None
+    if cfg.video is not None:
+        from rcmact_cli.report import video as V
+
+        trial = V.choose_trial(cfg.video)  # before any work: a bad --video fails first
     loaded = []
     for k, r in enumerate(cfg.runs):
         progress("reading runs", k, len(cfg.runs))
@@ -475,7 +488,9 @@ def run(cfg: ReportConfig, progress: Optional[ProgressFn] = None) -> ReportResul
     out = cfg.out_dir
     result = ReportResult(out=out, format=cfg.format, tables=tables)
     for r in loaded:
-        if not calibration_of_run(r, cache) and r["config"].get("input_format") == F.CALIBRATED_FORMAT:
+        # an exported policy ships without its episodes: nothing to note
+        if not calibration_of_run(r, cache) and r["config"].get("input_format") == F.CALIBRATED_FORMAT \
+                and not r["exported"]:
             result.notes.append(f"{r['run']}: calibrated episodes listed in config.json not found")
     if cfg.selection is not None:
         sel = RN.read_selection(cfg.selection)
@@ -486,6 +501,13 @@ def run(cfg: ReportConfig, progress: Optional[ProgressFn] = None) -> ReportResul
         progress("drawing figures", 0, 1)
         result.figures = draw_figures(out, runs, cals, tags_of(runs))
         progress("drawing figures", 1, 1)
+    if trial is not None:
+        progress("drawing the rollout video", 0, 1)
+        result.media = V.write_media(trial, out)
+        inputs.append(result.media["trial"])
+        result.figures += [out / result.media["still"], out / result.media["keyframes_png"]]
+        result.written.append(out / result.media["video"])
+        progress("drawing the rollout video", 1, 1)
     return write_report(cfg, result, inputs, [str(r["run"]) for r in loaded])
 
 
@@ -495,7 +517,7 @@ def write_report(cfg: ReportConfig, result: ReportResult, inputs: list, sources:
     docu = {F.A_FORMAT: RN.REPORT_FORMAT, F.A_VERSION: F.FORMAT_VERSION, F.A_STAGE: STAGE,
             F.A_RCMACT_VERSION: __version__, F.A_CONFIG: to_jsonable(cfg), F.A_INPUTS: inputs,
             "runs" if cfg.results is None else "results": sources, "tables": result.tables,
-            "figures": [p.name for p in result.figures]}
+            "figures": [p.name for p in result.figures], **({"media": result.media} if result.media else {})}
     docu = json.loads(json.dumps(to_jsonable(docu)))
     F.write_json(out / "report.json", docu)
     result.written.append(out / "report.json")
