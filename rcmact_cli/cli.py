@@ -559,16 +559,21 @@ def demo(
     steps: Optional[int] = typer.Option(None, "--steps", help=fh(DC, "steps")),
     trials: Optional[int] = typer.Option(None, "--trials", help=fh(DC, "trials")),
     episodes: Optional[int] = typer.Option(None, "--episodes", "-n", help=fh(DC, "episodes")),
+    shipped: Optional[Path] = typer.Option(None, "--shipped", help=fh(DC, "shipped")),
     json_out: bool = JSON_OPT,
 ) -> None:
-    """Run the whole chain (ingest ... report), keeping every stage's files under --out."""
+    """Run the whole chain (ingest ... report), keeping every stage's files under --out; deploy the
+    shipped policy beside the chain's own."""
     cfg = DC(raw=raw, out=out, preset=preset, workers=workers, seed=seed, steps=steps, trials=trials,
-             episodes=episodes)
+             episodes=episodes, shipped=shipped)
     with progress_bar(not json_out) as bar:
         res = demo_stage.run(cfg, bar)
     if json_out:
         return print_json({"out": res.out, "preset": res.preset, "seconds": res.seconds,
-                           "report": res.report.tables})
+                           "report": res.report.tables, "shipped": res.shipped, "media": res.media,
+                           "notes": res.notes})
+    for note in res.notes:
+        warn(note)
     console.print(table(f"demo ({res.preset}) in {sum(res.seconds.values()):.0f} s -> {res.out}",
                         ["stage", "seconds"], list(res.seconds.items())))
     if res.selection is not None:
@@ -577,13 +582,17 @@ def demo(
                       f"({best['value']} mm) of {len(res.selection.candidates)} folds "
                       f"({res.out / 'runs' / 'select.json'})")
     print_report_tables(res.report)
+    if res.media:
+        console.print(f"[dim]trial {res.media['trial']['path']} drawn as {res.report.out / res.media['video']} "
+                      f"and {res.report.out / res.media['keyframes_png']}[/]", soft_wrap=True)
 
 
 # ==== export =========================================================================
-# (datasets for other tools: stages/export.py)
+# (datasets for other tools: stages/export.py; a policy to ship: stages/export_policy.py)
 
 XC = export_stage.ExportConfig
-export_app = typer.Typer(no_args_is_help=True, help="Write episodes in other tools' dataset formats.")
+export_app = typer.Typer(no_args_is_help=True, help="Write episodes in other tools' dataset formats, "
+                         "or a trained policy as a small folder to ship.")
 app.add_typer(export_app, name="export")
 
 

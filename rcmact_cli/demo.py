@@ -12,6 +12,14 @@
         runs/rcm-act links to it) for 20 closed-loop trials with the rcmact runtime: the
         reproduction of docs/results.md.
 
+The quick preset also deploys the shipped policy (`rcmact export policy`, default
+RAW/policy: sample_data/policy) for 10 closed-loop trials beside the chain's own, so the
+report's Table I shows both: that the chain runs, and what the method achieves. The policy is
+deployed from a copy under OUT/runs/shipped (evaluate writes into the run it scores, and the
+shipped folder stays as shipped); without a shipped policy the demo says so and goes on. The
+report draws one trial of the shipped policy (the chain's without one) as a video and a
+keyframe strip (report/video.py).
+
 Both presets train and deploy with the commands' defaults; they differ only in the budget.
 Every stage is called through its own `run(config)`, exactly as its command would. The demo
 sits above the stages, beside cli.py: it is the one module that runs others (no stage imports
@@ -25,11 +33,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
+from rcmact_cli.core import runs as RN
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default
 from rcmact_cli.core.errors import ConfigError
 
 STAGES = ("simulate", "ingest", "sync", "calibrate", "train", "evaluate-offline", "select", "rollout",
-          "evaluate-deployment", "failure-classify", "report")
+          "evaluate-deployment", "failure-classify", "shipped-policy", "report")
+SHIPPED = "policy"  # the shipped policy's folder inside the raw data folder (sample_data/policy)
 
 
 @dataclass(frozen=True)
@@ -42,10 +52,14 @@ class Preset:
     # Model selection (stages/select.py): train on splits 1/5 .. folds/5 and deploy the run with
     # the lowest held-out grasp deviation; 1 trains `split` alone.
     folds: int = 1
+    # Closed-loop trials of the shipped policy (0: not deployed), with the rollout's own time
+    # limit: a trained policy places the ring in about 18 s (docs/results.md).
+    shipped_trials: int = 0
+    shipped_time_limit_s: float = 25.0
 
 
 PRESETS = {
-    "quick": Preset(simulate_episodes=0, train_steps=150, split=None, trials=2, time_limit_s=12.0),
+    "quick": Preset(simulate_episodes=0, train_steps=150, split=None, trials=2, time_limit_s=12.0, shipped_trials=10),
     "full": Preset(simulate_episodes=30, train_steps=None, split="1/5", trials=20, time_limit_s=25.0, folds=5),
 }
 
@@ -58,9 +72,11 @@ class DemoConfig:
     workers: int = doc(2, help="Processes for simulation and rollouts.")
     seed: int = doc(0, help="Seed of the simulated demonstrations and of training.")
     steps: Optional[int] = doc(None, help="Override the preset's training steps.")
-    trials: Optional[int] = doc(None, help="Override the preset's closed-loop trials.")
+    trials: Optional[int] = doc(None, help="Override the preset's closed-loop trials (of each deployed policy).")
     episodes: Optional[int] = doc(None, help="Override the number of simulated demonstrations (full preset).")
     time_limit_s: Optional[float] = doc(None, help="Override the preset's trial time limit (s).")
+    shipped: Optional[Path] = doc(None, help="Shipped policy deployed beside the chain's (quick preset; "
+                                             "default RAW/policy, skipped with a note when absent).")
 
     def __post_init__(self):
         if self.preset not in PRESETS:
@@ -84,6 +100,9 @@ class DemoResult:
     failures: Any = None
     evaluation: Any = None
     selection: Any = None  # select.SelectResult when the preset trains several folds
+    shipped: Optional[Path] = None  # the deployed copy of the shipped policy, when there is one
+    media: Optional[dict[str, Any]] = None  # the report's video record (report/video.py)
+    notes: list[str] = field(default_factory=list)
 
 
 def run(cfg: DemoConfig, progress: Optional[ProgressFn] = None) -> DemoResult:
@@ -105,6 +124,13 @@ def run(cfg: DemoConfig, progress: Optional[ProgressFn] = None) -> DemoResult:
         progress("demo", STAGES.index(stage) + 1, len(STAGES))
 
     raw = cfg.raw or Path("sample_data")
+    shipped = cfg.shipped or raw / SHIPPED
+    deploy_shipped = bool(p.shipped_trials) and (cfg.shipped is not None or shipped.exists())
+    if deploy_shipped:
+        RN.verify_run(shipped)  # a damaged or foreign folder fails now, not after the chain
+    elif p.shipped_trials:
+        res.notes.append(f"no shipped policy at {shipped} (`rcmact export policy RUN --out {shipped}` "
+                         "writes one): deployed the chain's policy only")
     if p.simulate_episodes:
         raw = out / "raw"
         simulate.run(simulate.DemosConfig(out=raw, episodes=cfg.episodes or p.simulate_episodes, seed=cfg.seed,
@@ -143,7 +169,19 @@ def run(cfg: DemoConfig, progress: Optional[ProgressFn] = None) -> DemoResult:
     res.failures = failure_classify.run(failure_classify.FailureConfig(
         rollouts=out / "rollouts", out=out / "rollouts" / "failures.json"), progress)
     done("failure-classify")
-    res.report = report.run(report.ReportConfig(runs=(run_dir,), out=out / "report", selection=selection),
-                            progress)
+    video = out / "rollouts"
+    if deploy_shipped:
+        res.shipped = RN.copy_run(shipped, out / "runs" / "shipped")
+        video = out / "rollouts-shipped"
+        rollout.run(rollout.RolloutConfig(run=res.shipped, out=video, trials=cfg.trials or p.shipped_trials,
+                                          workers=cfg.workers,
+                                          time_limit_s=cfg.time_limit_s or p.shipped_time_limit_s), progress)
+        evaluate.run(evaluate.EvaluateConfig(run=res.shipped, rollouts=video), progress)
+        failure_classify.run(failure_classify.FailureConfig(rollouts=video, out=video / "failures.json"), progress)
+    done("shipped-policy")
+    runs = (run_dir,) if res.shipped is None else (run_dir, res.shipped)
+    res.report = report.run(report.ReportConfig(runs=runs, out=out / "report", selection=selection,
+                                                video=video), progress)
+    res.media = res.report.media
     done("report")
     return res

@@ -34,6 +34,52 @@ def test_demo_runs_every_stage(tmp_path):
     assert (out / "rollouts" / "failures.json").is_file()
     assert (out / "report" / "report.json").is_file()
     assert res.report.tables and res.report.tables[0]["rows"][0][0] == "RCM-ACT"
+    # no shipped policy in the raw folder: said in one line, the chain's rollout drawn instead
+    assert res.shipped is None and res.notes == [f"no shipped policy at {raw / 'policy'} (`rcmact export "
+                                                 f"policy RUN --out {raw / 'policy'}` writes one): deployed "
+                                                 "the chain's policy only"]
+    assert len(res.report.tables[0]["rows"]) == 1
+    assert res.media["trial"]["path"] == str(out / "rollouts" / "trial_000.h5")
+    assert (out / "report" / "rollout.mp4").is_file() and (out / "report" / "keyframes.png").is_file()
+
+
+def test_demo_deploys_the_shipped_policy_beside_the_chains(sim_run, tmp_path):
+    """A sample folder with policy/ (`rcmact export policy`): both rows, the video from the shipped one."""
+    from rcmact_cli import demo
+    from rcmact_cli.stages import export_policy
+
+    raw = tmp_path / "sample"
+    raw.mkdir()
+    for name in ("ep_000.h5", "ep_001.h5", "phantom.json"):
+        shutil.copy(SAMPLE / name, raw / name)
+    export_policy.run(export_policy.ExportPolicyConfig(run=sim_run / "run", out=raw / "policy"))
+    shipped_files = sorted((p, p.read_bytes()) for p in (raw / "policy").rglob("*") if p.is_file())
+    out = tmp_path / "demo"
+    res = demo.run(demo.DemoConfig(raw=raw, out=out, steps=3, trials=1, time_limit_s=1.0, workers=1))
+    assert res.notes == [] and res.shipped == out / "runs" / "shipped"
+    assert list(res.seconds) == list(demo.STAGES)
+    rows = res.report.tables[0]["rows"]
+    assert [row[:3] for row in rows] == [["RCM-ACT (rcm-act)", "rcm-act", "rcmact"],
+                                         ["RCM-ACT (shipped)", "shipped", "rcmact"]]
+    assert rows[1][5].endswith("/1")  # the shipped policy's full-task count over its own trial
+    dep = json.loads((out / "runs" / "shipped" / "eval" / "deploy-rollouts-shipped.json").read_text())
+    assert dep["n_trials"] == 1 and dep["checkpoint"]["sha256"] == \
+        json.loads((raw / "policy" / "manifest.json").read_text())["files"][0]["sha256"]
+    assert res.media["trial"]["path"] == str(out / "rollouts-shipped" / "trial_000.h5")
+    # the shipped folder itself is left as shipped (evaluate wrote into the copy)
+    assert sorted((p, p.read_bytes()) for p in (raw / "policy").rglob("*") if p.is_file()) == shipped_files
+
+
+def test_demo_refuses_a_shipped_policy_that_is_not_one(tmp_path):
+    """Before any stage runs: a missing --shipped, or a damaged policy folder in the sample folder."""
+    out = tmp_path / "demo"
+    r = runner.invoke(app, ["demo", "--shipped", str(tmp_path / "nothing"), "--out", str(out)])
+    assert r.exit_code == 2 and "nothing: directory not found" in r.output and not out.exists()
+    raw = tmp_path / "sample"
+    (raw / "policy").mkdir(parents=True)
+    (raw / "policy" / "config.json").write_text("{}")
+    r = runner.invoke(app, ["demo", str(raw), "--out", str(out)])
+    assert r.exit_code == 2 and "no manifest.json" in r.output and not out.exists()
 
 
 def test_demo_bad_preset():

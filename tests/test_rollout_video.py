@@ -79,6 +79,9 @@ def test_trial_becomes_video_still_and_keyframes(sim_run, tmp_path):
     strip = cv2.imread(str(tmp_path / V.KEYFRAMES_FILE))
     assert strip.shape[:2] == (V.LABEL_PX + 2 * h * 2, 5 * w * 2)  # five tiles, left over right, 2x
     assert media["trial"]["sha256"] == V.F.sha256_file(trial) and len(media["keyframes"]) == 5
+    V.write_media(trial, tmp_path / "again", scale=3)  # the same trial gives the same bytes
+    for name in (V.VIDEO_FILE, V.STILL_FILE, V.KEYFRAMES_FILE):
+        assert (tmp_path / "again" / name).read_bytes() == (tmp_path / name).read_bytes()
 
 
 def test_the_projected_tip_lands_on_the_instrument(sim_run):

@@ -204,6 +204,11 @@ def read_rollouts(rollouts: Path) -> dict[str, Any]:
     return index
 
 
+def verify_rollouts(rollouts: Path) -> dict[str, Any]:
+    """The manifest of a complete rollout folder (failures.json, written into it later, aside)."""
+    return FD.verify_folder(rollouts, (ROLLOUT_STAGE,), ignore=(FAILURES_FILE,))
+
+
 def read_failures(path: Path) -> dict[str, Any]:
     """A failures.json (`rcmact failure-classify`)."""
     return F.read_record(path, FAILURES_FORMAT, "failures file")

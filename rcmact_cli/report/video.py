@@ -27,7 +27,6 @@ from typing import Any
 import cv2
 import numpy as np
 
-from rcmact_cli.core import folders as FD
 from rcmact_cli.core import formats as F
 from rcmact_cli.core import geometry as G
 from rcmact_cli.core import runs as RN
@@ -37,7 +36,6 @@ from rcmact_cli.core.images import frames_encoding, read_frame
 VIDEO_FILE = "rollout.mp4"
 STILL_FILE = "rollout_still.png"
 KEYFRAMES_FILE = "keyframes.png"
-ROLLOUT_STAGE = "rollout"
 BAR_PX = 40  # the info bar under the views
 LABEL_PX = 22  # the label over each keyframe tile
 ACTUAL, COMMANDED = (60, 220, 60), (230, 60, 230)  # RGB
@@ -77,7 +75,7 @@ def choose_trial(path: Path) -> Path:
         return path
     if not path.exists():
         raise InputError("rollout trial or folder not found", path, "--video")
-    FD.verify_folder(path, (ROLLOUT_STAGE,))
+    RN.verify_rollouts(path)
     rows = [r for r in RN.read_rollouts(path)["trials"] if r.get("file")]
     if not rows:
         raise InputError("no trial recorded a file (every trial crashed)", path / RN.ROLLOUTS_INDEX, "trials")

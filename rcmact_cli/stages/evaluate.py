@@ -275,7 +275,7 @@ def check_rollouts_identity(index: dict[str, Any], info: dict[str, Any], path: P
 
 
 def evaluate_deployment(cfg: EvaluateConfig, info: dict, progress: ProgressFn) -> dict[str, Any]:
-    FD.verify_folder(cfg.rollouts, (RN.ROLLOUT_STAGE,), ignore=(RN.FAILURES_FILE,))
+    RN.verify_rollouts(cfg.rollouts)
     index = RN.read_rollouts(cfg.rollouts)
     check_rollouts_identity(index, info, cfg.rollouts / RN.ROLLOUTS_INDEX)
     if info["phantom_id"] and index.get("phantom_id") and index["phantom_id"] != info["phantom_id"]:

@@ -341,7 +341,7 @@ def trial_rows(cfg: FailureConfig) -> tuple[list[dict[str, Any]], dict[str, Any]
     root = cfg.rollouts
     if not root.is_dir():
         raise InputError("rollout directory not found", root)
-    FD.verify_folder(root, (RN.ROLLOUT_STAGE,), ignore=(RN.FAILURES_FILE,))
+    RN.verify_rollouts(root)
     index_path = root / RN.ROLLOUTS_INDEX
     index = RN.read_rollouts(root)
     rows = index["trials"]
