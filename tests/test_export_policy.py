@@ -121,3 +121,15 @@ def test_cli_export_policy(sim_run, tmp_path):
     assert r.exit_code == 0 and "simulate rollout" in r.output
     r = runner.invoke(app, ["export", "policy", str(sim_run / "cal"), "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "not a training run" in r.output and len(r.output.strip().splitlines()) == 1
+
+
+def test_serve_takes_an_exported_policy(sim_run, tmp_path):
+    from rcmact_cli.stages import serve
+
+    out = tmp_path / "policy"
+    XP.run(XP.ExportPolicyConfig(run=sim_run / "run", out=out))
+    ours, theirs = (serve.PolicyService(serve.ServeConfig(run=r)).hello for r in (out, sim_run / "run"))
+    assert ours["checkpoint"]["sha256"] == theirs["checkpoint"]["sha256"]
+    same = {k for k in theirs if k not in ("run", "checkpoint", "reference")}
+    assert {k: ours[k] for k in same} == {k: theirs[k] for k in same}
+    np.testing.assert_array_equal(ours["reference"]["p"], theirs["reference"]["p"])
