@@ -42,7 +42,8 @@ def _synthetic_trial(grasped: np.ndarray) -> V.Trial:
     frames = {c: [img] * (T // 2) for c in ("left", "right")}
     return V.Trial(path=Path("x.h5"), frames=frames, exposure_ns={c: t[::2][:T // 2] for c in frames},
                    P={c: np.eye(3, 4) for c in frames}, t_ns=t, tip=np.zeros((T, 3)), commanded=np.zeros((T, 3)),
-                   gripper_cmd=grasped.astype(float), grasped=grasped.astype(bool))
+                   gripper_cmd=grasped.astype(float), grasped=grasped.astype(bool),
+                   ring=np.tile([0.0, 0.0, 5.0], (T, 1)) - np.linspace(-1, 2, T)[:, None] * [1, 0, 0])
 
 
 def test_keyframes_are_the_grasp_and_the_release():
@@ -54,11 +55,14 @@ def test_keyframes_are_the_grasp_and_the_release():
     keys = V.keyframe_steps(trial, pairs)
     assert [label for _, label in keys] == ["start", "grasp", "transport", "release", "end"]
     assert [pairs[f][2] for f, _ in keys] == [0, 200, 300, 400, 598]
-    # no grasp: start, end and three frames spread between
-    keys = V.keyframe_steps(_synthetic_trial(np.zeros(600, np.int8)), pairs)
-    assert [label for _, label in keys] == ["start", "", "", "", "end"]
+    # no grasp: start, the closest approach (the ring passes the tip a third of the way in),
+    # end, and two frames spread between
+    trial = _synthetic_trial(np.zeros(600, np.int8))
+    assert V.closest_approach(trial) == 200
+    keys = V.keyframe_steps(trial, pairs)
+    assert sorted(label for _, label in keys) == ["", "", "closest", "end", "start"]
     frames = [f for f, _ in keys]
-    assert frames == sorted(frames) and min(np.diff(frames)) >= 50
+    assert frames == sorted(frames) and min(np.diff(frames)) >= 50 and (100, "closest") in keys
 
 
 def test_trial_becomes_video_still_and_keyframes(sim_run, tmp_path):

@@ -3,8 +3,8 @@
 A trial file (`simulate rollout`, raw format with /truth) holds everything drawn: both
 cameras' JPEG frames with their stamps and camera matrices P (C0 mm -> px), the targets sent
 (/command, robot frame), and per control step the true tip (C0), the true robot/eye
-transform (R, d) and whether the ring is held. Each video frame is one left frame beside the
-right frame exposed nearest to it, both enlarged `scale` times, with
+transform (R, d), the black ring's centre and whether it is held. Each video frame is one
+left frame beside the right frame exposed nearest to it, both enlarged `scale` times, with
   - the actual tip (/truth/tip) as a green circle,
   - the commanded tip (/command/q x, y, z, mapped into C0 with that step's true R, d:
     p0 = R^T (p - d), paper eq. 3) as a magenta cross,
@@ -41,7 +41,8 @@ LABEL_PX = 22  # the label over each keyframe tile
 ACTUAL, COMMANDED = (60, 220, 60), (230, 60, 230)  # RGB
 GRASP, RELEASE = (60, 220, 60), (255, 150, 0)
 FONT = cv2.FONT_HERSHEY_SIMPLEX
-NEEDED = (F.TRUTH + "/t_ns", F.TRUTH + "/tip", F.TRUTH + "/R", F.TRUTH + "/d", F.TRUTH + "/grasped",
+RING = F.TRUTH + "/rings/black/pos"
+NEEDED = (F.TRUTH + "/t_ns", F.TRUTH + "/tip", F.TRUTH + "/R", F.TRUTH + "/d", F.TRUTH + "/grasped", RING,
           f"{F.COMMAND}/{F.Q}")
 
 
@@ -58,6 +59,7 @@ class Trial:
     commanded: np.ndarray  # (T, 3) C0 mm
     gripper_cmd: np.ndarray  # (T,) 0 open .. 1 closed
     grasped: np.ndarray  # (T,) bool
+    ring: np.ndarray  # (T, 3) C0 mm, the black ring's centre
     outcome: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -111,11 +113,12 @@ def read_trial(path: Path) -> Trial:
             raise InputError(f"has {len(command)} rows, /truth/t_ns {len(t_ns)}: not one per control step",
                              path, f"{F.COMMAND}/{F.Q}")
         R, d = tr["R"][()], tr["d"][()]
-        commanded = np.einsum("tji,tj->ti", R, command[:, :3] - d)  # R^T (p - d) per step
+        commanded = np.stack([G.apply_inverse(R[k], d[k], command[k, :3]) for k in range(len(t_ns))]) \
+            if len(t_ns) else np.zeros((0, 3))
         outcome = json.loads(F.attr_str(tr.attrs["outcome"])) if "outcome" in tr.attrs else {}
         return Trial(path=Path(path), frames=frames, exposure_ns=exposure, P=P, t_ns=t_ns,
                      tip=tr["tip"][()], commanded=commanded, gripper_cmd=command[:, 4],
-                     grasped=tr["grasped"][()].astype(bool), outcome=outcome)
+                     grasped=tr["grasped"][()].astype(bool), ring=f[RING][()], outcome=outcome)
 
 
 def project(P: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -196,15 +199,23 @@ def _frame(trial: Trial, pair: tuple[int, int, int], scale: int, marks: list[tup
     return np.concatenate([views, _bar(trial, step, views.shape[1], marks)], axis=0)
 
 
+def closest_approach(trial: Trial) -> int:
+    """The control step at which the tip came nearest the black ring's centre."""
+    return int(np.argmin(np.linalg.norm(trial.tip - trial.ring, axis=1)))
+
+
 def keyframe_steps(trial: Trial, pairs: list[tuple[int, int, int]], n: int = 5) -> list[tuple[int, str]]:
-    """(video frame, label) of the keyframes: start, first grasp, halfway to the release, release,
-    end; where a moment did not happen, the frame farthest from those taken instead."""
+    """(video frame, label) of the keyframes: start, first grasp (else the closest approach to
+    the ring), halfway to the release, release, end; where a moment did not happen, the frame
+    farthest from those taken instead."""
     steps = np.array([p[2] for p in pairs])
     ev = events(trial)
     grasp = next((k for k, kind in ev if kind == "grasp"), None)
     release = next((k for k, kind in ev if kind == "release" and grasp is not None and k > grasp), None)
     wanted = [(0, "start")]
-    if grasp is not None:
+    if grasp is None:
+        wanted.append((closest_approach(trial), "closest"))
+    else:
         wanted.append((grasp, "grasp"))
         if release is not None:
             wanted += [((grasp + release) // 2, "transport"), (release, "release")]
@@ -228,7 +239,7 @@ def _write_png(path: Path, bgr: np.ndarray) -> Path:
 
 
 def write_media(trial_file: Path, out: Path, scale: int = 3) -> dict[str, Any]:
-    """Write OUT/rollout.mp4, OUT/rollout_still.png (the grasp, else the middle frame) and
+    """Write OUT/rollout.mp4, OUT/rollout_still.png (the grasp, else the closest approach) and
     OUT/keyframes.png of one trial; returns their record for report.json."""
     trial = read_trial(trial_file)
     pairs = _pair(trial)
@@ -252,7 +263,7 @@ def write_media(trial_file: Path, out: Path, scale: int = 3) -> dict[str, Any]:
         finally:
             mp4.unlink(missing_ok=True)
     keys = keyframe_steps(trial, pairs)
-    still = next((f for f, label in keys if label == "grasp"), len(pairs) // 2)
+    still = next(f for f, label in keys if label in ("grasp", "closest"))
     _write_png(out / STILL_FILE, _frame(trial, pairs[still], scale, marks))
     tile_scale = max(1, scale - 1)
     tiles = []
