@@ -44,7 +44,7 @@ def reseal(folder: Path) -> None:
     FD.write_manifest(folder, m["stage"], m["config"], m["inputs"], ignore, **keep)
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="package")  # built once for the whole tests directory
 def sim_run(tmp_path_factory) -> Path:
     """A tiny policy trained for two steps on two short simulated demos (the whole chain, real
     files): ROOT/run, and ROOT/rollouts with one closed-loop trial of it (64x48 frames)."""
