@@ -34,14 +34,17 @@ def test_exported_policy_deploys_like_its_run(sim_run, tmp_path):
         ["checkpoints/best.pt", "config.json", "manifest.json", "metrics.jsonl"]
     # the deployable checkpoint is the run's, byte for byte
     assert res.sha256 == RN.read_run(sim_run / "run")["checkpoint_sha256"]
+    # Both deployed here, in one process: torch's float reductions depend on its thread count,
+    # which other tests change, so a rollout from another point of the run is not the reference.
+    ref = rollout.run(rollout.RolloutConfig(run=sim_run / "run", out=tmp_path / "ref", trials=1,
+                                            time_limit_s=2.0, image_size=(64, 48)))
     roll = rollout.run(rollout.RolloutConfig(run=out, out=tmp_path / "roll", trials=1, time_limit_s=2.0,
                                              image_size=(64, 48)))
     assert not roll.trials[0]["crashed"], roll.trials[0]["reason"]
-    a, b = _commands(sim_run / "rollouts"), _commands(tmp_path / "roll")
+    a, b = _commands(tmp_path / "ref"), _commands(tmp_path / "roll")
     assert a.shape == b.shape and len(a) > 10
     np.testing.assert_array_equal(a, b)  # the same targets, step for step
-    src = json.loads((sim_run / "rollouts" / "rollouts.json").read_text())
-    assert roll.trials[0]["outcome"] == src["trials"][0]["outcome"]
+    assert roll.trials[0]["outcome"] == ref.trials[0]["outcome"]
     ev = evaluate.run(evaluate.EvaluateConfig(run=out, rollouts=tmp_path / "roll"))
     assert ev.deployment["n_trials"] == 1 and (out / "eval" / "deploy-roll.json").is_file()
     RN.verify_run(out)  # eval/ beside the manifest, as in a trained run

@@ -155,5 +155,5 @@ def test_cli_serve(chain):  # noqa: F811
             assert c.hello["checkpoint"]["path"].endswith("best.pt")
     finally:
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=30)
+        out, _ = proc.communicate(timeout=90)  # generous: a loaded 2-core machine
     assert proc.returncode == 0 and "stopped" in out
