@@ -146,8 +146,11 @@ def test_cli_serve(chain):  # noqa: F811
     r = runner.invoke(app, ["simulate", "rollout", str(chain / "run"), "--server", "ws://127.0.0.1:9"])
     assert r.exit_code == 2 and "--server" in r.output
     # the real command in its own process: it prints its URL, answers hello, stops on Ctrl-C
+    # SIGINT at its default in the child: a test run started in the background (`make test &`)
+    # ignores it, the child would inherit that, and Python leaves an ignored SIGINT ignored.
     proc = subprocess.Popen([sys.executable, "-m", "rcmact_cli", "serve", str(chain / "run"), "--port", "0"],
-                            stdout=subprocess.PIPE, text=True, env={**os.environ, "COLUMNS": "200"})
+                            stdout=subprocess.PIPE, text=True, env={**os.environ, "COLUMNS": "200"},
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         line = proc.stdout.readline()
         assert line.startswith("serving") and "ws://127.0.0.1:" in line, line
@@ -155,5 +158,5 @@ def test_cli_serve(chain):  # noqa: F811
             assert c.hello["checkpoint"]["path"].endswith("best.pt")
     finally:
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=90)  # generous: a loaded 2-core machine
+        out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 0 and "stopped" in out
