@@ -71,6 +71,18 @@ def test_close_rows_are_called_not_separable_and_rigs_stay_apart(tmp_path):
     assert not [t for t in tables if t["name"] == "comparisons-ideal"]  # one row: nothing to compare
 
 
+def test_a_runtime_file_that_only_samples_the_latent_compares_with_its_preset(tmp_path):
+    recs = [make_record(tmp_path, "a", row="RCM-ACT", row_id="rcm-act", success=11),
+            make_record(tmp_path, "e", row="RCM-ACT w. Encoder", row_id="encoder", success=2,
+                        runtime="paper-encoder", runtime_config={"name": "paper", "latent": "sample"}),
+            make_record(tmp_path, "o", row="online", row_id="online", success=12,
+                        runtime="paper-online", runtime_config={"name": "paper", "recalibrate": "online"})]
+    pairs = {(r["runtime"], r["row A"], r["row B"]) for r in table(RR.record_tables(recs), "comparisons-paper")}
+    assert ("paper", "RCM-ACT", "RCM-ACT w. Encoder") in pairs
+    # a file that changes the deployment itself is its own runtime: nothing to pair it with
+    assert not [p for p in pairs if "online" in p]
+
+
 def test_table2_table3_and_the_chunk_sweep(tmp_path):
     from tests.test_records import deployment_file, offline_file
 

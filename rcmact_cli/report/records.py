@@ -118,6 +118,18 @@ def _runtime(r: Record) -> str:
     return str(r.config.get("runtime") or "offline")
 
 
+def _deployed_as(r: Record) -> str:
+    """The runtime a row is compared under: a runtime file that differs from its named preset only
+    in the latent (the encoder row's `paper-encoder`) compares with that preset, because sampling
+    the latent is the row's method, not its deployment setting."""
+    toml = r.config.get("runtime_config") or {}
+    rt = dict((toml.get("content") or {}).get("runtime") or {})
+    rt.pop("latent", None)
+    if set(rt) == {"name"} and not r.config.get("runtime_args"):
+        return str(rt["name"])
+    return _runtime(r)
+
+
 def group(records: Iterable[Record], *keys) -> dict[tuple, list[Record]]:
     out: dict[tuple, list[Record]] = {}
     for r in records:
@@ -205,7 +217,7 @@ def comparisons(rig: str, recs: list[Record]) -> Optional[dict[str, Any]]:
     """Every pair of deployed rows of an experiment under one runtime, pooled full task."""
     rows = []
     for (exp,), members in sorted(group(recs, lambda r: r.experiment).items()):
-        by = {k: pooled(v) for k, v in group(members, lambda r: r.row, _runtime).items()
+        by = {k: pooled(v) for k, v in group(members, lambda r: r.row, _deployed_as).items()
               if any("deployment" in r.metrics for r in v)}
         keys = list(by)
         for i, a in enumerate(keys):
