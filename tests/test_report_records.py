@@ -77,10 +77,21 @@ def test_a_runtime_file_that_only_samples_the_latent_compares_with_its_preset(tm
                         runtime="paper-encoder", runtime_config={"name": "paper", "latent": "sample"}),
             make_record(tmp_path, "o", row="online", row_id="online", success=12,
                         runtime="paper-online", runtime_config={"name": "paper", "recalibrate": "online"})]
-    pairs = {(r["runtime"], r["row A"], r["row B"]) for r in table(RR.record_tables(recs), "comparisons-paper")}
-    assert ("paper", "RCM-ACT", "RCM-ACT w. Encoder") in pairs
-    # a file that changes the deployment itself is its own runtime: nothing to pair it with
-    assert not [p for p in pairs if "online" in p]
+    pairs = {(r["row A"], r["runtime A"], r["row B"], r["runtime B"])
+             for r in table(RR.record_tables(recs), "comparisons-paper")}
+    assert pairs == {("RCM-ACT", "paper", "RCM-ACT w. Encoder", "paper")}
+    # a file that changes the deployment itself is its own runtime: differing in row and runtime,
+    # the online cell pairs with nothing
+
+
+def test_one_row_under_two_runtimes_is_a_comparison_of_the_runtimes(tmp_path):
+    recs = [make_record(tmp_path, "d", row="RCM-ACT", success=4, runtime="rcmact-drift", experiment="drift"),
+            make_record(tmp_path, "o", row="RCM-ACT", success=15, runtime="rcmact-online-drift",
+                        experiment="drift")]
+    (cmp,) = table(RR.record_tables(recs), "comparisons-paper")
+    assert (cmp["experiment"], cmp["runtime A"], cmp["runtime B"]) == ("drift", "rcmact-drift", "rcmact-online-drift")
+    assert (cmp["A full task"].split(" ")[0], cmp["B full task"].split(" ")[0]) == ("4/20", "15/20")
+    assert cmp["intervals"] == "separate"
 
 
 def test_table2_table3_and_the_chunk_sweep(tmp_path):

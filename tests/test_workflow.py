@@ -100,7 +100,7 @@ def test_paper_grid_plans_every_cell(tmp_path):
     assert counts["calibrate"] == len(calibrated)
     rows = config["experiments"]["table1"]["rows"]
     assert not any(r.get("pending") for r in rows.values())  # every Table I row runs
-    assert len(expected_cells(config)) == 186  # docs/reproduce.md
+    assert len(expected_cells(config)) == 213  # docs/reproduce.md
     assert config["trainings"][rows["relative-frame"]["training"]]["config"] == "train/relative-frame.toml"
     assert rows["encoder"]["training"] == rows["rcm-act"]["training"]  # the same runs, z sampled
 
@@ -122,6 +122,10 @@ def test_the_grids_config_files_load_through_their_stages(tmp_path):
     assert (runtimes["rcmact-encoder"].name, runtimes["rcmact-encoder"].latent) == ("rcmact", "sample")
     assert runtimes["m0.6-n3"].latent == "zero" and runtimes["m0.6-n3"].recalibrate == "off"
     assert (runtimes["rcmact-online"].name, runtimes["rcmact-online"].recalibrate) == ("rcmact", "online")
+    drifts = {n: rollout.resolve_config(tmp_path, files / config["runtimes"][n]["config"], rig="ideal")
+              for n in config["experiments"]["drift"]["rows"]["rcm-act"]["runtimes"]}
+    assert [(c.drift_on, c.runtime.recalibrate) for c in drifts.values()] == [
+        (False, "off"), (True, "off"), (True, "online")]  # on either rig: the file decides
     replay = load_overrides(evaluate.EvaluateConfig(run=tmp_path, episodes=tmp_path),
                             files / config["replays"]["encoder"]["config"], skip=("run", "episodes", "rollouts", "out"))
     assert replay == evaluate.EvaluateConfig(run=tmp_path, episodes=tmp_path, latent="sample")

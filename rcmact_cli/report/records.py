@@ -5,7 +5,7 @@ report's tables ({"name", "title", "columns", "rows"}, rendered by report/format
 format). Per rig profile:
   table1        Table I, one line per row and runtime pooled over seeds and scene sets, the
                 paper's row beside it; `table1-seeds` the same per training seed
-  comparisons   each pair of rows under one runtime: do the pooled full-task intervals separate
+  comparisons   each pair of cells differing in row or runtime: do the pooled full-task intervals separate
   table2        Table II: the hold-out residual (fraction of the marker baseline, and mm) of the
                 fiducial count, grasp deviation, success
   table3        Table III: the buffer (m, N): grasp deviation, latency, success
@@ -214,7 +214,8 @@ def table1(rig: str, recs: list[Record], exp: str = "table1") -> list[dict[str, 
 
 
 def comparisons(rig: str, recs: list[Record]) -> Optional[dict[str, Any]]:
-    """Every pair of deployed rows of an experiment under one runtime, pooled full task."""
+    """Every pair of deployed cells of an experiment that differ in one thing, the row or the
+    runtime it is deployed under, pooled full task: do their Wilson intervals separate?"""
     rows = []
     for (exp,), members in sorted(group(recs, lambda r: r.experiment).items()):
         by = {k: pooled(v) for k, v in group(members, lambda r: r.row, _deployed_as).items()
@@ -222,16 +223,18 @@ def comparisons(rig: str, recs: list[Record]) -> Optional[dict[str, Any]]:
         keys = list(by)
         for i, a in enumerate(keys):
             for b in keys[i + 1:]:
-                if a[1] != b[1]:
+                if (a[0] == b[0]) == (a[1] == b[1]):
                     continue
                 sep = intervals_separate(by[a]["success"]["ci95"], by[b]["success"]["ci95"])
-                rows.append([exp, a[1], a[0], count(by[a]["success"]), b[0], count(by[b]["success"]),
+                rows.append([exp, a[0], a[1], count(by[a]["success"]), b[0], b[1], count(by[b]["success"]),
                              {True: "separate", False: "overlap: not separable at this sample size",
                               None: "no trials"}[sep]])
     if not rows:
         return None
-    return _table("comparisons", rig, "Pairs of rows: do the pooled full-task 95 % intervals separate?",
-                  ["experiment", "runtime", "row A", "A full task", "row B", "B full task", "intervals"], rows)
+    return _table("comparisons", rig, "Pairs of cells that differ in the row or the runtime: do the pooled "
+                  "full-task 95 % intervals separate?",
+                  ["experiment", "row A", "runtime A", "A full task", "row B", "runtime B", "B full task",
+                   "intervals"], rows)
 
 
 def table2(rig: str, recs: list[Record]) -> dict[str, Any]:

@@ -4,7 +4,8 @@
 #   Table II   1, 2, 3 fiducials for the realignment of training data and deployment
 #   Table III  the action buffer (m, N)
 #   Fig. 6     the chunk sweep, 30 .. 150 (offline metrics)
-#   and a row the paper does not have: a fully relative action frame (Table I).
+#   and beyond the paper: a fully relative action frame (Table I); drift with and without
+#   online re-calibration (`drift`, the paper's Sec. IV-B mis-reaches and its future work).
 # Every Table I row is trained at three seeds and deployed on three scene sets of 20 trials,
 # under both runtimes: the paper's (m = 0.8, N = 3, exponential weights, continuous gripper)
 # and rcmact's (binary gripper with early close and armed release, ACT weights over N = 15).
@@ -62,6 +63,9 @@ runtimes:                    # deployment settings of `rcmact simulate rollout`:
   paper-encoder: {config: runtime/paper-encoder.toml}     # paper, z ~ N(0, I) at every query
   rcmact-encoder: {config: runtime/rcmact-encoder.toml}   # rcmact, z ~ N(0, I) at every query
   rcmact-online: {config: runtime/rcmact-online.toml}     # rcmact with online re-calibration (beyond the paper)
+  rcmact-nodrift: {config: runtime/rcmact-nodrift.toml}   # rcmact, the robot/eye transform still
+  rcmact-drift: {config: runtime/rcmact-drift.toml}       # rcmact, mid-episode drift, the start fit kept
+  rcmact-online-drift: {config: runtime/rcmact-online-drift.toml}   # drift, online re-calibration
 
 experiments:
   table1:                    # Table I: grasp, reach, full task /20, completion, MSE, grasp deviation, latency
@@ -97,3 +101,9 @@ experiments:
       c90: {label: chunk 90, training: rcm-act}
       c120: {label: chunk 120, training: rcm-act-chunk120}
       c150: {label: chunk 150, training: rcm-act-chunk150}
+  drift:                     # beyond the paper: RCM-ACT's deployed run, the transform still, drifting
+    rows:                    # with the episode-start fit, and drifting with online re-calibration
+      rcm-act:
+        label: RCM-ACT
+        training: rcm-act
+        runtimes: [rcmact-nodrift, rcmact-drift, rcmact-online-drift]
