@@ -231,7 +231,7 @@ class EyeSimEnv:
         adr, n = self.model.hfield_adr[hid], S.HFIELD_N ** 2
         self.model.hfield_data[adr:adr + n] = self.retina.hfield(self.g.floor_radius).ravel()
         if self._renderer is not None:
-            self.mj.mjr_uploadHField(self.model, self._renderer._mjr_context, hid)
+            self._renderer.upload_hfield(hid)
 
     def _set_lighting(self, rng: np.random.Generator) -> None:
         """This episode's light: brightness factor b and colour shift c (gains b(1+c), b, b(1-c))."""
@@ -246,6 +246,8 @@ class EyeSimEnv:
         m.light_diffuse[lid] = self._light0[0] * gain
         m.vis.headlight.diffuse = self._light0[1] * gain
         m.vis.headlight.ambient = self._light0[2] * gain
+        if self._renderer is not None:
+            self._renderer.static_changed()
         self.lighting = {"brightness": b, "colour_shift": c}
 
     def ring_sag(self, spec: S.RingSpec) -> float:
@@ -328,6 +330,19 @@ class EyeSimEnv:
     # --- stepping --------------------------------------------------------------------
     def step(self, target: np.ndarray, render: bool = True) -> tuple[Observation, StepInfo]:
         """Send one tip target (5,) in the robot frame; advance one control period."""
+        cmd, event = self._advance(target)
+        self.mj.mj_kinematics(self.model, self.data)
+        contacts = self._contacts()
+        obs = self._observe(render_all=False, render=render and self.config.render)
+        info = StepInfo(self.t, self.grasp is not None,
+                        {r: self.ring_pose(r) for r in S.RINGS}, contacts, self.rcm_error(),
+                        self.tip_pose_c0()[0], cmd, self.R.copy(), self.d.copy(), event)
+        return obs, info
+
+    def _advance(self, target: np.ndarray) -> tuple[np.ndarray, Optional[dict[str, Any]]]:
+        """One control period of everything that has a future: drift, command, joints, physics,
+        grasp. Returns the executed command and the grasp event. MuJoCo's derived quantities
+        (positions of bodies and geoms) are left stale: the next mj_step recomputes them."""
         mj, m, d_, cfg = self.mj, self.model, self.data, self.config
         if self.drift:
             self._advance_drift()
@@ -355,14 +370,7 @@ class EyeSimEnv:
                 self._carry(q_new, q_new)
         self.t += self.dt_ctrl
         self.step_index += 1
-        event = self._grasp_logic(q_prev, q_new)
-        mj.mj_kinematics(m, d_)
-        contacts = self._contacts()
-        obs = self._observe(render_all=False, render=render and cfg.render)
-        info = StepInfo(self.t, self.grasp is not None,
-                        {r: self.ring_pose(r) for r in S.RINGS}, contacts, self.rcm_error(),
-                        self.tip_pose_c0()[0], cmd, self.R.copy(), self.d.copy(), event)
-        return obs, info
+        return cmd, self._grasp_logic(q_prev, q_new)
 
     def _physics_needed(self) -> bool:
         """Integrate only while a ring can move: falling/settling, or carried near the other ring."""
@@ -537,10 +545,14 @@ class EyeSimEnv:
                 while pend and pend[0][0] <= self.t:
                     self._latest[cam] = pend.pop(0)[1]
         else:
-            for cam in self.g.cameras:  # cameras keep running while nobody records them
-                while self.t >= self._cam_next[cam]:
-                    self._cam_next[cam] += 1.0 / cfg.camera_hz
+            self._run_cameras()
         return Observation(self.t, t_ns, self.qpos_robot(), dict(self._latest), new)
+
+    def _run_cameras(self) -> None:
+        """Cameras keep running while nobody records them: their next exposure moves on."""
+        for cam in self.g.cameras:
+            while self.t >= self._cam_next[cam]:
+                self._cam_next[cam] += 1.0 / self.config.camera_hz
 
     def _capture(self, cam: str, render_all: bool, new: dict[str, tuple[int, np.ndarray]]) -> None:
         """Expose `cam` now: render it, and unless the frame is dropped, stamp it into `new`."""
@@ -575,10 +587,10 @@ class EyeSimEnv:
 
     def _render(self, cam: str) -> np.ndarray:
         if self._renderer is None:
-            self._renderer = self.mj.Renderer(self.model, self.config.image_height,
-                                              self.config.image_width)
-        self._renderer.update_scene(self.data, camera=cam)
-        return self._renderer.render().copy()
+            from rcmact_cli.sim.render import CameraRenderer
+
+            self._renderer = CameraRenderer(self.model, self.config.image_height, self.config.image_width)
+        return self._renderer.render(self.data, cam)
 
     def render(self) -> dict[str, np.ndarray]:
         """Images of the current state from every camera, (H, W, 3) uint8 RGB."""
@@ -663,5 +675,9 @@ class EyeSimEnv:
                 + r.touch_compliance_mm * abs(c) * n)
 
     def _follow(self, path, theta: float) -> None:
+        """Steps along `path` (C0) that nobody observes: state and random draws as step(render=False)
+        makes them, without the observation and truth it would build and discard."""
         for p in path:
-            self.step(np.concatenate([self.to_robot(p), [theta, 0.0]]), render=False)
+            self._advance(np.concatenate([self.to_robot(p), [theta, 0.0]]))
+            self.rng.normal()  # the proprio stamp's jitter, drawn as _observe draws it
+            self._run_cameras()

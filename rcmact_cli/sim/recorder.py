@@ -102,15 +102,17 @@ class Recorder:
                 if self.encoding == "jpeg":
                     ds = grp.create_dataset(F.FRAMES, shape=(len(frames),),
                                             dtype=h5py.vlen_dtype(np.uint8), track_times=False)
-                    for i, (_, buf) in enumerate(frames):
-                        ds[i] = buf
+                    if frames:  # one write: element by element costs ~0.2 ms a frame
+                        bufs = np.empty(len(frames), object)
+                        bufs[:] = [buf for _, buf in frames]
+                        ds[...] = bufs
                     ds.attrs[F.A_ENCODING] = "jpeg"
                 else:
                     H, W = env.config.image_height, env.config.image_width
                     ds = grp.create_dataset(F.FRAMES, shape=(len(frames), H, W, 3), dtype=np.uint8,
                                             chunks=(1, H, W, 3) if frames else None, track_times=False)
-                    for i, (_, img) in enumerate(frames):
-                        ds[i] = img
+                    if frames:
+                        ds[...] = np.stack([img for _, img in frames])
             ids = sorted(self.fiducials)
             _ds(f, F.FID_IDS, np.asarray(ids, np.int64))
             _ds(f, F.FID_P, np.asarray([self.fiducials[i][0] for i in ids], np.float64))
