@@ -1,15 +1,18 @@
 """Simulator speed (simulated s per wall s, one core) and the expert's success rate.
 
     MUJOCO_GL=egl LP_NUM_THREADS=1 taskset -c 0 .venv/bin/python benchmarks/bench_sim.py \
-        [--episodes 3] [--success-seeds 100] [--rig paper|ideal] [--command-episodes 10]
+        [--episodes 3] [--success-seeds 100] [--rig paper|ideal] [--command-episodes 10] \
+        [--baseline DIR [--rounds 2]]
 
 Physics alone: expert episodes with rendering off. Stereo rendering: the same with both
 cameras rendered at 30 Hz (128x96); "recording" adds JPEG encoding in the Recorder.
 The whole command: `rcmact simulate demos --episodes N --workers 1` run as a process,
 start-up and HDF5 writing included, against the recorded episode time it wrote (the span
-of each file's proprio stamps: the task part, what a policy trains on), and the same
-against every simulated second (fiducial touches included). LP_NUM_THREADS=1 keeps Mesa's
-llvmpipe on one thread, taskset on one core.
+of each file's proprio stamps: the task part, what a policy trains on). With --baseline,
+a second checkout's code (DIR, run through PYTHONPATH with this interpreter and packages)
+runs the same command alternately with this one's, --rounds times each (A B B A ...), so
+both meet the same machine load; each side reports its fastest run and the speed-up is
+their ratio. LP_NUM_THREADS=1 keeps Mesa's llvmpipe on one thread, taskset on one core.
 """
 
 from __future__ import annotations
@@ -47,13 +50,16 @@ def speed(render: bool, record: bool, episodes: int, w: int, h: int, rig: str) -
     return sim_s / wall
 
 
-def whole_command(episodes: int, rig: str) -> dict:
-    """`rcmact simulate demos --episodes N --workers 1 --rig RIG` as the user runs it."""
+def whole_command(episodes: int, rig: str, tree: str | None = None) -> dict:
+    """`rcmact simulate demos --episodes N --workers 1 --rig RIG` as the user runs it (with the
+    code of checkout `tree` when given)."""
     rcmact = Path(sys.executable).with_name("rcmact")
+    env = dict(os.environ, **({"PYTHONPATH": str(Path(tree).resolve())} if tree else {}))
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
         subprocess.run([str(rcmact), "simulate", "demos", "--episodes", str(episodes), "--workers", "1",
-                        "--rig", rig, "--out", tmp, "--json"], check=True, capture_output=True)
+                        "--rig", rig, "--out", tmp, "--json"], check=True, capture_output=True, env=env,
+                       cwd=tmp)
         wall = time.perf_counter() - t
         recorded = 0.0
         for p in sorted(Path(tmp).glob("ep_*.h5")):
@@ -61,10 +67,22 @@ def whole_command(episodes: int, rig: str) -> dict:
                 ts = f["proprio/t_ns"][()]
                 recorded += (ts[-1] - ts[0]) / 1e9
     t = time.perf_counter()
-    subprocess.run([str(rcmact), "simulate", "demos", "--help"], check=True, capture_output=True)
+    subprocess.run([str(rcmact), "simulate", "demos", "--help"], check=True, capture_output=True, env=env)
     startup = time.perf_counter() - t
     return {"episodes": episodes, "wall_s": wall, "recorded_s": recorded, "x_recorded_time": recorded / wall,
-            "startup_s": startup}
+            "startup_s": startup, "load_average_1min": os.getloadavg()[0]}
+
+
+def against_baseline(episodes: int, rig: str, baseline: str, rounds: int) -> dict:
+    """The whole command from this checkout and from `baseline`, alternately: each side's fastest run."""
+    runs: dict[str, list[dict]] = {"this": [], "baseline": []}
+    for r in range(rounds):
+        for side in (("baseline", "this") if r % 2 == 0 else ("this", "baseline")):
+            runs[side].append(whole_command(episodes, rig, baseline if side == "baseline" else None))
+    best = {k: min(v, key=lambda x: x["wall_s"]) for k, v in runs.items()}
+    return {"whole_command": best["this"], "whole_command_baseline": {**best["baseline"], "tree": baseline},
+            "speedup_vs_baseline": best["baseline"]["wall_s"] / best["this"]["wall_s"],
+            "runs_wall_s": {k: [round(x["wall_s"], 2) for x in v] for k, v in runs.items()}}
 
 
 def main() -> None:
@@ -75,12 +93,16 @@ def main() -> None:
     ap.add_argument("--rig", default="paper", help="Rig profile (paper or ideal).")
     ap.add_argument("--command-episodes", type=int, default=10,
                     help="Episodes of the whole-command run (0: skip it).")
+    ap.add_argument("--baseline", help="Another checkout whose whole command runs alternately with this one's.")
+    ap.add_argument("--rounds", type=int, default=2, help="Whole-command runs per side with --baseline.")
     a = ap.parse_args()
     w, h = (int(v) for v in a.size.split("x"))
     out = {"rig": a.rig, "physics_x_realtime": speed(False, False, a.episodes, w, h, a.rig),
            "stereo_render_x_realtime": speed(True, False, a.episodes, w, h, a.rig),
            "recording_x_realtime": speed(True, True, a.episodes, w, h, a.rig)}
-    if a.command_episodes:
+    if a.command_episodes and a.baseline:
+        out.update(against_baseline(a.command_episodes, a.rig, a.baseline, a.rounds))
+    elif a.command_episodes:
         out["whole_command"] = whole_command(a.command_episodes, a.rig)
     env = EyeSimEnv(EnvConfig(render=False, rig=rig_profile(a.rig)))
     demo_expert = ExpertConfig(dart_noise_mm=DemosConfig.dart_noise_mm)  # as `simulate demos` runs it
