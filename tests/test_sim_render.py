@@ -91,3 +91,14 @@ def test_the_still_layer_is_redrawn_when_the_light_changes():
     img = r.render(data, "top")
     whole.update_scene(data, camera="top")
     assert np.array_equal(img, whole.render()) and not np.array_equal(img, before)
+
+
+def test_a_model_with_a_transparent_geom_is_rendered_whole():
+    model = mujoco.MjModel.from_xml_string(TIE_XML.replace('rgba="0.9 0.1 0.1 1"', 'rgba="0.9 0.1 0.1 0.5"'))
+    data = mujoco.MjData(model)
+    data.mocap_pos[0] = [1.0, 0.0, 0.5]
+    mujoco.mj_forward(model, data)
+    r, whole = CameraRenderer(model, 30, 40), mujoco.Renderer(model, 30, 40)
+    img = r.render(data, "top")
+    whole.update_scene(data, camera="top")
+    assert not r._layered and np.array_equal(img, whole.render())

@@ -4,14 +4,15 @@ On llvmpipe (software OpenGL) a frame's cost is mostly geoms that do not move: t
 retina heightfield alone is about two thirds of it, and a ring at rest costs as much as the
 instrument. So each camera keeps a still layer, colour and depth, of the static geoms
 (MuJoCo's mjCAT_STATIC) and of the moving ones that have stood still for REST_FRAMES frames
-(a ring at rest), and each frame renders only the other geoms over a cleared buffer and takes,
-per pixel, whichever of the two is nearer. That is what one mjr_render of the whole scene
-gives, bit for bit: every geom is opaque and unblended (no transparency, shadows, reflection
-or multisampling in this model, scene.build_mjcf), so a pixel shows its nearest fragment, and
-a fragment's colour and depth do not depend on what else is drawn; only between fragments of
-equal depth would the draw order decide, so a frame with such a tie across the two layers is
-rendered whole instead. The layer is redrawn when one of its geoms moves. tests/test_sim.py
-compares the two renderings frame by frame.
+(a ring at rest), redrawn when one of them moves; each frame renders only the other geoms,
+less those whose bounding sphere lies outside the view frustum, over a cleared buffer and
+takes, per pixel, whichever of the two is nearer. That is what one mjr_render of the whole
+scene gives, bit for bit, when every geom is opaque and nothing is shadowed, reflected or
+multisampled (so in this model, scene.build_mjcf; otherwise every frame is rendered whole):
+a pixel shows its nearest fragment, and a fragment's colour and depth do not depend on what
+else is drawn. Only between fragments of equal depth would the draw order decide, so a frame
+with such a tie across the two layers is rendered whole. tests/test_sim_render.py compares
+the two renderings frame by frame.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import numpy as np
 STATIC = int(mujoco.mjtCatBit.mjCAT_STATIC)
 MOVING = int(mujoco.mjtCatBit.mjCAT_DYNAMIC) | int(mujoco.mjtCatBit.mjCAT_DECOR)
 ALL = int(mujoco.mjtCatBit.mjCAT_ALL)
-REST_FRAMES = 15  # frames a geom stands still before it joins the still layer (redrawing it costs ~10 frames' saving)
+REST_FRAMES = 15  # frames a geom stands still before it joins the still layer (a redraw costs ~10 frames' saving)
 
 
 class CameraRenderer:
@@ -40,6 +41,7 @@ class CameraRenderer:
         self._depth = np.empty((height, width), np.float32)  # 0 at the far plane (reversed z)
         self._near3 = np.empty((height, width, 3), bool)
         self._moving: np.ndarray | None = None  # ids of the drawn geoms of mjCAT_DYNAMIC, (G,)
+        self._layered = True  # whether layers give the whole render (set at the first frame)
         self._views: dict[str, _View] = {}
         self.whole_frames = 0  # frames rendered whole because of a depth tie
 
@@ -58,6 +60,9 @@ class CameraRenderer:
         """The camera's image of `data` (kinematics must be current)."""
         self._gl._gl_context.make_current()  # another renderer's context may be current
         v = self._views.get(camera) or self._new_view(data, camera)
+        if not self._layered:
+            self._draw(data, v, ALL)
+            return self._rgb[::-1].copy()
         ids = self._moving
         pose = np.concatenate([data.geom_xpos[ids], data.geom_xmat[ids]], axis=1)  # (G, 12)
         v.still_for = np.where((pose == v.pose).all(1), v.still_for + 1, 0)
@@ -110,6 +115,10 @@ class CameraRenderer:
             geoms = self._scene.geoms[:self._scene.ngeom]
             self._moving = np.array([g.objid for g in geoms if g.category == int(mujoco.mjtCatBit.mjCAT_DYNAMIC)
                                      and g.objtype == int(mujoco.mjtObj.mjOBJ_GEOM)], int)
+            m = self.model
+            self._layered = bool(m.vis.quality.offsamples == 0 and not m.light_castshadow.any() and all(
+                g.rgba[3] == 1 and not (g.reflectance > 0 and g.type == int(mujoco.mjtGeom.mjGEOM_PLANE))
+                for g in geoms))
         fixed = self.model.cam_bodyid[cam.fixedcamid] == 0
         v = self._views[name] = _View(cam, self._scene.camera[0], self._rect, len(self._moving), fixed)
         return v
