@@ -23,6 +23,7 @@ import numpy as np
 STATIC = int(mujoco.mjtCatBit.mjCAT_STATIC)
 MOVING = int(mujoco.mjtCatBit.mjCAT_DYNAMIC) | int(mujoco.mjtCatBit.mjCAT_DECOR)
 ALL = int(mujoco.mjtCatBit.mjCAT_ALL)
+STILL = STATIC | int(mujoco.mjtCatBit.mjCAT_DYNAMIC)  # decorations are drawn with what moves
 REST_FRAMES = 15  # frames a geom stands still before it joins the still layer (a redraw costs ~10 frames' saving)
 
 
@@ -71,7 +72,7 @@ class CameraRenderer:
         resting = (v.still_for >= REST_FRAMES) & seen
         if (v.layer is None or (pose[v.members] != v.layer_pose[v.members]).any()
                 or (resting & ~v.members).any()):
-            self._draw(data, v, ALL, hide=ids[~resting])
+            self._draw(data, v, STILL, hide=ids[~resting])
             # Where the layer is empty, the moving pass (cleared alike) is the whole frame: a depth
             # below any fragment's makes it win there, and never ties.
             v.layer = (self._rgb.copy(), np.where(self._depth > 0, self._depth, np.float32(-1.0)))
