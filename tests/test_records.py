@@ -73,10 +73,12 @@ def failures_file(path):
 
 
 def make_record(tmp_path, name="rcm-act--s0", row="RCM-ACT", success=11, runtime="paper", seed=0,
-                scenes=1000, row_id="rcm-act", experiment="table1", rig="paper", runtime_config=None):
+                scenes=1000, row_id="rcm-act", experiment="table1", rig="paper", runtime_config=None,
+                rollout_config=None):
     cfg = {"training": "rcm-act", "seed": seed, "runtime": runtime, "scenes": scenes, "row": row_id}
-    if runtime_config is not None:
-        cfg["runtime_config"] = {"path": f"runtime/{runtime}.toml", "content": {"runtime": runtime_config}}
+    if runtime_config is not None:  # a runtime file: its [runtime] table and other rollout keys
+        cfg["runtime_config"] = {"path": f"runtime/{runtime}.toml",
+                                 "content": {**(rollout_config or {}), "runtime": runtime_config}}
     return R.build_record(experiment, name, row, cfg, rig=rig, commands=["rcmact train calibrated"],
                           offline=offline_file(tmp_path / f"{name}-off.json", [0.01, 0.03, None]),
                           deployment=deployment_file(tmp_path / f"{name}-dep.json", 12, 15, success, 20),

@@ -85,13 +85,20 @@ def test_a_runtime_file_that_only_samples_the_latent_compares_with_its_preset(tm
 
 
 def test_one_row_under_two_runtimes_is_a_comparison_of_the_runtimes(tmp_path):
-    recs = [make_record(tmp_path, "d", row="RCM-ACT", success=4, runtime="rcmact-drift", experiment="drift"),
-            make_record(tmp_path, "o", row="RCM-ACT", success=15, runtime="rcmact-online-drift",
-                        experiment="drift")]
-    (cmp,) = table(RR.record_tables(recs), "comparisons-paper")
-    assert (cmp["experiment"], cmp["runtime A"], cmp["runtime B"]) == ("drift", "rcmact-drift", "rcmact-online-drift")
-    assert (cmp["A full task"].split(" ")[0], cmp["B full task"].split(" ")[0]) == ("4/20", "15/20")
-    assert cmp["intervals"] == "separate"
+    # the drift experiment's files: the rcmact preset with `drift` set beside it, and online re-fitting
+    recs = [make_record(tmp_path, "s", row="RCM-ACT", success=14, runtime="rcmact-nodrift", experiment="drift",
+                        runtime_config={"name": "rcmact"}, rollout_config={"drift": False}),
+            make_record(tmp_path, "d", row="RCM-ACT", success=4, runtime="rcmact-drift", experiment="drift",
+                        runtime_config={"name": "rcmact"}, rollout_config={"drift": True}),
+            make_record(tmp_path, "o", row="RCM-ACT", success=15, runtime="rcmact-online-drift", experiment="drift",
+                        runtime_config={"name": "rcmact", "recalibrate": "online"}, rollout_config={"drift": True})]
+    cmps = table(RR.record_tables(recs), "comparisons-paper")
+    got = {(c["runtime A"], c["runtime B"]): (c["A full task"].split(" ")[0], c["B full task"].split(" ")[0],
+                                            c["intervals"]) for c in cmps}
+    assert got == {("rcmact-nodrift", "rcmact-drift"): ("14/20", "4/20", "separate"),
+                   ("rcmact-nodrift", "rcmact-online-drift"): ("14/20", "15/20",
+                                                               "overlap: not separable at this sample size"),
+                   ("rcmact-drift", "rcmact-online-drift"): ("4/20", "15/20", "separate")}
 
 
 def test_table2_table3_and_the_chunk_sweep(tmp_path):

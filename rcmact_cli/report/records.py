@@ -122,10 +122,10 @@ def _deployed_as(r: Record) -> str:
     """The runtime a row is compared under: a runtime file that differs from its named preset only
     in the latent (the encoder row's `paper-encoder`) compares with that preset, because sampling
     the latent is the row's method, not its deployment setting."""
-    toml = r.config.get("runtime_config") or {}
-    rt = dict((toml.get("content") or {}).get("runtime") or {})
+    content = (r.config.get("runtime_config") or {}).get("content") or {}
+    rt = dict(content.get("runtime") or {})
     rt.pop("latent", None)
-    if set(rt) == {"name"} and not r.config.get("runtime_args"):
+    if set(content) == {"runtime"} and set(rt) == {"name"} and not r.config.get("runtime_args"):
         return str(rt["name"])
     return _runtime(r)
 
