@@ -55,10 +55,16 @@ def offline_file(path, values):
     return path
 
 
-def deployment_file(path, grasp, reach, success, n):
+def deployment_file(path, grasp, reach, success, n, contacts=3, interventions=None):
+    """evaluate --rollouts' file: totals, and n trials of which the first `contacts` touch the retina
+    (clearance -0.05 mm, else 0.2 mm); `interventions` per trial where the safety filter was on."""
+    trials = [{"min_clearance_mm": -0.05 if i < contacts else 0.2, "interventions": interventions}
+              for i in range(n)]
     F.write_json(path, {"format": R.DEPLOYMENT_FORMAT, "format_version": 1,
-                        "totals": {"grasp": grasp, "reach": reach, "success": success, "n": n},
-                        "completion_time_s": {"median": 12.0, "q1": 11.0, "q3": 14.0, "n": success}})
+                        "totals": {"grasp": grasp, "reach": reach, "success": success, "n": n,
+                                   "retina_contact_trials": contacts},
+                        "completion_time_s": {"median": 12.0, "q1": 11.0, "q3": 14.0, "n": success},
+                        "trials": trials})
     return path
 
 
@@ -74,14 +80,15 @@ def failures_file(path):
 
 def make_record(tmp_path, name="rcm-act--s0", row="RCM-ACT", success=11, runtime="paper", seed=0,
                 scenes=1000, row_id="rcm-act", experiment="table1", rig="paper", runtime_config=None,
-                rollout_config=None):
+                rollout_config=None, contacts=3, interventions=None):
     cfg = {"training": "rcm-act", "seed": seed, "runtime": runtime, "scenes": scenes, "row": row_id}
     if runtime_config is not None:  # a runtime file: its [runtime] table and other rollout keys
         cfg["runtime_config"] = {"path": f"runtime/{runtime}.toml",
                                  "content": {**(rollout_config or {}), "runtime": runtime_config}}
     return R.build_record(experiment, name, row, cfg, rig=rig, commands=["rcmact train calibrated"],
                           offline=offline_file(tmp_path / f"{name}-off.json", [0.01, 0.03, None]),
-                          deployment=deployment_file(tmp_path / f"{name}-dep.json", 12, 15, success, 20),
+                          deployment=deployment_file(tmp_path / f"{name}-dep.json", 12, 15, success, 20,
+                                                     contacts, interventions),
                           failures=failures_file(tmp_path / f"{name}-fail.json"))
 
 
@@ -95,6 +102,8 @@ def test_record_round_trip_and_contents(tmp_path):
     assert rec.code_version.startswith("0.1.0")
     d = rec.metrics["deployment"]
     assert d["success"]["k"] == 11 and d["success"]["ci95"] == pytest.approx(list(wilson_interval(11, 20)))
+    assert d["retina_contact"]["k"] == 3 and d["retina_contact"]["ci95"] == pytest.approx(list(wilson_interval(3, 20)))
+    assert d["min_clearance_mm"] == [-0.05] * 3 + [0.2] * 17 and d["interventions"] == [None] * 20
     off = rec.metrics["offline"]
     assert off["n_episodes"] == 3 and off["mse"]["n"] == 2 and off["mse"]["mean"] == pytest.approx(0.02)
     assert off["grasp_deviation_mm"]["ci95"][0] >= 0.02 and off["grasp_deviation_mm"]["ci95"][1] <= 0.06

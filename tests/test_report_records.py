@@ -183,3 +183,22 @@ def test_docs_tables_are_the_committed_records_rendered(tmp_path):
     res = report.run(report.ReportConfig(results=root / "results", format="markdown", out=tmp_path,
                                          figures=False))
     assert committed.read_text() == res.text, "docs/tables/report.md is stale: run `make results`"
+
+
+def test_the_safety_table_pools_contacts_clearance_and_interventions(tmp_path):
+    recs = [make_record(tmp_path, f"off{s}", success=9, runtime="rcmact", scenes=s, experiment="safety",
+                        contacts=c) for s, c in ((1000, 12), (2000, 8))]
+    recs += [make_record(tmp_path, f"on{s}", success=8, runtime="rcmact-safety", scenes=s, experiment="safety",
+                         runtime_config={"name": "rcmact", "safety": True}, contacts=0, interventions=iv)
+             for s, iv in ((1000, 30), (2000, 50))]
+    tables = RR.record_tables(recs)
+    off, on = table(tables, "safety-paper")
+    assert (off["runtime"], off["full task"].split(" ")[0], off["trials with retina contact"].split(" ")[0]) == \
+        ("rcmact", "18/40", "20/40")
+    assert off["least clearance mm: median (least)"] == "0.075 (-0.050)"  # 20 of 40 at -0.05, 20 at 0.2
+    assert off["interventions / trial"] is None  # the filter was off
+    assert (on["trials with retina contact"].split(" ")[0], on["least clearance mm: median (least)"],
+            on["interventions / trial"]) == ("0/40", "0.200 (0.200)", "40.0")
+    (cmp,) = table(tables, "comparisons-paper")  # the filter on is its own runtime
+    assert (cmp["runtime A"], cmp["runtime B"]) == ("rcmact", "rcmact-safety")
+    assert not [t for t in tables if t["name"] == "safety-ideal"]

@@ -100,7 +100,7 @@ def test_paper_grid_plans_every_cell(tmp_path):
     assert counts["calibrate"] == len(calibrated)
     rows = config["experiments"]["table1"]["rows"]
     assert not any(r.get("pending") for r in rows.values())  # every Table I row runs
-    assert len(expected_cells(config)) == 213  # docs/reproduce.md
+    assert len(expected_cells(config)) == 231  # docs/reproduce.md
     assert config["trainings"][rows["relative-frame"]["training"]]["config"] == "train/relative-frame.toml"
     assert rows["encoder"]["training"] == rows["rcm-act"]["training"]  # the same runs, z sampled
 

@@ -158,11 +158,17 @@ def offline_metrics(offline: dict[str, Any], rng: np.random.Generator) -> dict[s
 
 
 def deployment_metrics(deployment: dict[str, Any]) -> dict[str, Any]:
-    """Grasp, reach and full-task counts with Wilson intervals; completion time over successes."""
+    """Grasp, reach and full-task counts with Wilson intervals; completion time over successes;
+    the trials that touched the retina (Wilson interval), each trial's least tool-retina clearance
+    (mm; negative is into the surface) and the safety filter's interventions (None where it was off)."""
     t = deployment["totals"]
     out: dict[str, Any] = {k: success_count(t[k], t["n"]) for k in COUNTS}
     out["n"] = int(t["n"])
     out["completion_time_s"] = deployment.get("completion_time_s")
+    trials = deployment.get("trials") or []
+    out["retina_contact"] = success_count(t["retina_contact_trials"], t["n"])
+    out["min_clearance_mm"] = [x.get("min_clearance_mm") for x in trials]
+    out["interventions"] = [x.get("interventions") for x in trials]
     return out
 
 

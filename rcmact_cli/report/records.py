@@ -10,6 +10,8 @@ format). Per rig profile:
                 fiducial count, grasp deviation, success
   table3        Table III: the buffer (m, N): grasp deviation, latency, success
   chunk         Fig. 6: MSE, grasp deviation and latency against chunk, min-max normalised
+  safety        the safety filter on and off: success, the trials that touched the retina, the
+                least tool-retina clearance, the filter's interventions
   failures      the failure modes of each deployed row, with the RCM drift of the mis-reaches
 Counts read k/n [Wilson 95 % interval, in trials]. Offline means read mean [bootstrap 95 % over
 episodes] for one seed; pooled over seeds, the mean of the seeds' means [their min, max].
@@ -327,7 +329,30 @@ def failures(rig: str, recs: list[Record]) -> Optional[dict[str, Any]]:
                    "mis-reach drift at closing mm"], rows)
 
 
-BUILDERS = {"table1": table1, "table2": table2, "table3": table3, "chunk": chunk_table}
+def safety(rig: str, recs: list[Record]) -> dict[str, Any]:
+    """One line per row and runtime, pooled over seeds and scene sets: full task and grasps, the
+    trials with retina contact [Wilson 95 %], each trial's least clearance (median, and the least
+    of all) and the filter's interventions per trial (the mean; none where it was off)."""
+    rows = []
+    for (rid, rt), members in group(recs, _row_id, _runtime).items():
+        deps = [m.metrics["deployment"] for m in members if "retina_contact" in m.metrics.get("deployment", {})]
+        if not deps:
+            continue
+        p = pooled(members)
+        contact = success_count(sum(d["retina_contact"]["k"] for d in deps), sum(d["retina_contact"]["n"] for d in deps))
+        clear = [c for d in deps for c in d["min_clearance_mm"] if c is not None]
+        iv = [i for d in deps for i in d["interventions"] if i is not None]
+        rows.append([members[0].row, rt, f"{len(members)} ({_seeds(members)}; {_scenes(members)})",
+                     count(p["success"]), count(p["grasp"]), count(contact),
+                     f"{np.median(clear):.3f} ({min(clear):.3f})" if clear else None,
+                     f"{np.mean(iv):.1f}" if iv else None])
+    return _table("safety", rig, "The safety filter: success, retina contact and clearance, pooled over cells",
+                  ["Method", "runtime", "cells (seeds; scene sets)", "full task", "grasp",
+                   "trials with retina contact", "least clearance mm: median (least)", "interventions / trial"],
+                  rows)
+
+
+BUILDERS = {"table1": table1, "table2": table2, "table3": table3, "chunk": chunk_table, "safety": safety}
 
 
 def record_tables(records: Sequence[Record]) -> list[dict[str, Any]]:

@@ -5,7 +5,8 @@
 #   Table III  the action buffer (m, N)
 #   Fig. 6     the chunk sweep, 30 .. 150 (offline metrics)
 #   and beyond the paper: a fully relative action frame (Table I); drift with and without
-#   online re-calibration (`drift`, the paper's Sec. IV-B mis-reaches and its future work).
+#   online re-calibration (`drift`, the paper's Sec. IV-B mis-reaches and its future work); the
+#   safety filter off and on (`safety`, the paper's Sec. V future work).
 # Every Table I row is trained at three seeds and deployed on three scene sets of 20 trials,
 # under both runtimes: the paper's (m = 0.8, N = 3, exponential weights, continuous gripper)
 # and rcmact's (binary gripper with early close and armed release, ACT weights over N = 15).
@@ -66,6 +67,7 @@ runtimes:                    # deployment settings of `rcmact simulate rollout`:
   rcmact-nodrift: {config: runtime/rcmact-nodrift.toml}   # rcmact, the robot/eye transform still
   rcmact-drift: {config: runtime/rcmact-drift.toml}       # rcmact, mid-episode drift, the start fit kept
   rcmact-online-drift: {config: runtime/rcmact-online-drift.toml}   # drift, online re-calibration
+  rcmact-safety: {config: runtime/rcmact-safety.toml}     # rcmact, every target through the safety filter
 
 experiments:
   table1:                    # Table I: grasp, reach, full task /20, completion, MSE, grasp deviation, latency
@@ -107,3 +109,9 @@ experiments:
         label: RCM-ACT
         training: rcm-act
         runtimes: [rcmact-nodrift, rcmact-drift, rcmact-online-drift]
+  safety:                    # beyond the paper: RCM-ACT's deployed run with the safety filter off and on
+    rows:                    # (retina contacts, least clearance, interventions, and what it costs)
+      rcm-act:
+        label: RCM-ACT
+        training: rcm-act
+        runtimes: [rcmact, rcmact-safety]
