@@ -202,3 +202,12 @@ def test_the_safety_table_pools_contacts_clearance_and_interventions(tmp_path):
     (cmp,) = table(tables, "comparisons-paper")  # the filter on is its own runtime
     assert (cmp["runtime A"], cmp["runtime B"]) == ("rcmact", "rcmact-safety")
     assert not [t for t in tables if t["name"] == "safety-ideal"]
+
+
+def test_rows_that_each_have_their_own_runtime_pair_with_each_other(tmp_path):
+    # Table III: the buffer is both the row and the runtime
+    recs = [make_record(tmp_path, f"{b}", row=b, row_id=b, success=k, runtime=b, experiment="table3")
+            for b, k in (("m0.6-n3", 1), ("m0.8-n3", 3), ("m0.8-n5", 14))]
+    got = {(c["row A"], c["row B"]): c["intervals"] for c in table(RR.record_tables(recs), "comparisons-paper")}
+    assert got == {("m0.6-n3", "m0.8-n3"): "overlap: not separable at this sample size",
+                   ("m0.6-n3", "m0.8-n5"): "separate", ("m0.8-n3", "m0.8-n5"): "separate"}

@@ -217,15 +217,18 @@ def table1(rig: str, recs: list[Record], exp: str = "table1") -> list[dict[str, 
 
 def comparisons(rig: str, recs: list[Record]) -> Optional[dict[str, Any]]:
     """Every pair of deployed cells of an experiment that differ in one thing, the row or the
-    runtime it is deployed under, pooled full task: do their Wilson intervals separate?"""
+    runtime it is deployed under, pooled full task: do their Wilson intervals separate? In an
+    experiment whose every row is deployed under one runtime of its own (Table III: the buffer is
+    the row), the runtime is part of the row, and every two rows pair."""
     rows = []
     for (exp,), members in sorted(group(recs, lambda r: r.experiment).items()):
         by = {k: pooled(v) for k, v in group(members, lambda r: r.row, _deployed_as).items()
               if any("deployment" in r.metrics for r in v)}
         keys = list(by)
+        own = len({k[0] for k in keys}) == len(keys) > 1 and len({k[1] for k in keys}) == len(keys)
         for i, a in enumerate(keys):
             for b in keys[i + 1:]:
-                if (a[0] == b[0]) == (a[1] == b[1]):
+                if (a[0] == b[0]) == (a[1] == b[1]) and not own:
                     continue
                 sep = intervals_separate(by[a]["success"]["ci95"], by[b]["success"]["ci95"])
                 rows.append([exp, a[0], a[1], count(by[a]["success"]), b[0], b[1], count(by[b]["success"]),
