@@ -1,6 +1,6 @@
 """Retina contacts with and without the safety filter: the numbers in docs/safety.md.
 
-    MUJOCO_GL=egl .venv/bin/python benchmarks/safety_contacts.py scripted [--trials 100] [--baseline-trials 30] [--out FILE.json]
+    MUJOCO_GL=egl .venv/bin/python benchmarks/safety_contacts.py scripted [--rig paper|ideal] [--trials 100] [--baseline-trials 30] [--out FILE.json]
     MUJOCO_GL=egl .venv/bin/python benchmarks/safety_contacts.py rollout RUN [--trials 20] [--time-limit 10]
     .venv/bin/python benchmarks/safety_contacts.py margin [--draws 5000]
 
@@ -10,7 +10,8 @@ error the floor margin must cover.
 
 `scripted`: the expert's plan sent as a 15 Hz policy (tests/safety_helpers.py: scripted_trial,
 physics only), as it is (good) and made bad (targets pushed 1 mm toward the retina, or 0.5 mm
-noise on x, y, z), each without and with the filter; then under --drift with the filter's zones
+noise on x, y, z), each without and with the filter (the good plan also with its zones mapped by
+the true transform, the zones' own error taken out); then under --drift with the filter's zones
 mapped by the episode-start fit, by the true transform (what online re-calibration would
 give at best), and by the start fit with a floor margin growing as 2 sigma of the drift.
 `rollout`: a trained run deployed by `rollout.run` (rendered, the real runtime), its targets made
@@ -51,12 +52,14 @@ def summary(name: str, rows: list[dict], seconds: float) -> dict:
 
 def scripted(args) -> list[dict]:
     from rcmact_cli.sim.env import EnvConfig, EyeSimEnv
+    from rcmact_cli.sim.rig import rig_profile
 
-    env = EyeSimEnv(EnvConfig(render=False))
+    env = EyeSimEnv(EnvConfig(render=False, rig=rig_profile(args.rig)))
     on = SafetyConfig()
     n, m = args.trials, args.baseline_trials  # the bad policy through the filter gets n, the rest m
     truth = lambda env, t: (env.R, env.d)  # noqa: E731
     conditions = [("good, off", None, None, False, False, m), ("good, on", None, on, False, False, m),
+                  ("good, on (true transform)", None, on, False, True, m),
                   ("retina 1 mm, off", "retina", None, False, False, m),
                   ("retina 1 mm, on", "retina", on, False, False, n),
                   ("noise 0.5 mm, off", "noise", None, False, False, m),
@@ -135,6 +138,7 @@ def main() -> None:
     a = sub.add_parser("scripted")
     a.add_argument("--trials", type=int, default=100, help="Trials of the bad policies through the filter.")
     a.add_argument("--baseline-trials", type=int, default=30, help="Trials of every other condition.")
+    a.add_argument("--rig", default="paper", help="The simulator's rig profile (paper, ideal).")
     b = sub.add_parser("rollout")
     b.add_argument("run", type=Path)
     b.add_argument("--trials", type=int, default=20)

@@ -66,7 +66,8 @@ def scripted_trial(env: EyeSimEnv, seed: int, bad: Optional[str] = None,
     traj = np.concatenate([traj, np.repeat(traj[-1:], int(1.0 / env.dt_ctrl), axis=0)])
     guard = None
     if safety is not None:
-        guard = SafetyFilter(safety, env.g, (env.rcm_robot, env.R_rcm_robot), env.config.limits, env.retina)
+        guard = SafetyFilter(safety, env.g, (env.rcm_robot, env.R_rcm_robot), env.config.limits,
+                             env.rig.phantom_retina())
         fit = calibrate_points(env.g.fiducials(), {i: p for i, (p, _) in fids.items()}, 3, Path(f"seed {seed}"))
         guard.reset((fit["R"], fit["d"]), env.qpos_robot(), 0.0)  # as the rollout stage fits its zones
     bad_rng = np.random.default_rng([seed, 1])

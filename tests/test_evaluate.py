@@ -347,12 +347,24 @@ def test_a_policy_pushed_into_the_retina_is_kept_off_it(chain, tmp_path, monkeyp
                      round(on["min_clearance_mm"], 3), 0, None] in rows
 
 
-def test_the_watchdog_holds_when_chunks_go_stale(chain, tmp_path):
+def test_the_watchdog_holds_when_chunks_go_stale(chain, tmp_path, monkeypatch):
+    from rcmact_cli.policy import safety
+    from rcmact_cli.sim.env import EyeSimEnv
+    from rcmact_cli.sim.rig import PAPER
+
+    zones, episode = [], []  # the surface the filter is given, and the episode's own
+    monkeypatch.setattr(safety.SafetyFilter, "__init__", lambda self, *a, _init=safety.SafetyFilter.__init__, **k:
+                        zones.append(a[4]) or _init(self, *a, **k))
+    monkeypatch.setattr(EyeSimEnv, "_set_retina", lambda self, rng, _set=EyeSimEnv._set_retina:
+                        _set(self, rng) or episode.append(self.retina))
     # one query a second: the 0.6 s chunks run out and nothing new arrives for > 0.5 s
     res = rollout.run(rollout.RolloutConfig(run=chain / "run", out=tmp_path, trials=1, time_limit_s=2.0,
                                             image_size=(32, 24),
                                             runtime=dataclasses.replace(RUNTIMES["rcmact"], query_hz=1.0, safety=True)))
     assert res.trials[0]["safety"]["counts"]["stale"] > 0
+    # on the paper rig the filter knows the phantom model's retina, not where this episode drew it
+    assert zones == [PAPER.phantom_retina()] and zones[0].apex == (0.0, 0.0, 0.0) and zones[0].radius == 11.5
+    assert episode[-1].radius == 11.5 and episode[-1].apex != zones[0].apex
 
 
 def test_cli_rollout_safety_option(chain, tmp_path):

@@ -75,6 +75,9 @@ def test_profiles_are_checked_and_named():
     r = CliRunner().invoke(__import__("rcmact_cli.cli", fromlist=["app"]).app,
                            ["simulate", "demos", "--rig", "lab", "--out", "x"])
     assert r.exit_code == 2 and "--rig" in r.output
+    # what deployment knows of the retina: the phantom model's, not an episode's draw
+    assert not IDEAL.phantom_retina().curved and PAPER.phantom_retina().height(0.0, 0.0) == 0.0
+    assert PAPER.phantom_retina().height(3.0, 0.0) == pytest.approx(11.5 - np.sqrt(11.5 ** 2 - 9.0))
 
 
 def _touch_model(env: EyeSimEnv, rng: np.random.Generator) -> tuple[dict, dict]:

@@ -152,7 +152,9 @@ class SafetyFilter:
                  rcm: tuple[np.ndarray, np.ndarray], limits: ControllerLimits | None = None,
                  retina: Retina | None = None):
         self.config, self.g = config, geometry
-        self.retina = retina or Retina()  # the surface of the no-go zone: flat z = 0, or the curved bowl
+        # the surface of the no-go zone as the phantom model has it (RigProfile.phantom_retina):
+        # flat z = 0, or the curved bowl; the episode's own anatomy is not known to deployment
+        self.retina = retina or Retina()
         self.o = np.asarray(rcm[0], float).copy()
         self.R_rcm = np.asarray(rcm[1], float).copy()
         self.limits = limits or ControllerLimits()

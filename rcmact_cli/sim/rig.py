@@ -15,6 +15,7 @@ from typing import Any
 
 from rcmact_cli.core.config import doc
 from rcmact_cli.core.errors import ConfigError
+from rcmact_cli.sim.scene import Retina
 
 DRIFT_MODELS = ("walk", "creep")
 
@@ -98,6 +99,13 @@ class RigProfile:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    def phantom_retina(self) -> Retina:
+        """The retina as the phantom model has it, which is all a deployment knows: the bowl of
+        retina_radius_mm with its lowest point at C0's origin (the flat floor where the radius is 0).
+        Each episode's own place is drawn around it (retina_shift_sd_mm, retina_height_sd_mm), the
+        anatomical variation that only the images show."""
+        return Retina(self.retina_radius_mm)
 
 
 # The simulator's original values, kept so that files and results made with them stay reproducible.

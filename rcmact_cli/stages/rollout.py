@@ -175,7 +175,8 @@ def run_trial(cfg: RolloutConfig, run_info: dict[str, Any], trial: int) -> dict[
         guard = None
         if cfg.runtime.safety:
             guard = S.SafetyFilter(replace(cfg.safety_limits, control_hz=cfg.runtime.control_hz), env.g,
-                                   (env.rcm_robot, env.R_rcm_robot), env.config.limits, env.retina)
+                                   (env.rcm_robot, env.R_rcm_robot), env.config.limits,
+                                   env.rig.phantom_retina())
             # The zones live in the phantom's frame: fit the touches to the phantom model's own
             # fiducials (the run's C0 may be its first episode's frame, or none for plain ACT).
             zone_fit = calibrate_points(env.g.fiducials(), touches, min(3, len(touches)), Path(f"trial {trial}"))
