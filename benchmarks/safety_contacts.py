@@ -1,7 +1,7 @@
 """Retina contacts with and without the safety filter: the numbers in docs/safety.md.
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/safety_contacts.py scripted [--rig paper|ideal] [--trials 100] [--baseline-trials 30] [--out FILE.json]
-    MUJOCO_GL=egl .venv/bin/python benchmarks/safety_contacts.py rollout RUN [--trials 20] [--time-limit 10]
+    MUJOCO_GL=egl .venv/bin/python benchmarks/safety_contacts.py rollout RUN [--rig paper|ideal] [--trials 20] [--time-limit 10]
     .venv/bin/python benchmarks/safety_contacts.py margin [--draws 5000]
 
 `margin`: the episode-start fit's z error over the floor's work area (x +-4, y +-3 mm) for three
@@ -11,7 +11,8 @@ error the floor margin must cover.
 `scripted`: the expert's plan sent as a 15 Hz policy (tests/safety_helpers.py: scripted_trial,
 physics only), as it is (good) and made bad (targets pushed 1 mm toward the retina, or 0.5 mm
 noise on x, y, z), each without and with the filter (the good plan also with its zones mapped by
-the true transform, the zones' own error taken out); then under --drift with the filter's zones
+the true transform, and by the true transform on the episode's own retina instead of the phantom
+model's: the zones' errors taken out one by one); then under --drift with the filter's zones
 mapped by the episode-start fit, by the true transform (what online re-calibration would
 give at best), and by the start fit with a floor margin growing as 2 sigma of the drift.
 `rollout`: a trained run deployed by `rollout.run` (rendered, the real runtime), its targets made
@@ -60,6 +61,7 @@ def scripted(args) -> list[dict]:
     truth = lambda env, t: (env.R, env.d)  # noqa: E731
     conditions = [("good, off", None, None, False, False, m), ("good, on", None, on, False, False, m),
                   ("good, on (true transform)", None, on, False, True, m),
+                  ("good, on (true transform and retina)", None, on, False, "retina", m),
                   ("retina 1 mm, off", "retina", None, False, False, m),
                   ("retina 1 mm, on", "retina", on, False, False, n),
                   ("noise 0.5 mm, off", "noise", None, False, False, m),
@@ -76,7 +78,8 @@ def scripted(args) -> list[dict]:
         t = time.time()
         rows = []
         for s in range(trials):
-            r = scripted_trial(env, 100 + s, bad=bad, safety=safety, drift=drift, track=truth if oracle else None)
+            r = scripted_trial(env, 100 + s, bad=bad, safety=safety, drift=drift, track=truth if oracle else None,
+                               sensed_retina=oracle == "retina")
             rows.append({**r, "success": r["outcome"]["success"]})
         out.append(summary(name, rows, time.time() - t))
         print(json.dumps(out[-1]), flush=True)
@@ -99,7 +102,8 @@ def rollout(args) -> list[dict]:
             with tempfile.TemporaryDirectory() as tmp:
                 runtime = dataclasses.replace(RUNTIMES[args.runtime], safety=on)
                 res = R.run(R.RolloutConfig(run=args.run, out=Path(tmp), trials=args.trials, runtime=runtime,
-                                            time_limit_s=args.time_limit, image_size=args.image_size))
+                                            time_limit_s=args.time_limit, image_size=args.image_size,
+                                            rig=args.rig))
                 rows = []
                 for tr in res.trials:
                     if tr["crashed"]:
@@ -138,7 +142,6 @@ def main() -> None:
     a = sub.add_parser("scripted")
     a.add_argument("--trials", type=int, default=100, help="Trials of the bad policies through the filter.")
     a.add_argument("--baseline-trials", type=int, default=30, help="Trials of every other condition.")
-    a.add_argument("--rig", default="paper", help="The simulator's rig profile (paper, ideal).")
     b = sub.add_parser("rollout")
     b.add_argument("run", type=Path)
     b.add_argument("--trials", type=int, default=20)
@@ -149,6 +152,7 @@ def main() -> None:
     c.add_argument("--draws", type=int, default=5000)
     for p in (a, b):
         p.add_argument("--only", default=None, help="Run only the conditions whose name contains this.")
+        p.add_argument("--rig", default="paper", help="The simulator's rig profile (paper, ideal).")
     for p in (a, b, c):
         p.add_argument("--out", type=Path, default=None, help="Also write the rows as JSON here.")
     args = ap.parse_args()

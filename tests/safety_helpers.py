@@ -52,10 +52,13 @@ def make_policy_bad(monkeypatch, mode: str, seed: int = 0, **kw) -> None:
 def scripted_trial(env: EyeSimEnv, seed: int, bad: Optional[str] = None,
                    safety: Optional[SafetyConfig] = None, drift: bool = False, control_hz: float = 15.0,
                    track: Optional[Callable[[EyeSimEnv, float], Any]] = None,
-                   on_step: Optional[Callable[[EyeSimEnv, Any], None]] = None, **kw) -> dict[str, Any]:
+                   on_step: Optional[Callable[[EyeSimEnv, Any], None]] = None, sensed_retina: bool = False,
+                   **kw) -> dict[str, Any]:
     """One scripted trial; returns its outcome, retina contact steps, least true clearance (mm)
     and the filter's interventions (None without the filter). The filter maps its zones with the
     episode-start transform; `track(env, t)`, called at every target, may return a newer (R, d).
+    Its retina is the phantom model's, or with `sensed_retina` the episode's own (what sensing the
+    surface would give at best).
     With `on_step(env, observation)` the cameras run (the env must render) and every 60 Hz
     observation goes to it."""
     rng = np.random.default_rng([seed, 0])
@@ -67,7 +70,7 @@ def scripted_trial(env: EyeSimEnv, seed: int, bad: Optional[str] = None,
     guard = None
     if safety is not None:
         guard = SafetyFilter(safety, env.g, (env.rcm_robot, env.R_rcm_robot), env.config.limits,
-                             env.rig.phantom_retina())
+                             env.retina if sensed_retina else env.rig.phantom_retina())
         fit = calibrate_points(env.g.fiducials(), {i: p for i, (p, _) in fids.items()}, 3, Path(f"seed {seed}"))
         guard.reset((fit["R"], fit["d"]), env.qpos_robot(), 0.0)  # as the rollout stage fits its zones
     bad_rng = np.random.default_rng([seed, 1])
