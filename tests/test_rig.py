@@ -289,3 +289,34 @@ def test_a_drifting_trial_records_its_drift_in_the_truth(tmp_path):
     assert tr["drift_mm"] == pytest.approx(moved) and moved == pytest.approx(
         np.linalg.norm(env.drift_rate) * 599 / 60, rel=1e-6)
     assert json.loads(json.dumps(tr["rig"]))["name"] == "paper" and "latency_ms" in tr["timing"]
+
+
+def test_a_trial_stopped_at_its_first_step_is_recorded(tmp_path):
+    """A rollout the safety filter stops at once records one step and at most one frame a camera
+    (a one-element list of JPEG buffers must stay a list of buffers, not become a 2-D array)."""
+    from rcmact_cli.sim.recorder import Recorder
+
+    env = EyeSimEnv(EnvConfig(image_width=32, image_height=24))
+    rng = np.random.default_rng([1000, 9])
+    env.reset(rng)
+    rec = Recorder()
+    rec.start(env, env.touch_fiducials(rng))
+    for _ in range(3):
+        obs, info = env.step(env.qpos_robot())
+        if any(obs.new_frames.values()):
+            rec.add(obs, info, env.qpos_robot())
+            break
+    prov = F.Provenance(format=F.RAW_FORMAT, stage="test", config={}, inputs=[])
+    path = rec.write(tmp_path / "trial_000.h5", "trial_000", prov, env.outcome().to_dict())
+    with h5py.File(path) as f:
+        n = {c: len(f[F.camera_key(c, F.FRAMES)]) for c in env.g.cameras}
+        assert f[f"{F.PROPRIO}/{F.Q}"].shape == (1, F.Q_DIM)
+        assert 1 in n.values() and set(n.values()) <= {0, 1}
+        for c in env.g.cameras:
+            if n[c]:
+                assert f[F.camera_key(c, F.FRAMES)][0][:2].tolist() == [0xFF, 0xD8]  # a JPEG buffer
+    # ... and failure-classify reads it as a trial that never closed, in 0 s
+    from rcmact_cli.stages import failure_classify as FC
+
+    got = FC.classify_trial(FC.FailureConfig(rollouts=tmp_path), env.g, FC.read_trial(path))
+    assert got["label"] == "other" and got["evidence"]["duration_s"] == 0.0

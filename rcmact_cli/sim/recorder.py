@@ -104,8 +104,9 @@ class Recorder:
                                             dtype=h5py.vlen_dtype(np.uint8), track_times=False)
                     if frames:  # one write: element by element costs ~0.2 ms a frame
                         bufs = np.empty(len(frames), object)
-                        bufs[:] = [buf for _, buf in frames]
-                        ds[...] = bufs
+                        for i, (_, buf) in enumerate(frames):  # one by one, and write_direct:
+                            bufs[i] = buf  # buffers of one length (one frame) would read as a 2-D array
+                        ds.write_direct(bufs)
                     ds.attrs[F.A_ENCODING] = "jpeg"
                 else:
                     H, W = env.config.image_height, env.config.image_width

@@ -143,8 +143,8 @@ def read_trial(path: Path) -> dict[str, Any]:
         if key not in tr:
             raise InputError("missing dataset", path, f"/{F.TRUTH}/{key}")
     q = out["q"]
-    if q.ndim != 2 or q.shape[1] != F.Q_DIM or len(q) != len(out["t_ns"]) or len(q) < 2:
-        raise InputError(f"expected (N, {F.Q_DIM}) with N = len(t_ns) >= 2, got {q.shape}", path,
+    if q.ndim != 2 or q.shape[1] != F.Q_DIM or len(q) != len(out["t_ns"]) or len(q) < 1:
+        raise InputError(f"expected (N, {F.Q_DIM}) with N = len(t_ns) >= 1, got {q.shape}", path,
                          f"/{F.PROPRIO}/{F.Q}")
     return out
 
