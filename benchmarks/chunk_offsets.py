@@ -43,10 +43,12 @@ Printed, in mm (C0), median [p10, p90] over frames:
    model's error against them, and how far the chunk follows the state input's z (the state's z
    moved by +-0.1 mm, the frames kept, on every `--probe-every`-th query); for the queries before
    closing, split into tool at rest and moving, also the slope of the chunk's start height on the
-   pose's height across queries (frames and state both differ there).
+   pose's height across queries (frames and state both differ there), and the target each
+   preset's buffer holds when all its chunks are that query's chunk (`held_targets`: the tool
+   at rest, every query seeing the same scene): near 0, the tool stays.
 
-One CPU thread; about 4,900 queries and 2 x 1,200 probes with the defaults, 35 s on the grid's
-machine beside the running trainings.
+One CPU thread; about 4,900 queries and 2 x 1,200 probes with the defaults, about 1 min on the
+grid's machine beside the running trainings.
 """
 
 from __future__ import annotations
@@ -64,7 +66,7 @@ import torch
 from rcmact_cli.core import formats as F
 from rcmact_cli.core.errors import InputError
 from rcmact_cli.core.images import frames_encoding, read_frame
-from rcmact_cli.policy.buffer import chunk_index
+from rcmact_cli.policy.buffer import ActionBuffer, chunk_index
 from rcmact_cli.policy.runtime import RUNTIMES, Policy
 from rcmact_cli.sim.expert import ExpertConfig, dart_offsets
 from rcmact_cli.stages.sync import interpolate_state, previous_index
@@ -270,6 +272,27 @@ def report_demos(eps: list[dict], sync_report: Path | None) -> None:
 
 
 # --- 2. the policy ----------------------------------------------------------------------------
+def held_targets(chunks: np.ndarray, rate_hz: float) -> dict[str, np.ndarray]:
+    """Per runtime preset, the target (B, 3) its buffer sends over one query period when every chunk
+    in it is the same chunk (B, K, 3) relative to the pose (the tool at rest, each 5 Hz query seeing
+    the same scene): the mean of the buffer's action at the control ticks between the newest
+    chunk's becoming usable and the next one's. Zero means the tool stays where it is."""
+    out = {}
+    for name, rt in sorted(RUNTIMES.items()):
+        period = 1.0 / rt.query_hz
+        ticks = np.arange(0.0, period * (rt.n_chunks + 2), 1.0 / rt.control_hz)
+        delay = rt.inference_delay_ms / 1000.0
+        use = ticks[(ticks + 1e-9 >= delay) & (ticks < period + delay - 1e-9)]  # newest chunk is the one at 0
+        held = np.empty((len(chunks), 3))
+        for j, c in enumerate(chunks):
+            buf = ActionBuffer(rate_hz, rt.n_chunks, rt.weighting, rt.m, 0.01, delay)
+            for k in range(rt.n_chunks + 1, -1, -1):  # the same chunk queried at -k periods, oldest first
+                buf.add(c, -k * period)
+            held[j] = np.mean([buf.action(t) for t in use], axis=0)
+        out[name] = held
+    return out
+
+
 def executed_entry(policy: Policy) -> int:
     """The first chunk entry the runtime sends: at the first control tick after the inference delay."""
     rt = policy.runtime
@@ -319,6 +342,7 @@ def replay_offline(policy: Policy, path: Path, every: int, entry: int, probe_eve
     return {"phase": lab[rows], "h": h[rows], "speed": speed,
             "follow": z_follow(policy, q[rows], images, entry, probe_every),
             "b0": pred[:, 0, XYZ] - q[rows, XYZ], "b": pred[:, entry, XYZ] - q[rows, XYZ],
+            **{f"held_{k}": v for k, v in held_targets(pred[..., XYZ] - q[rows, None, XYZ], policy.rate_hz).items()},
             "data0": a[rows, XYZ] - q[rows, XYZ], "data": a[rows + entry, XYZ] - q[rows, XYZ]}
 
 
@@ -347,7 +371,8 @@ def replay_trial(policy: Policy, path: Path, every: int, entry: int, probe_every
     speed = np.linalg.norm(q[np.minimum(rows + 6, len(q) - 1), XYZ] - q[np.maximum(rows - 6, 0), XYZ],
                            axis=1) / (12 * CTRL_DT)  # the state's, over 0.2 s
     return {"phase": lab, "h": h[rows], "speed": speed, "follow": z_follow(policy, q_c0, images, entry, probe_every),
-            "b0": pred[:, 0, XYZ] - q_c0[:, XYZ], "b": pred[:, entry, XYZ] - q_c0[:, XYZ]}
+            "b0": pred[:, 0, XYZ] - q_c0[:, XYZ], "b": pred[:, entry, XYZ] - q_c0[:, XYZ],
+            **{f"held_{k}": v for k, v in held_targets(pred[..., XYZ] - q_c0[:, None, XYZ], policy.rate_hz).items()}}
 
 
 def across_slope(h: np.ndarray, b0_z: np.ndarray) -> float:
@@ -406,10 +431,12 @@ def report_rest(sources: list[tuple[str, list[dict]]], entry: int) -> None:
                 rows.append([name, PHASES[p], "at rest" if rest else "moving", str(n), cell(cat("h"), signed=False),
                              cell(b0[:, 2]), cell(b[:, 2]), cell(np.hypot(*b[:, :2].T), signed=False),
                              follow_cell(cat("follow")), f"{across_slope(cat('h'), cat('b0')[:, 2]):.2f}",
+                             *[cell(cat(f"held_{k}")[:, 2]) for k in sorted(RUNTIMES)],
                              cell(cat("data0")[:, 2]) if "data0" in reps[0] else "-"])
     table("Before closing, at rest (tip speed < 0.05 mm/s over 0.2 s; demonstrations: the target's) or moving",
           ["source", "phase", "tool", "queries", "h", "entry 0 z", f"entry {entry} z", f"entry {entry} xy",
-           f"follows state z (entry 0, {entry})", "entry 0 height on pose height", "data a(t)-q(t) z"], rows)
+           f"follows state z (entry 0, {entry})", "entry 0 height on pose height",
+           *[f"held target z, {k} buffer" for k in sorted(RUNTIMES)], "data a(t)-q(t) z"], rows)
 
 
 def main() -> None:
