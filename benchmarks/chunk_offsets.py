@@ -45,7 +45,10 @@ Printed, in mm (C0), median [p10, p90] over frames:
    closing, split into tool at rest and moving, also the slope of the chunk's start height on the
    pose's height across queries (frames and state both differ there), and the target each
    preset's buffer holds when all its chunks are that query's chunk (`held_targets`: the tool
-   at rest, every query seeing the same scene): near 0, the tool stays.
+   at rest, every query seeing the same scene): near 0, the tool stays. How faithful the trial
+   replay is: each group's first trial run again through its runtime at the control rate, its
+   targets against the recorded ones (the frames the policy had before the first recorded
+   exposures are not in the file, so the first second can differ).
 
 One CPU thread; about 4,900 queries and 2 x 1,200 probes with the defaults, about 1 min on the
 grid's machine beside the running trainings.
@@ -346,6 +349,37 @@ def replay_offline(policy: Policy, path: Path, every: int, entry: int, probe_eve
             "data0": a[rows, XYZ] - q[rows, XYZ], "data": a[rows + entry, XYZ] - q[rows, XYZ]}
 
 
+def frames_then(f: h5py.File, cameras: tuple[str, ...], t_ns: np.ndarray) -> dict[str, np.ndarray]:
+    """Each camera's frame (B, H, W, 3) that a policy had at times t_ns of a trial: the last one
+    exposed by then (the ideal rig has no camera latency; a stamp's 1.5 ms jitter can move one
+    frame across)."""
+    out = {}
+    for c in cameras:
+        ds = f[F.camera_key(c, F.FRAMES)]
+        enc = frames_encoding(ds)
+        idx = np.maximum(np.searchsorted(f[F.camera_key(c, F.T_NS)][()], t_ns, side="right") - 1, 0)
+        out[c] = np.stack([read_frame(ds, int(i), enc) for i in idx])
+    return out
+
+
+def replay_fidelity(checkpoint: Path, path: Path, runtime: str, seconds: float = 20.0) -> np.ndarray:
+    """The trial's runtime run again over its recorded states and frames at the control rate: the
+    largest |x, y, z| difference (mm, robot frame) from the target it recorded, per control tick."""
+    rt = RUNTIMES[runtime]
+    policy = Policy.load(checkpoint, rt)
+    every = round(1 / (CTRL_DT * rt.control_hz))
+    with F.open_h5(path, [F.RAW_FORMAT]) as f:
+        q, sent = f[f"{F.PROPRIO}/{F.Q}"][()], f[f"{F.COMMAND}/{F.Q}"][()]
+        tt = f[f"{F.TRUTH}/t_ns"][()]
+        cal = json.loads(F.attr_str(f[F.TRUTH].attrs["calibration"]))
+        ticks = np.arange(0, min(len(q) - 1, round(seconds / CTRL_DT)), every)
+        images = frames_then(f, policy.cameras, tt[ticks])
+    policy.reset((np.asarray(cal["R"]), np.asarray(cal["d"])))
+    # Record k + 1 holds the target sent after observation k (stages/rollout.py).
+    return np.array([np.abs(policy.act({"qpos": q[k], "images": {c: v[j] for c, v in images.items()}},
+                                       k * CTRL_DT)[XYZ] - sent[k + 1, XYZ]).max() for j, k in enumerate(ticks)])
+
+
 def replay_trial(policy: Policy, path: Path, every: int, entry: int, probe_every: int) -> dict[str, np.ndarray]:
     """Chunks from a trial's recorded 5 Hz queries (every `every`-th): state, frames then, its calibration."""
     rt = policy.runtime
@@ -357,14 +391,7 @@ def replay_trial(policy: Policy, path: Path, every: int, entry: int, probe_every
         rows = np.arange(0, len(q) - 1, steps * every)
         h = height_above_ring(f, tt)
         lab = phase_labels(h, q[:, 4])[rows]
-        images = {}
-        for c in policy.cameras:
-            ds = f[F.camera_key(c, F.FRAMES)]
-            enc = frames_encoding(ds)
-            # The frame the policy had at the query: the last one exposed by then (the ideal rig
-            # has no camera latency; a stamp's 1.5 ms jitter can move one frame across).
-            idx = np.maximum(np.searchsorted(f[F.camera_key(c, F.T_NS)][()], tt[rows], side="right") - 1, 0)
-            images[c] = np.stack([read_frame(ds, int(i), enc) for i in idx])
+        images = frames_then(f, policy.cameras, tt[rows])
     policy.reset((np.asarray(cal["R"]), np.asarray(cal["d"])))
     q_c0 = policy.to_c0(q[rows])
     pred = predict(policy, q_c0, images)
@@ -480,6 +507,12 @@ def main() -> None:
                   if t["file"]]
         reps = [replay_trial(policy, p, args.trial_every, entry, args.probe_every) for p, _ in trials]
         runtime = index[0]["runtime"]
+        if runtime in RUNTIMES:
+            err = replay_fidelity(args.run / "checkpoints" / args.checkpoint, trials[0][0], runtime)
+            late = err[round(RUNTIMES[runtime].control_hz):]  # the frames of the first second are not all recorded
+            print(f"{runtime} runtime run again over {trials[0][0]}'s first 20 s of recorded states and frames: "
+                  f"its targets equal the recorded ones to 1e-4 mm at {(err < 1e-4).mean():.0%} of "
+                  f"{len(err)} control ticks, max {err.max():.4f} mm, after the first second {late.max():.4f} mm")
         sources.append((f"{runtime} trials ({len(reps)})", reps))
         stalled = [r for r, (_, cause) in zip(reps, trials) if cause == "no_closure"]
         if stalled:
