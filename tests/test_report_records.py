@@ -112,7 +112,9 @@ def test_table2_table3_and_the_chunk_sweep(tmp_path):
     F.write_json(cal, {"format": R.CALIBRATION_FORMAT, "format_version": 1, "config": {"fiducials": 2},
                        "episodes": [{"episode_id": "e0", "offset_mm": 1.0, "offset_deg": 2.0, "fre_rms_mm": 0.1,
                                      "loo_mm": [0.2]}],
-                       "holdout": {"2": {"median": 0.25, "p95": 0.5, "median_mm": 0.2, "p95_mm": 0.4}}})
+                       "holdout": {"2": {"median": 0.25, "p95": 0.5, "median_mm": 0.2, "p95_mm": 0.4,
+                                         "episodes": 1, "frames": 600, "paper_median": 0.192, "paper_p95": 0.389},
+                                   "3": {"episodes": 0, "frames": 0, "paper_median": 0.105, "paper_p95": 0.207}}})
     off = offline_file(tmp_path / "o.json", [0.01, 0.03])
     dep = deployment_file(tmp_path / "d.json", 5, 6, 4, 20)
     recs = [rec("table2", "f2--s0", "f2", "2 fiducials", calibration=cal, offline=off, deployment=dep),
@@ -127,6 +129,10 @@ def test_table2_table3_and_the_chunk_sweep(tmp_path):
     assert t2["paper's"] == f"{76.3 * 0.207 / 82.4:.3f} / {154.9 * 0.207 / 82.4:.3f}"
     (t3,) = table(tables, "table3-paper")
     assert t3["buffer"] == "m = 0.6, N = 3" and t3["latency frames"] is None and t3["full task"].startswith("4/20")
+    (fig3,) = table(tables, "calibration-paper")  # the count without a held-out touch is left out
+    assert (fig3["hold-out with N fiducials"], fig3["residual median / p95 (fraction of baseline)"],
+            fig3["paper's"], fig3["start offset mm median / p95"], fig3["frames"]) == \
+        ("2", "0.250 / 0.500", "0.192 / 0.389", "1.000 / 1.000", 600)
     chunk = table(tables, "chunk-paper")
     assert [r["chunk"] for r in chunk] == [30, 90, 150]
     assert [r["MSE norm"] for r in chunk] == [0.0, 1.0, 1.0]  # means 0.01, 0.03, 0.03

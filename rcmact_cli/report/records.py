@@ -12,6 +12,7 @@ format). Per rig profile:
   chunk         Fig. 6: MSE, grasp deviation and latency against chunk, min-max normalised
   safety        the safety filter on and off: success, the trials that touched the retina, the
                 least tool-retina clearance, the filter's interventions
+  calibration   Fig. 3: each calibrated episode set's start offsets and hold-out residuals
   failures      the failure modes of each deployed row, with the RCM drift of the mis-reaches
 Counts read k/n [Wilson 95 % interval, in trials]. Offline means read mean [bootstrap 95 % over
 episodes] for one seed; pooled over seeds, the mean of the seeds' means [their min, max].
@@ -19,6 +20,7 @@ episodes] for one seed; pooled over seeds, the mean of the seeds' means [their m
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any, Iterable, Optional, Sequence
 
 import numpy as np
@@ -355,6 +357,34 @@ def safety(rig: str, recs: list[Record]) -> dict[str, Any]:
                   rows)
 
 
+def calibration(rig: str, recs: Sequence[Record]) -> Optional[dict[str, Any]]:
+    """Fig. 3 from the records' training data: per calibrated episode set, the episode-start
+    offsets (3a) and calibrate's hold-out residual with 1, 2 and 3 fiducials (3b, as a fraction of
+    the marker baseline beside the paper's, and in mm). Each set once, by its calibration file."""
+    seen: dict[str, dict[str, Any]] = {}
+    for r in recs:
+        cal = r.metrics.get("calibration")
+        path = next((i["path"] for i in r.inputs if str(i["path"]).endswith("calibration.json")), None)
+        if cal and path and path not in seen:
+            seen[path] = cal
+    rows = []
+    for path, cal in sorted(seen.items()):
+        spread = lambda m, d=3: f"{cal[m]['median']:.{d}f} / {cal[m]['p95']:.{d}f}"  # noqa: E731
+        for n, h in sorted((cal.get("holdout") or {}).items()):
+            if not h.get("episodes"):
+                continue  # no held-out touch for this count (the ideal rig's three)
+            rows.append([str(Path(path).parent.name), cal["fiducials"], cal["n_episodes"], spread("offset_mm"),
+                         spread("offset_deg", 2), spread("fre_rms_mm"), n, f"{h['median']:.3f} / {h['p95']:.3f}",
+                         f"{h['paper_median']:.3f} / {h['paper_p95']:.3f}", f"{h['median_mm']:.3f} / {h['p95_mm']:.3f}",
+                         h["frames"]])
+    if not rows:
+        return None
+    return _table("calibration", rig, "Fig. 3: the training episodes' start offsets (a) and hold-out residuals (b)",
+                  ["episode set", "fiducials fitted", "episodes", "start offset mm median / p95",
+                   "start offset deg median / p95", "FRE mm median / p95", "hold-out with N fiducials",
+                   "residual median / p95 (fraction of baseline)", "paper's", "residual mm", "frames"], rows)
+
+
 BUILDERS = {"table1": table1, "table2": table2, "table3": table3, "chunk": chunk_table, "safety": safety}
 
 
@@ -369,7 +399,7 @@ def record_tables(records: Sequence[Record]) -> list[dict[str, Any]]:
             else:  # an experiment of another grid: Table I's layout, without the paper's values
                 out = table1(rig, by_exp[(exp,)], exp)
             tables += out if isinstance(out, list) else [out]
-        for extra in (comparisons(rig, recs), failures(rig, recs)):
+        for extra in (comparisons(rig, recs), calibration(rig, recs), failures(rig, recs)):
             if extra:
                 tables.append(extra)
     return tables
