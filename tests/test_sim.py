@@ -396,6 +396,16 @@ def test_dart_offsets_are_smooth_noise_gated_off_around_the_grasp():
     assert 0.15 < free.std() < 0.45 and np.abs(np.diff(free, axis=0)).max() < 0.4  # ~0.3 mm, continuous
     assert np.abs(off[5000:]).max() > 0  # back on once the gripper is open again
     assert np.array_equal(off, dart_offsets(traj, dt, cfg, np.random.default_rng(0)))  # seeded
+    # x, y only: the same x, y pushes, the height left on the expert's path
+    xy = dart_offsets(traj, dt, ExpertConfig(dart_noise_mm=0.3, dart_tau_s=0.5, dart_axes="xy"),
+                      np.random.default_rng(0))
+    assert np.array_equal(xy[:, :2], off[:, :2]) and not xy[:, 2].any() and off[:, 2].any()
+    from rcmact_cli.core.errors import ConfigError
+    from rcmact_cli.stages.simulate import DemosConfig
+
+    for make in (lambda: ExpertConfig(dart_axes="z"), lambda: DemosConfig(dart_axes="xz")):
+        with pytest.raises(ConfigError, match="dart-axes"):
+            make()
 
 
 def test_dart_demo_succeeds_and_records_the_intended_target(env):

@@ -95,12 +95,13 @@ def test_paper_grid_plans_every_cell(tmp_path):
             if not r.get("pending")}
     assert counts["train"] == len(used) * len(config["seeds"]) * config["folds"]
     assert counts["select"] == len(used) * len(config["seeds"])
-    calibrated = {(e["sync"], e["fiducials"]) for e in (config["episodes"][config["trainings"][t]["episodes"]]
-                                                     for t in used) if e.get("fiducials")}
+    sets = [config["episodes"][config["trainings"][t]["episodes"]] for t in used]
+    calibrated = {(e.get("demos"), e["sync"], e["fiducials"]) for e in sets if e.get("fiducials")}
     assert counts["calibrate"] == len(calibrated)
+    assert counts["simulate_demos"] == len({e.get("demos") for e in sets}) == 2  # the grid's, and DART x, y
     rows = config["experiments"]["table1"]["rows"]
     assert not any(r.get("pending") for r in rows.values())  # every Table I row runs
-    assert len(expected_cells(config)) == 231  # docs/reproduce.md
+    assert len(expected_cells(config)) == 267  # docs/reproduce.md
     assert config["trainings"][rows["relative-frame"]["training"]]["config"] == "train/relative-frame.toml"
     assert rows["encoder"]["training"] == rows["rcm-act"]["training"]  # the same runs, z sampled
 
@@ -126,6 +127,10 @@ def test_the_grids_config_files_load_through_their_stages(tmp_path):
               for n in config["experiments"]["drift"]["rows"]["rcm-act"]["runtimes"]}
     assert [(c.drift_on, c.runtime.recalibrate) for c in drifts.values()] == [
         (False, "off"), (True, "off"), (True, "online")]  # on either rig: the file decides
+    from rcmact_cli.stages.simulate import DemosConfig
+
+    demos = {n: load_overrides(DemosConfig(), files / d["config"]) for n, d in config["demo_sets"].items()}
+    assert demos["dart-xy"].dart_axes == "xy" and demos["dart-xy"].dart_noise_mm == DemosConfig().dart_noise_mm
     replay = load_overrides(evaluate.EvaluateConfig(run=tmp_path, episodes=tmp_path),
                             files / config["replays"]["encoder"]["config"], skip=("run", "episodes", "rollouts", "out"))
     assert replay == evaluate.EvaluateConfig(run=tmp_path, episodes=tmp_path, latent="sample")
@@ -150,6 +155,11 @@ def test_a_grid_naming_a_missing_training_is_refused(tmp_path):
     res = snakemake(tmp_path, str(tmp_path / "bad.yaml"), "--cores", "1", "--dry-run")
     assert res.returncode != 0
     assert "experiments.table1.rows.act.training: no training 'act-typo'" in res.stdout + res.stderr
+    config["experiments"]["table1"]["rows"]["act"]["training"] = "act"
+    next(iter(config["episodes"].values()))["demos"] = "dart-typo"
+    (tmp_path / "bad.yaml").write_text(yaml.safe_dump(config))
+    res = snakemake(tmp_path, str(tmp_path / "bad.yaml"), "--cores", "1", "--dry-run")
+    assert res.returncode != 0 and "demos: no demo set 'dart-typo' in demo_sets" in res.stdout + res.stderr
 
 
 @pytest.mark.slow

@@ -16,7 +16,10 @@ from typing import Any, Sequence
 import numpy as np
 
 from rcmact_cli.core.config import doc
+from rcmact_cli.core.errors import ConfigError
 from rcmact_cli.sim.controller import roll_for_closing_axis
+
+DART_AXES = ("xyz", "xy")  # the axes a DART offset may push
 
 
 @dataclass(frozen=True)
@@ -40,6 +43,12 @@ class ExpertConfig:
                                     "the expert correcting from off-plan states; faded out before the "
                                     "closure and off while the gripper is closed. 0 = off.")
     dart_tau_s: float = doc(0.5, "Correlation time of the DART offset (s; an Ornstein-Uhlenbeck process).")
+    dart_axes: str = doc("xyz", "Axes the DART offset pushes: 'xyz', or 'xy' (the same x, y offsets, the height "
+                                "left on the expert's path; docs/results.md, the paper runtime's stall).")
+
+    def __post_init__(self) -> None:
+        if self.dart_axes not in DART_AXES:
+            raise ConfigError("dart_axes", self.dart_axes, f"use one of {', '.join(DART_AXES)}")
 
 
 def min_jerk_path(points: Sequence[np.ndarray], durations: Sequence[float], dt: float) -> np.ndarray:
@@ -178,7 +187,8 @@ def dart_offsets(traj: np.ndarray, dt: float, cfg: ExpertConfig, rng: np.random.
     closing = np.flatnonzero(np.diff((traj[:, 4] > 0).astype(int)) == 1) + 1  # rows where closing starts
     for c in closing:
         gate = np.minimum(gate, np.where(t < t[c], dart_fade(t[c], t), 1.0))
-    return eps * gate[:, None]
+    axes = np.array([axis in cfg.dart_axes for axis in "xyz"], float)  # the draws stay those of xyz
+    return eps * gate[:, None] * axes
 
 
 def run_expert_episode(env, seed, cfg: ExpertConfig | None = None, recorder=None,

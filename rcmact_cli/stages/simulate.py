@@ -19,6 +19,7 @@ from rcmact_cli.core.folders import FolderOutput
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default, to_jsonable
 from rcmact_cli.core.errors import ConfigError
 from rcmact_cli.sim.rig import rig_profile
+from rcmact_cli.sim.expert import DART_AXES
 
 STAGE = "simulate demos"
 
@@ -49,6 +50,8 @@ class DemosConfig:
     dart_noise_mm: float = doc(0.3, "DART noise: std of a smooth offset added to the executed tip position "
                                     "but not to the recorded action (mm; faded out at the grasp); 0 = off. "
                                     "0.3 is the recipe's (docs/results.md).")
+    dart_axes: str = doc("xyz", "Axes the DART offset pushes: 'xyz', or 'xy' (the same x, y offsets, the "
+                                "height left on the expert's path).")
     force: bool = doc(False, "Replace an existing --out that is not a complete output of this command.")
 
     def __post_init__(self) -> None:
@@ -69,6 +72,8 @@ class DemosConfig:
             raise ConfigError("camera_hz", self.camera_hz, "must be positive")
         if not 0 <= self.dart_noise_mm <= 1.0:
             raise ConfigError("dart_noise_mm", self.dart_noise_mm, "must be in 0..1 mm")
+        if self.dart_axes not in DART_AXES:
+            raise ConfigError("dart_axes", self.dart_axes, f"use one of {', '.join(DART_AXES)}")
         for name in ("rcm_translation_mm", "rcm_rotation_deg"):
             if getattr(self, name) is not None and getattr(self, name) < 0:
                 raise ConfigError(name, getattr(self, name), "must be >= 0")
@@ -109,7 +114,7 @@ def simulate_episode(cfg: DemosConfig, index: int, env=None, dest: Optional[Path
 
     env = env or EyeSimEnv(env_config(cfg))
     rec = Recorder(cfg.encoding, cfg.jpeg_quality)
-    res = run_expert_episode(env, [cfg.seed, index], ExpertConfig(dart_noise_mm=cfg.dart_noise_mm),
+    res = run_expert_episode(env, [cfg.seed, index], ExpertConfig(dart_noise_mm=cfg.dart_noise_mm, dart_axes=cfg.dart_axes),
                              recorder=rec, drift=cfg.drift)
     out = res["outcome"]
     path = (dest or cfg.out) / f"ep_{index:03d}.h5"
