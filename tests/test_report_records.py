@@ -217,3 +217,28 @@ def test_rows_that_each_have_their_own_runtime_pair_with_each_other(tmp_path):
     got = {(c["row A"], c["row B"]): c["intervals"] for c in table(RR.record_tables(recs), "comparisons-paper")}
     assert got == {("m0.6-n3", "m0.8-n3"): "overlap: not separable at this sample size",
                    ("m0.6-n3", "m0.8-n5"): "separate", ("m0.8-n3", "m0.8-n5"): "separate"}
+
+
+def test_the_paper_s_orderings_are_reproduced_reversed_not_separable_or_not_run(tmp_path):
+    recs = [make_record(tmp_path, "rcm-act--s0--paper", success=15),
+            make_record(tmp_path, "act--s0--paper", row="ACT", row_id="act", success=0),
+            make_record(tmp_path, "m0.8-n3", row="m = 0.8, N = 3", row_id="m0.8-n3", experiment="table3", success=2),
+            make_record(tmp_path, "m0.6-n3", row="m = 0.6, N = 3", row_id="m0.6-n3", experiment="table3",
+                        runtime="m0.6-n3", success=19),
+            make_record(tmp_path, "m0.8-n5", row="m = 0.8, N = 5", row_id="m0.8-n5", experiment="table3",
+                        runtime="m0.8-n5", success=4)]
+    rows = {(r["the paper's claim"], r["runtime"]): r for r in table(RR.record_tables(recs), "orderings-paper")}
+    act = rows[("RCM-ACT completes more than ACT", "paper")]
+    assert (act["better row"].split()[0], act["other row"].split()[0], act["ours"]) == ("15/20", "0/20", "reproduced")
+    assert act["paper's (its 20 trials)"] == "11/20 vs 0/20: separate"
+    assert rows[("(0.8, 3) completes more than (0.6, 3)", "each row's own")]["ours"] == "reversed"
+    n5 = rows[("(0.8, 3) completes more than (0.8, 5)", "each row's own")]
+    assert n5["ours"] == "not separable at this sample size; ours points the other way"
+    assert n5["paper's (its 20 trials)"] == "11/20 vs 9/20: not separable at this sample size"
+    assert rows[("RCM-ACT completes more than w/o Resample", None)]["ours"] == "not run"
+    dev = rows[("RCM-ACT's grasp deviation below ACT's", "offline")]  # equal means: no direction
+    assert dev["ours"] == "not separable at this sample size" and dev["better row"].startswith("0.0")
+    assert rows[("3 fiducials complete more than 2", None)]["ours"] == "not run"
+    # no record of an experiment the paper orders: no table
+    other = [make_record(tmp_path, "d", experiment="drift")]
+    assert not [t for t in RR.record_tables(other) if t["name"].startswith("orderings")]

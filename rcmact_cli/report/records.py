@@ -13,6 +13,8 @@ format). Per rig profile:
   safety        the safety filter on and off: success, the trials that touched the retina, the
                 least tool-retina clearance, the filter's interventions
   calibration   Fig. 3: each calibrated episode set's start offsets and hold-out residuals
+  orderings     each ordering the paper claims (ORDERINGS): reproduced, reversed, not separable
+                at our sample size, or not run, with the paper's own counts beside it
   failures      the failure modes of each deployed row, with the RCM drift of the mis-reaches
 Counts read k/n [Wilson 95 % interval, in trials]. Offline means read mean [bootstrap 95 % over
 episodes] for one seed; pooled over seeds, the mean of the seeds' means [their min, max].
@@ -60,6 +62,32 @@ PAPER_BASELINE_PX = 82.4 / 0.207  # Sec. IV-B: the 95th percentile 82.4 px is 20
 OFFLINE = ("mse", "grasp_deviation_mm", "grasp_deviation_xy_mm", "grasp_deviation_z_mm",
            "grasping_latency_frames")
 DIGITS = {"mse": 5, "grasping_latency_frames": 1}
+
+
+# The orderings the paper states (Sec. IV), as (source, claim, experiment, better row, worse row,
+# measure): a deployment count (higher is better) or an offline metric (lower is better).
+ORDERINGS: tuple[tuple[str, str, str, str, str, str], ...] = (
+    ("Table I", "RCM-ACT completes more than ACT", "table1", "rcm-act", "act", "success"),
+    ("Table I", "RCM-ACT completes more than w/o Resample", "table1", "rcm-act", "wo-resample", "success"),
+    ("Table I", "w/o Resample grasps more than ACT", "table1", "wo-resample", "act", "grasp"),
+    ("Table I", "w/o Resample reaches more than ACT", "table1", "wo-resample", "act", "reach"),
+    ("Table I", "RCM-ACT's grasp deviation below ACT's", "table1", "rcm-act", "act", "grasp_deviation_mm"),
+    ("Table I", "RCM-ACT's grasp deviation below w/o Resample's", "table1", "rcm-act", "wo-resample",
+     "grasp_deviation_mm"),
+    ("Table I", "RCM-ACT's MSE below ACT's", "table1", "rcm-act", "act", "mse"),
+    ("Table II", "2 fiducials complete more than 1", "table2", "f2", "f1", "success"),
+    ("Table II", "3 fiducials complete more than 2", "table2", "f3", "f2", "success"),
+    ("Table II", "2 fiducials' grasp deviation below 1's", "table2", "f2", "f1", "grasp_deviation_mm"),
+    ("Table II", "3 fiducials' grasp deviation below 2's", "table2", "f3", "f2", "grasp_deviation_mm"),
+    ("Table III", "(0.8, 3) completes more than (0.6, 3)", "table3", "m0.8-n3", "m0.6-n3", "success"),
+    ("Table III", "(0.8, 3) completes more than (0.9, 3)", "table3", "m0.8-n3", "m0.9-n3", "success"),
+    ("Table III", "(0.8, 3) completes more than (0.8, 5)", "table3", "m0.8-n3", "m0.8-n5", "success"),
+    ("Table III", "m = 0.9's latency below m = 0.8's", "table3", "m0.9-n3", "m0.8-n3", "grasping_latency_frames"),
+    ("Table III", "m = 0.8's latency below m = 0.6's", "table3", "m0.8-n3", "m0.6-n3", "grasping_latency_frames"),
+    ("Fig. 6", "chunk 90's MSE below chunk 120's", "chunk", "c90", "c120", "mse"),
+    ("Fig. 6", "chunk 90's MSE below chunk 150's", "chunk", "c90", "c150", "mse"),
+    ("Fig. 6", "chunk 30's grasp deviation below chunk 90's", "chunk", "c30", "c90", "grasp_deviation_mm"),
+)
 
 
 # --- cells ---------------------------------------------------------------------------------
@@ -385,6 +413,76 @@ def calibration(rig: str, recs: Sequence[Record]) -> Optional[dict[str, Any]]:
                    "residual median / p95 (fraction of baseline)", "paper's", "residual mm", "frames"], rows)
 
 
+def _offline_interval(members: Sequence[Record], name: str) -> Optional[tuple[float, float, float]]:
+    """(mean, lo, hi) of an offline metric: one seed's bootstrap interval; over seeds, the mean of
+    the seeds' means and the envelope of their intervals."""
+    ms = [m[name] for m in offline_by_seed(members) if (m.get(name) or {}).get("mean") is not None]
+    if not ms:
+        return None
+    return (float(np.mean([m["mean"] for m in ms])), min(m["ci95"][0] for m in ms), max(m["ci95"][1] for m in ms))
+
+
+def _verdict(better: Sequence[float], worse: Sequence[float], higher: bool) -> str:
+    """better/worse: (point, lo, hi). Reproduced or reversed when the intervals separate."""
+    if not intervals_separate(better[1:], worse[1:]):
+        same_way = better[0] == worse[0] or (better[0] > worse[0]) == higher
+        return "not separable at this sample size" + ("" if same_way else "; ours points the other way")
+    return "reproduced" if (better[1] > worse[2]) == higher else "reversed"
+
+
+def _count_point(c: dict[str, Any]) -> tuple[float, float, float]:
+    return (c["k"] / c["n"], c["ci95"][0], c["ci95"][1])
+
+
+def orderings(rig: str, recs: list[Record]) -> Optional[dict[str, Any]]:
+    """Each ordering of ORDERINGS with our measure of both rows: deployment counts pooled per
+    shared runtime (or each row's own, when the runtime is the row: Table III), offline metrics
+    with their intervals. The paper's own counts come with their verdict at its 20 trials."""
+    by_exp = group(recs, lambda r: r.experiment)
+    if not any((exp,) in by_exp for _, _, exp, _, _, _ in ORDERINGS):
+        return None
+    rows = []
+    for source, claim, exp, hi_id, lo_id, measure in ORDERINGS:
+        members = by_exp.get((exp,), [])
+        a = [r for r in members if _row_id(r) == hi_id]
+        b = [r for r in members if _row_id(r) == lo_id]
+        ref_a, ref_b = PAPER.get(exp, {}).get(hi_id, {}), PAPER.get(exp, {}).get(lo_id, {})
+        if measure in COUNTS:
+            pa, pb = ref_a.get(measure), ref_b.get(measure)
+            paper = None
+            if pa is not None and pb is not None:
+                wa, wb = success_count(pa, PAPER_TRIALS), success_count(pb, PAPER_TRIALS)
+                sep = intervals_separate(wa["ci95"], wb["ci95"])
+                paper = f"{pa}/{PAPER_TRIALS} vs {pb}/{PAPER_TRIALS}: " + \
+                    ("separate" if sep else "not separable at this sample size")
+            da = group([r for r in a if "deployment" in r.metrics], _deployed_as)
+            db = group([r for r in b if "deployment" in r.metrics], _deployed_as)
+            shared = [k for k in da if k in db]
+            pairs = ([(k[0], da[k], db[k]) for k in shared] if shared else
+                     [("each row's own", sum(da.values(), []), sum(db.values(), []))] if da and db else [])
+            if not pairs:
+                rows.append([source, claim, measure, None, None, None, "not run", paper])
+            for runtime, ra, rb in pairs:
+                ca, cb = pooled(ra)[measure], pooled(rb)[measure]
+                rows.append([source, claim, measure, runtime, count(ca), count(cb),
+                             _verdict(_count_point(ca), _count_point(cb), True), paper])
+        else:
+            va, vb = _offline_interval(a, measure), _offline_interval(b, measure)
+            pa, pb = ref_a.get(measure), ref_b.get(measure)
+            paper = (f"{paper_value(pa, measure)} vs {paper_value(pb, measure)}: no interval given"
+                     if pa is not None and pb is not None else None)
+            d = DIGITS.get(measure, 3)
+            fmt = (lambda v: f"{v[0]:.{d}f} [{v[1]:.{d}f}, {v[2]:.{d}f}]")
+            if va and vb:
+                rows.append([source, claim, measure, "offline", fmt(va), fmt(vb), _verdict(va, vb, False), paper])
+            else:
+                rows.append([source, claim, measure, "offline", None, None, "not run", paper])
+    return _table("orderings", rig, "The paper's orderings: does the better row's 95 % interval lie "
+                  "wholly on the better side of the other's?",
+                  ["source", "the paper's claim", "measure", "runtime", "better row", "other row",
+                   "ours", "paper's (its 20 trials)"], rows)
+
+
 BUILDERS = {"table1": table1, "table2": table2, "table3": table3, "chunk": chunk_table, "safety": safety}
 
 
@@ -399,7 +497,8 @@ def record_tables(records: Sequence[Record]) -> list[dict[str, Any]]:
             else:  # an experiment of another grid: Table I's layout, without the paper's values
                 out = table1(rig, by_exp[(exp,)], exp)
             tables += out if isinstance(out, list) else [out]
-        for extra in (comparisons(rig, recs), calibration(rig, recs), failures(rig, recs)):
+        for extra in (comparisons(rig, recs), orderings(rig, recs), calibration(rig, recs),
+                      failures(rig, recs)):
             if extra:
                 tables.append(extra)
     return tables
