@@ -22,6 +22,11 @@ from rcmact_cli.sim.controller import roll_for_closing_axis
 DART_AXES = ("xyz", "xy")  # the axes a DART offset may push
 
 
+def check_dart_axes(axes: str) -> None:
+    if axes not in DART_AXES:
+        raise ConfigError("dart_axes", axes, f"use one of {', '.join(DART_AXES)}")
+
+
 @dataclass(frozen=True)
 class ExpertConfig:
     """How the scripted expert moves."""
@@ -47,8 +52,7 @@ class ExpertConfig:
                                 "left on the expert's path; docs/results.md, the paper runtime's stall).")
 
     def __post_init__(self) -> None:
-        if self.dart_axes not in DART_AXES:
-            raise ConfigError("dart_axes", self.dart_axes, f"use one of {', '.join(DART_AXES)}")
+        check_dart_axes(self.dart_axes)
 
 
 def min_jerk_path(points: Sequence[np.ndarray], durations: Sequence[float], dt: float) -> np.ndarray:

@@ -19,7 +19,7 @@ from rcmact_cli.core.folders import FolderOutput
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default, to_jsonable
 from rcmact_cli.core.errors import ConfigError
 from rcmact_cli.sim.rig import rig_profile
-from rcmact_cli.sim.expert import DART_AXES
+from rcmact_cli.sim.expert import check_dart_axes
 
 STAGE = "simulate demos"
 
@@ -72,8 +72,7 @@ class DemosConfig:
             raise ConfigError("camera_hz", self.camera_hz, "must be positive")
         if not 0 <= self.dart_noise_mm <= 1.0:
             raise ConfigError("dart_noise_mm", self.dart_noise_mm, "must be in 0..1 mm")
-        if self.dart_axes not in DART_AXES:
-            raise ConfigError("dart_axes", self.dart_axes, f"use one of {', '.join(DART_AXES)}")
+        check_dart_axes(self.dart_axes)
         for name in ("rcm_translation_mm", "rcm_rotation_deg"):
             if getattr(self, name) is not None and getattr(self, name) < 0:
                 raise ConfigError(name, getattr(self, name), "must be >= 0")
