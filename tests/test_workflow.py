@@ -98,10 +98,10 @@ def test_paper_grid_plans_every_cell(tmp_path):
     sets = [config["episodes"][config["trainings"][t]["episodes"]] for t in used]
     calibrated = {(e.get("demos"), e["sync"], e["fiducials"]) for e in sets if e.get("fiducials")}
     assert counts["calibrate"] == len(calibrated)
-    assert counts["simulate_demos"] == len({e.get("demos") for e in sets}) == 2  # the grid's, and DART x, y
+    assert counts["simulate_demos"] == len({e.get("demos") for e in sets}) == 3  # the grid's, DART x, y, descent lead
     rows = config["experiments"]["table1"]["rows"]
     assert not any(r.get("pending") for r in rows.values())  # every Table I row runs
-    assert len(expected_cells(config)) == 267  # docs/reproduce.md
+    assert len(expected_cells(config)) == 303  # docs/reproduce.md
     assert config["trainings"][rows["relative-frame"]["training"]]["config"] == "train/relative-frame.toml"
     assert rows["encoder"]["training"] == rows["rcm-act"]["training"]  # the same runs, z sampled
 
@@ -131,6 +131,7 @@ def test_the_grids_config_files_load_through_their_stages(tmp_path):
 
     demos = {n: load_overrides(DemosConfig(), files / d["config"]) for n, d in config["demo_sets"].items()}
     assert demos["dart-xy"].dart_axes == "xy" and demos["dart-xy"].dart_noise_mm == DemosConfig().dart_noise_mm
+    assert demos["descent-lead"].descent_lead_s == 1.0 and demos["descent-lead"].dart_axes == "xyz"
     replay = load_overrides(evaluate.EvaluateConfig(run=tmp_path, episodes=tmp_path),
                             files / config["replays"]["encoder"]["config"], skip=("run", "episodes", "rollouts", "out"))
     assert replay == evaluate.EvaluateConfig(run=tmp_path, episodes=tmp_path, latent="sample")

@@ -50,9 +50,22 @@ class ExpertConfig:
     dart_tau_s: float = doc(0.5, "Correlation time of the DART offset (s; an Ornstein-Uhlenbeck process).")
     dart_axes: str = doc("xyz", "Axes the DART offset pushes: 'xyz', or 'xy' (the same x, y offsets, the height "
                                 "left on the expert's path; docs/results.md, the paper runtime's stall).")
+    descent_lead_s: float = doc(0.0, "How long before the approach ends the descent to the grasp begins (s at "
+                                     "nominal speed): the two movements overlap (Flash & Hogan's superposed "
+                                     "submovements), so the tip never rests at the hover. 0 = a vertical "
+                                     "descent from rest at the hover.")
 
     def __post_init__(self) -> None:
         check_dart_axes(self.dart_axes)
+        check_descent_lead(self.descent_lead_s)
+
+
+DESCENT_LEAD_MAX_S = 3.0  # the approach's nominal duration: the descent cannot begin before it
+
+
+def check_descent_lead(lead_s: float) -> None:
+    if not 0.0 <= lead_s <= DESCENT_LEAD_MAX_S:
+        raise ConfigError("descent_lead_s", lead_s, f"must be in 0..{DESCENT_LEAD_MAX_S:g} s")
 
 
 def min_jerk_path(points: Sequence[np.ndarray], durations: Sequence[float], dt: float) -> np.ndarray:
@@ -65,6 +78,22 @@ def min_jerk_path(points: Sequence[np.ndarray], durations: Sequence[float], dt: 
         s = 10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5  # (n,)
         out.append(a + (b - a) * s[:, None])
     return np.concatenate(out) if out else np.zeros((0, len(points[0])))
+
+
+def submovement_path(points: Sequence[np.ndarray], durations: Sequence[float], starts: Sequence[float],
+                     dt: float) -> np.ndarray:
+    """Samples every dt (from dt on) of minimum-jerk submovements from points[k] to points[k+1]
+    that begin at starts[k] and last durations[k], superposed (Flash & Hogan 1985): each adds
+    its displacement, so where they overlap the tip moves along both at once. With each start
+    where the previous one ends this is min_jerk_path up to rounding."""
+    p = np.asarray(points, float)
+    end = max(s + T for s, T in zip(starts, durations))
+    t = np.arange(1, int(round(end / dt)) + 1) * dt
+    out = np.repeat(p[:1], len(t), axis=0)
+    for k, (s0, T) in enumerate(zip(starts, durations)):
+        tau = np.clip((t - s0) / T, 0.0, 1.0)
+        out += (p[k + 1] - p[k]) * (10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5)[:, None]
+    return out
 
 
 def wrap_angle(x: float) -> float:
@@ -158,7 +187,15 @@ def plan_task(env, rng: np.random.Generator, cfg: ExpertConfig) -> tuple[np.ndar
            q(overshoot(G, T), zh, th, 1), q(T, zh, th, 1), q(T, zr, th, 1), q(T, zr, th, 1),
            q(T, zr, th, 0), q(T, zr, th, 0), q(T, zh, th, 0), q(start[:2], start[2], th, 0)]
     base = [3.0, 0.6, 2.5, 0.3, 0.8, 0.3, 2.0, 3.5, 0.6, 2.0, 0.3, 0.6, 0.5, 1.5, 2.0]
-    traj = min_jerk_path(wps, [b / speed for b in base], dt)  # (n, 5)
+    durations = [b / speed for b in base]
+    if cfg.descent_lead_s > 0:
+        # The descent (segment 2) begins descent_lead_s before the approach (segment 0) ends,
+        # over the overshoot's correction; every later segment keeps its place after it.
+        starts = np.concatenate([[0.0], np.cumsum(durations)[:-1]])
+        starts[2:] -= durations[1] + cfg.descent_lead_s / speed
+        traj = submovement_path(wps, durations, starts, dt)
+    else:
+        traj = min_jerk_path(wps, durations, dt)  # (n, 5)
     # Hand tremor, seen through the motion scaling: a few 7-12 Hz sinusoids per axis.
     t = np.arange(len(traj)) * dt
     amp = cfg.hand_tremor_mm * env.motion_scale / np.sqrt(3)

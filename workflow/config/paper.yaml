@@ -31,6 +31,7 @@ rollout_args: []
 
 demo_sets:                   # the same demonstrations recorded another way (`demos` options), named
   dart-xy: {config: demos/dart-xy.toml}    # DART on x, y only: the height left on the expert's path
+  descent-lead: {config: demos/descent-lead.toml}   # the descent begun before the approach ends
 
 episodes:                    # named episode sets: how they were synced, how many fiducials realign them
   synced: {sync: resample}                    # ACT: synced, not calibrated (robot frame)
@@ -39,6 +40,7 @@ episodes:                    # named episode sets: how they were synced, how man
   calibrated-f1: {sync: resample, fiducials: 1}
   calibrated-f2: {sync: resample, fiducials: 2}
   calibrated-dart-xy: {demos: dart-xy, sync: resample, fiducials: 3}
+  calibrated-descent-lead: {demos: descent-lead, sync: resample, fiducials: 3}
 
 trainings:                   # name -> episode set, and options (`args`) or a TOML file (`config`)
   act: {episodes: synced}
@@ -53,6 +55,7 @@ trainings:                   # name -> episode set, and options (`args`) or a TO
   rcm-act-chunk120: {episodes: calibrated, args: [--chunk, "120"]}
   rcm-act-chunk150: {episodes: calibrated, args: [--chunk, "150"]}
   rcm-act-dart-xy: {episodes: calibrated-dart-xy}
+  rcm-act-descent-lead: {episodes: calibrated-descent-lead}
 
 replays:                     # offline replay settings of `rcmact evaluate` (the buffer as deployed)
   paper: []                  # m = 0.8, N = 3, exponential weights, 5 Hz queries
@@ -125,3 +128,7 @@ experiments:
     rows:                    # leaves the height alone, next to the recipe's, under both runtimes
       rcm-act: {label: "RCM-ACT (DART x, y, z)", training: rcm-act, runtimes: [paper, rcmact]}
       dart-xy: {label: "RCM-ACT, DART x, y only", training: rcm-act-dart-xy, runtimes: [paper, rcmact]}
+  stall:                     # the paper runtime's stall at the hover: RCM-ACT on demonstrations whose
+    rows:                    # tip never rests there, next to the recipe's, under both runtimes
+      rcm-act: {label: "RCM-ACT (descent from rest at the hover)", training: rcm-act, runtimes: [paper, rcmact]}
+      descent-lead: {label: "RCM-ACT, descent begun 1 s before the approach ends", training: rcm-act-descent-lead, runtimes: [paper, rcmact]}
