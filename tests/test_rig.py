@@ -97,19 +97,18 @@ def _touch_model(env: EyeSimEnv, rng: np.random.Generator) -> tuple[dict, dict]:
 
 def test_holdout_residual_per_fiducial_count_matches_table_ii():
     """The hold-out residual as a fraction of the marker baseline over 1000 episodes, against
-    Table II (px / 398 px): 1 and 3 fiducials within 20 %; 2 fiducials is what the dimple layout
-    gives (docs/simulator.md: about 20 % / 35 % above the paper)."""
+    Table II (px / 398 px): every row within 20 %. The rows for 1 and 3 fiducials set the rotation
+    and the touch error; the row for 2 follows from the dimple layout and the tilt/turn split."""
     env = EyeSimEnv(EnvConfig(render=False))
     ref = env.g.fiducials()
     rng = np.random.default_rng(11)
     eps = [{"episode_id": str(i), "rows": 600, "holdout": calibrate.holdout_residual(ref, *_touch_model(env, rng))}
            for i in range(1000)]
     rows = calibrate.holdout_summary(eps)
-    for n in ("1", "3"):
+    for n in ("1", "2", "3"):
         assert rows[n]["median"] == pytest.approx(rows[n]["paper_median"], rel=0.2), rows[n]
         assert rows[n]["p95"] == pytest.approx(rows[n]["paper_p95"], rel=0.2), rows[n]
     assert rows["1"]["median"] > rows["2"]["median"] > rows["3"]["median"]  # each marker helps
-    assert rows["2"]["median"] == pytest.approx(rows["2"]["paper_median"], rel=0.3)
     # the environment's own touches (with the motion) on 10 episodes: the same model
     env_eps = []
     for i in range(10):

@@ -137,7 +137,7 @@ class EyeSimEnv:
         """A random robot/eye transform as the rig profile draws it (rotation, |d| ~ rcm_translation_mm)."""
         c = self.rig
         if c.rcm_rotation_gaussian:
-            R = so3_exp(rng.normal(size=3) * np.radians(c.rcm_rotation_deg))
+            R = so3_exp(rng.normal(size=3) * np.radians([c.rcm_rotation_deg, c.rcm_rotation_deg, c.rcm_yaw_deg]))
         else:
             R = random_rotation(rng, c.rcm_rotation_deg)
         v = rng.normal(size=3)

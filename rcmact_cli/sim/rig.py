@@ -28,11 +28,15 @@ class RigProfile:
     # --- episode-start robot/eye transform (paper Sec. III-B, Fig. 3a) ---------------------
     rcm_translation_mm: float = doc(1.0, "Scale of the per-episode robot/eye translation: random "
                                          "direction, length 0.5-1 x this (mm).")
-    rcm_rotation_deg: float = doc(18.0, "Per-episode robot/eye rotation: with rcm_rotation_gaussian the "
-                                        "std of each rotation-vector component, else the largest angle "
-                                        "(uniform, random axis) (deg).")
-    rcm_rotation_gaussian: bool = doc(True, "Draw the rotation vector N(0, rcm_rotation_deg^2) per axis "
-                                            "instead of a uniform angle about a random axis.")
+    rcm_rotation_deg: float = doc(12.0, "Per-episode robot/eye rotation: with rcm_rotation_gaussian the "
+                                        "std of the rotation vector's two horizontal components (the "
+                                        "tilt), else the largest angle (uniform, random axis) (deg).")
+    rcm_yaw_deg: float = doc(24.0, "With rcm_rotation_gaussian, the std of the rotation vector's vertical "
+                                   "component (deg): a robot re-docked on a table turns about the vertical "
+                                   "more than it tilts.")
+    rcm_rotation_gaussian: bool = doc(True, "Draw the rotation vector N(0, diag(rcm_rotation_deg, "
+                                            "rcm_rotation_deg, rcm_yaw_deg)^2) instead of a uniform angle "
+                                            "about a random axis.")
     # --- fiducial touches (Sec. III-B; Fig. 3b and Table II fix their size) ------------------
     fiducial_noise_mm: float = doc(0.01, "Std of the touch's kinematic reading per axis (mm): encoder "
                                          "and forward-kinematics repeatability.")
@@ -110,7 +114,7 @@ class RigProfile:
 
 # The simulator's original values, kept so that files and results made with them stay reproducible.
 IDEAL = RigProfile(
-    name="ideal", rcm_translation_mm=1.0, rcm_rotation_deg=3.0, rcm_rotation_gaussian=False,
+    name="ideal", rcm_translation_mm=1.0, rcm_rotation_deg=3.0, rcm_yaw_deg=0.0, rcm_rotation_gaussian=False,
     fiducial_noise_mm=0.01, touch_lateral_mm=0.0, touch_compliance_mm=0.0,
     fiducial_manufacturing_mm=0.0, check_touch=False,
     retina_radius_mm=0.0, retina_height_sd_mm=0.0, retina_shift_sd_mm=0.0,
