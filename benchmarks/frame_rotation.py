@@ -4,7 +4,9 @@
 
 For every trial of the given `simulate rollout` folders: the angle of the true robot/eye
 rotation at the trial's start (/truth/R, degrees), the closest the tip came to the black ring's
-centre in x, y over the trial (mm, C0), and whether it reached. Prints the rank correlation
+centre in x, y over the trial (mm, C0), whether it reached, and for a calibrated deployment
+where the episode-start fit sends a target at the ring's centre (x, y and depth, mm in C0:
+R0^T (R_fit p + d_fit - d0) - p). Prints the rank correlation
 (Spearman) of angle and closest approach over all trials, and both halves split at the median
 angle. A policy that cancels the frame error (RCM-ACT's calibrated frame, or a fully relative
 action frame on a rig without tilts) shows no dependence; one that still sees it aims worse
@@ -43,8 +45,11 @@ def trials(folder: Path) -> list[dict]:
         with h5py.File(folder / t["file"]) as f:
             tip = f[f"{F.TRUTH}/tip"][()]
             ring = f[f"{F.TRUTH}/rings/black/pos"][()]
-            R0 = f[f"{F.TRUTH}/R"][0]
+            R0, d0 = f[f"{F.TRUTH}/R"][0], f[f"{F.TRUTH}/d"][0]
+        fit, p = t.get("calibration"), ring[0]
+        err = (R0.T @ (np.asarray(fit["R"]) @ p + np.asarray(fit["d"]) - d0) - p) if fit else None
         rows.append({"angle_deg": rotation_deg(R0),
+                     "fit_error_xy_z_mm": None if err is None else (float(np.hypot(*err[:2])), float(abs(err[2]))),
                      "closest_mm": float(np.linalg.norm(tip[:, :2] - ring[:, :2], axis=1).min()),
                      "reached": bool(t["outcome"].get("reached", t["outcome"].get("grasped", False)))})
     return rows
@@ -67,7 +72,13 @@ def main() -> None:
                       "closest_mm_median": round(float(np.median(near)), 3),
                       "spearman_angle_closest": round(rho, 3),
                       "closest_mm_median_below_above_median_angle": [round(float(np.median(near[low])), 3),
-                                                                     round(float(np.median(near[~low])), 3)]}))
+                                                                     round(float(np.median(near[~low])), 3)],
+                      "fit_error_at_ring_mm_median_xy_z": fit_median(rows)}))
+
+
+def fit_median(rows: list[dict]) -> list[float] | None:
+    errs = np.array([r["fit_error_xy_z_mm"] for r in rows if r["fit_error_xy_z_mm"] is not None])
+    return [round(float(v), 3) for v in np.median(errs, axis=0)] if len(errs) else None
 
 
 if __name__ == "__main__":

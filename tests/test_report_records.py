@@ -58,6 +58,13 @@ def test_table1_pools_seeds_and_scene_sets_with_the_paper_beside(tmp_path):
     assert (cmp["row A"], cmp["row B"], cmp["intervals"]) == ("RCM-ACT", "ACT", "separate")
     (fl,) = [r for r in table(tables, "failures-paper") if r["Method"] == "RCM-ACT"]
     assert fl["failed"] == "8/12" and fl["mis-reach"] == 4 and fl["mis-reach drift at closing mm"] == "0.27 0.27 0.27 0.27"
+    # a cell another experiment records from the same files is the same trials: counted once
+    shared = make_record(tmp_path, "rcm-act--s0--paper--scenes1000", success=11, experiment="safety")
+    (again,) = [r for r in table(RR.record_tables(recs + [shared]), "failures-paper") if r["Method"] == "RCM-ACT"]
+    assert again["failed"] == fl["failed"]
+    other = make_record(tmp_path / "other", "rcm-act--s0--paper--scenes1000", success=11, experiment="safety")
+    (more,) = [r for r in table(RR.record_tables(recs + [other]), "failures-paper") if r["Method"] == "RCM-ACT"]
+    assert more["failed"] == "10/15"  # other files: other trials
 
 
 def test_close_rows_are_called_not_separable_and_rigs_stay_apart(tmp_path):

@@ -339,10 +339,22 @@ def chunk_table(rig: str, recs: list[Record]) -> dict[str, Any]:
                    "latency norm", "cells (seeds)"], rows)
 
 
+def distinct_trials(members: list[Record]) -> list[Record]:
+    """One record per set of trials: a cell that two experiments share (Table I's and the safety
+    experiment's filter-off cells are the same rollouts) is recorded twice from the same files."""
+    seen, out = set(), []
+    for r in members:
+        key = tuple(sorted((i.get("path", ""), i.get("sha256", "")) for i in r.inputs)) or (r.experiment, r.cell)
+        if key not in seen:
+            seen.add(key)
+            out.append(r)
+    return out
+
+
 def failures(rig: str, recs: list[Record]) -> Optional[dict[str, Any]]:
     rows = []
     for (row, rt), members in group(recs, lambda r: r.row, _runtime).items():
-        fl = [r.metrics["failures"] for r in members if "failures" in r.metrics]
+        fl = [r.metrics["failures"] for r in distinct_trials(members) if "failures" in r.metrics]
         if not fl:
             continue
         c = {}
