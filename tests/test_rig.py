@@ -80,6 +80,21 @@ def test_profiles_are_checked_and_named():
     assert PAPER.phantom_retina().height(3.0, 0.0) == pytest.approx(11.5 - np.sqrt(11.5 ** 2 - 9.0))
 
 
+def test_rcm_rotation_override_sets_the_tilt_and_scales_the_turn():
+    from rcmact_cli.stages.simulate import DemosConfig
+
+    r = DemosConfig(out="x", rcm_rotation_deg=6.0).rig_profile
+    assert (r.rcm_rotation_deg, r.rcm_yaw_deg) == (6.0, 6.0 * PAPER.rcm_yaw_deg / PAPER.rcm_rotation_deg)
+    r = DemosConfig(out="x", rcm_rotation_deg=0.0).rig_profile
+    assert (r.rcm_rotation_deg, r.rcm_yaw_deg) == (0.0, 0.0)  # no rotation at all
+    env = EyeSimEnv(EnvConfig(render=False, rig=r))
+    R, _ = env.sample_offset(np.random.default_rng(0))
+    assert np.allclose(R, np.eye(3))
+    r = DemosConfig(out="x", rig="ideal", rcm_rotation_deg=2.0).rig_profile
+    assert (r.rcm_rotation_deg, r.rcm_yaw_deg, r.rcm_rotation_gaussian) == (2.0, 0.0, False)
+    assert DemosConfig(out="x").rig_profile == PAPER
+
+
 def _touch_model(env: EyeSimEnv, rng: np.random.Generator) -> tuple[dict, dict]:
     """An episode's calibration and check touches as env.touch_fiducials measures them, without
     the motion (the tip reaches each dimple: test_sim): robot-frame design point + R touch_error

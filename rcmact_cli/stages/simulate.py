@@ -44,8 +44,10 @@ class DemosConfig:
                             "simulator's values); docs/simulator.md.")
     rcm_translation_mm: Optional[float] = doc(None, "Scale of the random per-episode robot/eye translation "
                                                     "(mm; default: the rig's).")
-    rcm_rotation_deg: Optional[float] = doc(None, "Size of the random per-episode robot/eye rotation (deg; "
-                                                  "default: the rig's).")
+    rcm_rotation_deg: Optional[float] = doc(None, "Size of the random per-episode robot/eye rotation (deg): "
+                                                  "the std of its tilt, the turn about the vertical "
+                                                  "scaled with it (paper rig), or its largest angle "
+                                                  "(ideal rig). Default: the rig's.")
     drift: bool = doc(False, "Add mid-episode RCM drift (the rig's drift model).")
     dart_noise_mm: float = doc(0.3, "DART noise: std of a smooth offset added to the executed tip position "
                                     "but not to the recorded action (mm; faded out at the grasp); 0 = off. "
@@ -84,9 +86,14 @@ class DemosConfig:
     @property
     def rig_profile(self):
         """The rig profile with this config's overrides applied."""
+        rig = rig_profile(self.rig)
         over = {k: getattr(self, k) for k in ("rcm_translation_mm", "rcm_rotation_deg")
                 if getattr(self, k) is not None}
-        return replace(rig_profile(self.rig), **over)
+        if self.rcm_rotation_deg is not None and rig.rcm_rotation_gaussian:
+            # the tilt is set; the turn keeps its ratio to it (0 tilt: no rotation at all)
+            ratio = rig.rcm_yaw_deg / rig.rcm_rotation_deg if rig.rcm_rotation_deg else 1.0
+            over["rcm_yaw_deg"] = self.rcm_rotation_deg * ratio
+        return replace(rig, **over)
 
 
 @dataclass
