@@ -26,6 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rcmact_cli.core import formats as F  # noqa: E402
+from rcmact_cli.core.geometry import apply, apply_inverse  # noqa: E402
 
 
 def rotation_deg(R: np.ndarray) -> float:
@@ -47,7 +48,7 @@ def trials(folder: Path) -> list[dict]:
             ring = f[f"{F.TRUTH}/rings/black/pos"][()]
             R0, d0 = f[f"{F.TRUTH}/R"][0], f[f"{F.TRUTH}/d"][0]
         fit, p = t.get("calibration"), ring[0]
-        err = (R0.T @ (np.asarray(fit["R"]) @ p + np.asarray(fit["d"]) - d0) - p) if fit else None
+        err = apply_inverse(R0, d0, apply(fit["R"], fit["d"], p)) - p if fit else None
         rows.append({"angle_deg": rotation_deg(R0),
                      "fit_error_xy_z_mm": None if err is None else (float(np.hypot(*err[:2])), float(abs(err[2]))),
                      "closest_mm": float(np.linalg.norm(tip[:, :2] - ring[:, :2], axis=1).min()),

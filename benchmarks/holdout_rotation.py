@@ -4,8 +4,8 @@
 
 The rotation's size is set from the 1-fiducial row, the touch errors from the 3-fiducial row.
 The paper rig draws the rotation vector with 12 deg about each horizontal axis and 24 deg about
-the vertical (`--split 12,24`); 18,18 is the same size drawn alike about every axis. The 2-fiducial row is then what the
-dimple layout gives: with fiducials 1 and 2 fitted, the turn about the line through them is
+the vertical (`--split 12,24`); 18,18 is the same size drawn alike about every axis. The
+2-fiducial row is then what the dimple layout gives: with fiducials 1 and 2 fitted, the turn about the line through them is
 unobserved, and fiducial 3 moves by that turn times its distance from the line. Here the
 rotation vector is drawn with std TILT about the two horizontal axes and YAW about the
 vertical (a robot re-docked on a table turns more about the vertical than it tilts), through

@@ -22,9 +22,17 @@ from rcmact_cli.sim.controller import roll_for_closing_axis
 DART_AXES = ("xyz", "xy")  # the axes a DART offset may push
 
 
+DESCENT_LEAD_MAX_S = 3.0  # the approach's nominal duration: the descent cannot begin before it
+
+
 def check_dart_axes(axes: str) -> None:
     if axes not in DART_AXES:
         raise ConfigError("dart_axes", axes, f"use one of {', '.join(DART_AXES)}")
+
+
+def check_descent_lead(lead_s: float) -> None:
+    if not 0.0 <= lead_s <= DESCENT_LEAD_MAX_S:
+        raise ConfigError("descent_lead_s", lead_s, f"must be in 0..{DESCENT_LEAD_MAX_S:g} s")
 
 
 @dataclass(frozen=True)
@@ -60,12 +68,9 @@ class ExpertConfig:
         check_descent_lead(self.descent_lead_s)
 
 
-DESCENT_LEAD_MAX_S = 3.0  # the approach's nominal duration: the descent cannot begin before it
-
-
-def check_descent_lead(lead_s: float) -> None:
-    if not 0.0 <= lead_s <= DESCENT_LEAD_MAX_S:
-        raise ConfigError("descent_lead_s", lead_s, f"must be in 0..{DESCENT_LEAD_MAX_S:g} s")
+def min_jerk(tau: np.ndarray) -> np.ndarray:
+    """The minimum-jerk profile s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5 on [0, 1]."""
+    return 10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5
 
 
 def min_jerk_path(points: Sequence[np.ndarray], durations: Sequence[float], dt: float) -> np.ndarray:
@@ -75,8 +80,7 @@ def min_jerk_path(points: Sequence[np.ndarray], durations: Sequence[float], dt: 
         a, b = np.asarray(a, float), np.asarray(b, float)
         n = max(1, int(round(T / dt)))
         tau = np.arange(1, n + 1) / n
-        s = 10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5  # (n,)
-        out.append(a + (b - a) * s[:, None])
+        out.append(a + (b - a) * min_jerk(tau)[:, None])
     return np.concatenate(out) if out else np.zeros((0, len(points[0])))
 
 
@@ -92,7 +96,7 @@ def submovement_path(points: Sequence[np.ndarray], durations: Sequence[float], s
     out = np.repeat(p[:1], len(t), axis=0)
     for k, (s0, T) in enumerate(zip(starts, durations)):
         tau = np.clip((t - s0) / T, 0.0, 1.0)
-        out += (p[k + 1] - p[k]) * (10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5)[:, None]
+        out += (p[k + 1] - p[k]) * min_jerk(tau)[:, None]
     return out
 
 
