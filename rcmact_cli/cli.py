@@ -349,7 +349,8 @@ def simulate_rollout(
     server: Optional[str] = typer.Option(None, "--server", metavar="URL", help=fh(RC, "server")),
     force: bool = FORCE_OPT,
     safety: Optional[str] = typer.Option(None, "--safety", metavar="on|off",
-                                         help=fh(rollout_stage.RuntimeConfig, "safety") + " Default: off."),
+                                         help=fh(rollout_stage.RuntimeConfig, "safety")
+                                         + " Default: the runtime preset's (rcmact on, paper off)."),
     recalibrate: Optional[str] = typer.Option(None, "--recalibrate", metavar="off|online",
                                               help=fh(rollout_stage.RuntimeConfig, "recalibrate") + " Default: off."),
     json_out: bool = JSON_OPT,

@@ -288,7 +288,7 @@ def test_no_resample_chain_trains_evaluates_and_deploys(tmp_path):
     assert index["method"] == "RCM-ACT w/o resample"
 
 # --- the safety filter in deployment (policy/safety.py; unit tests in test_safety.py) ------------
-NO_FILTER = RUNTIMES["rcmact"]  # the filter is off in both presets
+NO_FILTER = dataclasses.replace(RUNTIMES["rcmact"], safety=False)  # the rcmact preset filters; off here
 
 def _targets(path: Path) -> np.ndarray:
     with h5py.File(path) as f:
@@ -378,6 +378,9 @@ def test_cli_rollout_safety_option(chain, tmp_path):
     r = runner.invoke(app, base + ["--out", str(tmp_path / "on"), "--safety", "on"])
     assert r.exit_code == 0, r.output
     assert "safety" in json.loads(r.stdout)["trials"][0]
+    r = runner.invoke(app, base + ["--out", str(tmp_path / "preset")])
+    assert r.exit_code == 0, r.output
+    assert "safety" in json.loads(r.stdout)["trials"][0]  # the rcmact preset deploys through the filter
     r = runner.invoke(app, base + ["--out", str(tmp_path / "paper"), "--runtime", "paper"])
     assert r.exit_code == 0, r.output
     assert "safety" not in json.loads(r.stdout)["trials"][0]  # the paper's runtime has no filter either
@@ -447,7 +450,7 @@ def test_cli_rollout_recalibrate_option_and_the_workflow_file(chain, tmp_path):
     assert r.exit_code == 2 and "recalibrate" in r.output
     online = Path(__file__).resolve().parents[1] / "workflow/config/runtime/rcmact-online.toml"
     cfg = rollout.resolve_config(chain / "run", online)
-    assert cfg.runtime.recalibrate == "online" and cfg.runtime.label() == "rcmact (recalibrate online)"
+    assert cfg.runtime.recalibrate == "online" and cfg.runtime.label() == "rcmact (safety off, recalibrate online)"
     small = tmp_path / "small.toml"
     small.write_text("image_size = [64, 48]\n" + online.read_text())
     r = runner.invoke(app, base + ["--out", str(tmp_path / "on"), "--config", str(small), "--recalibrate", "online"])

@@ -107,6 +107,8 @@ def test_named_runtimes_are_the_documented_settings_and_label_their_changes():
         ("act", 15, "binary", 0.15, 0.5)
     assert paper.label() == "paper" and ours.label() == "rcmact"
     assert dataclasses.replace(paper, m=0.6).label() == "paper (m 0.6)"
+    assert (ours.safety, paper.safety) == (True, False)  # deployed through the filter; the paper has none
+    assert dataclasses.replace(ours, safety=False).label() == "rcmact (safety off)"
     for bad in ({"weighting": "avg"}, {"n_chunks": 0}, {"gripper": "soft"}, {"m": 0.0}, {"name": "mine"}):
         with pytest.raises(InputError):
             dataclasses.replace(paper, **bad)

@@ -31,11 +31,11 @@ def expected_cells(config: dict) -> set[str]:
         for row, r in e["rows"].items():
             if r.get("pending"):
                 continue
-            for seed in config["seeds"]:
+            for seed in r.get("seeds", config["seeds"]):
                 if not r.get("runtimes"):
                     cells.add(f"{exp}/{row}--s{seed}")
                 for rt in r.get("runtimes", []):
-                    cells |= {f"{exp}/{row}--s{seed}--{rt}--scenes{s}" for s in config["scene_sets"]}
+                    cells |= {f"{exp}/{row}--s{seed}--{rt}--scenes{s}" for s in r.get("scene_sets", config["scene_sets"])}
     return cells
 
 
@@ -101,7 +101,7 @@ def test_paper_grid_plans_every_cell(tmp_path):
     assert counts["simulate_demos"] == len({e.get("demos") for e in sets}) == 3  # the grid's, DART x, y, descent lead
     rows = config["experiments"]["table1"]["rows"]
     assert not any(r.get("pending") for r in rows.values())  # every Table I row runs
-    assert len(expected_cells(config)) == 303  # docs/reproduce.md
+    assert len(expected_cells(config)) == 315  # docs/reproduce.md
     assert config["trainings"][rows["relative-frame"]["training"]]["config"] == "train/relative-frame.toml"
     assert rows["encoder"]["training"] == rows["rcm-act"]["training"]  # the same runs, z sampled
 
@@ -123,6 +123,9 @@ def test_the_grids_config_files_load_through_their_stages(tmp_path):
     assert (runtimes["rcmact-encoder"].name, runtimes["rcmact-encoder"].latent) == ("rcmact", "sample")
     assert runtimes["m0.6-n3"].latent == "zero" and runtimes["m0.6-n3"].recalibrate == "off"
     assert (runtimes["rcmact-online"].name, runtimes["rcmact-online"].recalibrate) == ("rcmact", "online")
+    # the preset filters its targets; the grid compares runtimes without it, save the safety row's
+    assert {n for n, r in runtimes.items() if r.safety} == {"rcmact-safety"}
+    assert config["runtimes"]["rcmact"]["args"] == ["--runtime", "rcmact", "--safety", "off"]
     drifts = {n: rollout.resolve_config(tmp_path, files / config["runtimes"][n]["config"], rig="ideal")
               for n in config["experiments"]["drift"]["rows"]["rcm-act"]["runtimes"]}
     assert [(c.drift_on, c.runtime.recalibrate) for c in drifts.values()] == [

@@ -22,11 +22,12 @@ Both presets query the model at z = 0, the CVAE latent's prior mean (paper Alg. 
 "sample"` draws z ~ N(0, I) at every query instead (the paper's "RCM-ACT w. Encoder", Table I),
 from a generator seeded by `reset(seed=...)`, so a seeded episode is the same wherever it runs.
 
-The safety filter (policy/safety.py; the caller runs it) is off in both presets: its retina zone
-comes from the episode-start fit, and on the paper rig that fit's error is larger than the
-filter's floor margin (docs/safety.md); `safety = true` turns it on.
+The safety filter (policy/safety.py; the caller runs it) is on in `rcmact` and off in `paper`,
+whose targets stay bit for bit the paper's: on the ideal rig it keeps the recipe's policy off the
+retina at no measured cost, on the paper rig it lowers retina contact without removing it
+(docs/safety.md); `safety = false` sends the policy's targets as they are.
 Online re-calibration (policy/online.py; the caller runs it and calls `set_transform`) is off
-in both presets too, as in the paper: `recalibrate = "online"` keeps (R, d) current during the
+in both presets, as in the paper: `recalibrate = "online"` keeps (R, d) current during the
 trial from the instrument tip seen by both cameras.
 """
 
@@ -77,7 +78,7 @@ class RuntimeConfig:
                                                 "are sent shut (0 open .. 1 closed).")
     gripper_open_below: float = doc(0.5, help="Binary gripper: shut jaws open again once the command, having "
                                               "been at or above this while shut, falls below it.")
-    safety: bool = doc(False, help="Pass every target through the safety filter (policy/safety.py: retina no-go "
+    safety: bool = doc(True, help="Pass every target through the safety filter (policy/safety.py: retina no-go "
                                   "zone, workspace, speed and acceleration limits, watchdog); the paper has none.")
     latent: str = doc("zero", help="The CVAE latent z of each query: zero (z = 0, the prior's mean; ACT, paper "
                                    "Alg. 2) or sample (z ~ N(0, I) drawn per query, the paper's 'w. Encoder'; "
@@ -111,10 +112,15 @@ class RuntimeConfig:
             raise ConfigError("recalibrate", self.recalibrate, f"use one of {', '.join(RECALIBRATE_MODES)}")
 
     def label(self) -> str:
-        """The preset's name, with the settings that differ from it: 'paper', 'paper (m 0.6, n_chunks 5)'."""
+        """The preset's name, with the settings that differ from it: 'paper', 'paper (m 0.6, n_chunks 5)',
+        'rcmact (safety off)'."""
         base = RUNTIMES[self.name]
-        diff = [f"{f} {getattr(self, f):g}" if isinstance(getattr(self, f), float) else f"{f} {getattr(self, f)}"
-                for f in RuntimeConfig.__dataclass_fields__ if getattr(self, f) != getattr(base, f)]
+
+        def text(v: Any) -> str:
+            return ("on" if v else "off") if isinstance(v, bool) else f"{v:g}" if isinstance(v, float) else f"{v}"
+
+        diff = [f"{f} {text(getattr(self, f))}" for f in RuntimeConfig.__dataclass_fields__
+                if getattr(self, f) != getattr(base, f)]
         return self.name + (f" ({', '.join(diff)})" if diff else "")
 
 

@@ -66,7 +66,8 @@ replays:                     # offline replay settings of `rcmact evaluate` (the
 
 runtimes:                    # deployment settings of `rcmact simulate rollout`: a preset or a file
   paper: {args: [--runtime, paper]}     # m = 0.8, N = 3, exponential weights, continuous gripper
-  rcmact: {args: [--runtime, rcmact]}   # binary gripper (early close, armed release), ACT weights, N = 15
+  rcmact: {args: [--runtime, rcmact, --safety, "off"]}   # binary gripper (early close, armed release), ACT weights,
+                          # N = 15; without the preset's safety filter, as the paper deploys (`safety` measures it)
   m0.6-n3: {config: runtime/m0.6-n3.toml}
   m0.9-n3: {config: runtime/m0.9-n3.toml}
   m0.8-n5: {config: runtime/m0.8-n5.toml}
@@ -76,7 +77,7 @@ runtimes:                    # deployment settings of `rcmact simulate rollout`:
   rcmact-nodrift: {config: runtime/rcmact-nodrift.toml}   # rcmact, the robot/eye transform still
   rcmact-drift: {config: runtime/rcmact-drift.toml}       # rcmact, mid-episode drift, the start fit kept
   rcmact-online-drift: {config: runtime/rcmact-online-drift.toml}   # drift, online re-calibration
-  rcmact-safety: {config: runtime/rcmact-safety.toml}     # rcmact, every target through the safety filter
+  rcmact-safety: {config: runtime/rcmact-safety.toml}     # rcmact as its preset deploys: every target filtered
 
 experiments:
   table1:                    # Table I: grasp, reach, full task /20, completion, MSE, grasp deviation, latency
@@ -124,6 +125,7 @@ experiments:
         label: RCM-ACT
         training: rcm-act
         runtimes: [rcmact, rcmact-safety]
+        scene_sets: [1000, 2000, 3000, 4000, 5000]   # 100 trials per runtime: contacts counted to 0/100
   dart:                      # the paper runtime's stall: RCM-ACT on demonstrations whose DART push
     rows:                    # leaves the height alone, next to the recipe's, under both runtimes
       rcm-act: {label: "RCM-ACT (DART x, y, z)", training: rcm-act, runtimes: [paper, rcmact]}
