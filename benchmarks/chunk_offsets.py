@@ -163,7 +163,10 @@ def demo_terms(calibrated: Path, ingested_dir: Path, raw_dir: Path) -> dict[str,
         t_true = f[f"{F.TRUTH}/t_ns"][()]
         sim = raw_config(f, raw_dir)
     noise = float(sim.get("dart_noise_mm", 0.0))
-    expert = ExpertConfig(dart_noise_mm=noise, dart_axes=str(sim.get("dart_axes", "xyz")))
+    if sim.get("dart_axes", "xyz") != "xyz" or sim.get("descent_lead_s", 0.0):
+        raise InputError("recorded with DART on some axes or a descent lead: read it with this benchmark at "
+                         "tag stall-tests", raw_dir, "dart_axes")
+    expert = ExpertConfig(dart_noise_mm=noise)
     push = (dart_offsets(qc, CTRL_DT, expert, np.random.default_rng([*seed, 7]))
             if noise > 0 else np.zeros((len(qc), 3)))  # (N, 3) robot frame, as run_expert_episode adds it
     # The push is exact where the controller's rate limit did not clip the step.
@@ -190,7 +193,7 @@ def demo_terms(calibrated: Path, ingested_dir: Path, raw_dir: Path) -> dict[str,
     # The hover: where the descent starts from rest, the highest target in the 1.5 s before it leaves approach.
     h_hover = float(h[max(0, before[-1] - 45):before[-1] + 1].max()) if len(before) else math.nan
     return {"phase": lab, "total": total, **terms, "action": a[:, XYZ], "state": q[:, XYZ], "clean": clean,
-            "exact": resid < 1e-6, "noise": noise, "axes": expert.dart_axes, "h_hover": h_hover,
+            "exact": resid < 1e-6, "noise": noise, "h_hover": h_hover,
             "stamp_jitter_ms": (tp - t_true) / 1e6}
 
 
@@ -225,10 +228,9 @@ def lag_scan(eps: list[dict], key: str, phase: int) -> tuple[int, float, float]:
 
 
 def report_demos(eps: list[dict], sync_report: Path | None) -> None:
-    noise, axes = {e["noise"] for e in eps}, {e["axes"] for e in eps}
+    noise = {e["noise"] for e in eps}
     exact = np.concatenate([e["exact"] for e in eps])
-    print(f"\n{len(eps)} demonstrations, DART noise {sorted(noise)} mm on {'/'.join(sorted(axes))}; the regenerated "
-          f"push reproduces the "
+    print(f"\n{len(eps)} demonstrations, DART noise {sorted(noise)} mm; the regenerated push reproduces the "
           f"60 Hz state to 1e-6 mm on {exact.mean():.1%} of steps (the rest: steps the 10 mm/s limit clipped)")
     rows = []
     for p, name in enumerate(PHASES):

@@ -396,47 +396,6 @@ def test_dart_offsets_are_smooth_noise_gated_off_around_the_grasp():
     assert 0.15 < free.std() < 0.45 and np.abs(np.diff(free, axis=0)).max() < 0.4  # ~0.3 mm, continuous
     assert np.abs(off[5000:]).max() > 0  # back on once the gripper is open again
     assert np.array_equal(off, dart_offsets(traj, dt, cfg, np.random.default_rng(0)))  # seeded
-    # x, y only: the same x, y pushes, the height left on the expert's path
-    xy = dart_offsets(traj, dt, ExpertConfig(dart_noise_mm=0.3, dart_tau_s=0.5, dart_axes="xy"),
-                      np.random.default_rng(0))
-    assert np.array_equal(xy[:, :2], off[:, :2]) and not xy[:, 2].any() and off[:, 2].any()
-    from rcmact_cli.core.errors import ConfigError
-    from rcmact_cli.stages.simulate import DemosConfig
-
-    for make in (lambda: ExpertConfig(dart_axes="z"), lambda: DemosConfig(dart_axes="xz")):
-        with pytest.raises(ConfigError, match="dart-axes"):
-            make()
-
-
-def test_descent_lead_overlaps_the_descent_with_the_approach(env):
-    """descent_lead_s superposes the descent on the approach's end: the tip never rests at the hover
-    (it does with 0, the vertical descent from rest), the waypoints are the same, and the expert
-    still succeeds."""
-    from rcmact_cli.core.errors import ConfigError
-    from rcmact_cli.sim.expert import ExpertConfig, min_jerk_path, plan_task, submovement_path
-    from rcmact_cli.stages.simulate import DemosConfig
-
-    pts = [np.zeros(2), np.array([1.0, 0.0]), np.array([1.0, -2.0])]
-    assert np.allclose(submovement_path(pts, [1.0, 0.5], [0.0, 1.0], 0.01), min_jerk_path(pts, [1.0, 0.5], 0.01),
-                       atol=1e-12)
-    plans = {}
-    for lead in (0.0, 1.0):
-        env.reset(np.random.default_rng([3, 0]))
-        plans[lead] = plan_task(env, np.random.default_rng(5), ExpertConfig(descent_lead_s=lead))
-    (t0, p0), (t1, p1) = plans[0.0], plans[1.0]
-    assert np.allclose(t0[-1], t1[-1], atol=0.05) and np.allclose(p0["grasp_point"], p1["grasp_point"])  # tremor apart
-    dt, G = env.dt_ctrl, p0["grasp_point"]
-    assert len(t0) - len(t1) == pytest.approx((0.6 + 1.0) / p0["speed"] / dt, abs=8)  # min_jerk_path rounds each of 15
-    for traj, rests in ((t0, True), (t1, False)):
-        at_grasp = int(np.argmax(np.abs(traj[:, 2] - G[2]) < 1e-3))  # the tip reaches the grasp height
-        speed = np.linalg.norm(np.diff(traj[:at_grasp, :3], axis=0), axis=1) / dt
-        moving = speed[int(0.5 / dt):int(0.9 * at_grasp)]  # past the start, before the landing
-        assert (moving.min() < 0.05) == rests, moving.min()  # mm/s: at rest at the hover, or not
-    res = run_expert_episode(env, [3, 0], ExpertConfig(dart_noise_mm=0.3, descent_lead_s=1.0), render=False)
-    assert res["outcome"].success, res["outcome"]
-    for make in (lambda: ExpertConfig(descent_lead_s=-0.1), lambda: DemosConfig(descent_lead_s=4.0)):
-        with pytest.raises(ConfigError, match="descent-lead"):
-            make()
 
 
 def test_dart_demo_succeeds_and_records_the_intended_target(env):

@@ -96,12 +96,12 @@ def test_paper_grid_plans_every_cell(tmp_path):
     assert counts["train"] == len(used) * len(config["seeds"]) * config["folds"]
     assert counts["select"] == len(used) * len(config["seeds"])
     sets = [config["episodes"][config["trainings"][t]["episodes"]] for t in used]
-    calibrated = {(e.get("demos"), e["sync"], e["fiducials"]) for e in sets if e.get("fiducials")}
+    calibrated = {(e["sync"], e["fiducials"]) for e in sets if e.get("fiducials")}
     assert counts["calibrate"] == len(calibrated)
-    assert counts["simulate_demos"] == len({e.get("demos") for e in sets}) == 3  # the grid's, DART x, y, descent lead
+    assert counts["simulate_demos"] == 1  # every episode set comes from the grid's demonstrations
     rows = config["experiments"]["table1"]["rows"]
     assert not any(r.get("pending") for r in rows.values())  # every Table I row runs
-    assert len(expected_cells(config)) == 315  # docs/reproduce.md
+    assert len(expected_cells(config)) == 243  # docs/reproduce.md
     assert config["trainings"][rows["relative-frame"]["training"]]["config"] == "train/relative-frame.toml"
     assert rows["encoder"]["training"] == rows["rcm-act"]["training"]  # the same runs, z sampled
 
@@ -130,11 +130,6 @@ def test_the_grids_config_files_load_through_their_stages(tmp_path):
               for n in config["experiments"]["drift"]["rows"]["rcm-act"]["runtimes"]}
     assert [(c.drift_on, c.runtime.recalibrate) for c in drifts.values()] == [
         (False, "off"), (True, "off"), (True, "online")]  # on either rig: the file decides
-    from rcmact_cli.stages.simulate import DemosConfig
-
-    demos = {n: load_overrides(DemosConfig(), files / d["config"]) for n, d in config["demo_sets"].items()}
-    assert demos["dart-xy"].dart_axes == "xy" and demos["dart-xy"].dart_noise_mm == DemosConfig().dart_noise_mm
-    assert demos["descent-lead"].descent_lead_s == 1.0 and demos["descent-lead"].dart_axes == "xyz"
     replay = load_overrides(evaluate.EvaluateConfig(run=tmp_path, episodes=tmp_path),
                             files / config["replays"]["encoder"]["config"], skip=("run", "episodes", "rollouts", "out"))
     assert replay == evaluate.EvaluateConfig(run=tmp_path, episodes=tmp_path, latent="sample")
@@ -160,10 +155,11 @@ def test_a_grid_naming_a_missing_training_is_refused(tmp_path):
     assert res.returncode != 0
     assert "experiments.table1.rows.act.training: no training 'act-typo'" in res.stdout + res.stderr
     config["experiments"]["table1"]["rows"]["act"]["training"] = "act"
-    next(iter(config["episodes"].values()))["demos"] = "dart-typo"
+    config["trainings"]["act"]["episodes"] = "synced-typo"
     (tmp_path / "bad.yaml").write_text(yaml.safe_dump(config))
     res = snakemake(tmp_path, str(tmp_path / "bad.yaml"), "--cores", "1", "--dry-run")
-    assert res.returncode != 0 and "demos: no demo set 'dart-typo' in demo_sets" in res.stdout + res.stderr
+    assert res.returncode != 0
+    assert "trainings.act.episodes: no episode set 'synced-typo'" in res.stdout + res.stderr
 
 
 @pytest.mark.slow

@@ -16,23 +16,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from rcmact_cli.core.config import doc
-from rcmact_cli.core.errors import ConfigError
 from rcmact_cli.sim.controller import roll_for_closing_axis
-
-DART_AXES = ("xyz", "xy")  # the axes a DART offset may push
-
-
-DESCENT_LEAD_MAX_S = 3.0  # the approach's nominal duration: the descent cannot begin before it
-
-
-def check_dart_axes(axes: str) -> None:
-    if axes not in DART_AXES:
-        raise ConfigError("dart_axes", axes, f"use one of {', '.join(DART_AXES)}")
-
-
-def check_descent_lead(lead_s: float) -> None:
-    if not 0.0 <= lead_s <= DESCENT_LEAD_MAX_S:
-        raise ConfigError("descent_lead_s", lead_s, f"must be in 0..{DESCENT_LEAD_MAX_S:g} s")
 
 
 @dataclass(frozen=True)
@@ -56,16 +40,6 @@ class ExpertConfig:
                                     "the expert correcting from off-plan states; faded out before the "
                                     "closure and off while the gripper is closed. 0 = off.")
     dart_tau_s: float = doc(0.5, "Correlation time of the DART offset (s; an Ornstein-Uhlenbeck process).")
-    dart_axes: str = doc("xyz", "Axes the DART offset pushes: 'xyz', or 'xy' (the same x, y offsets, the height "
-                                "left on the expert's path; docs/results.md, the paper runtime's stall).")
-    descent_lead_s: float = doc(0.0, "How long before the approach ends the descent to the grasp begins (s at "
-                                     "nominal speed): the two movements overlap (Flash & Hogan's superposed "
-                                     "submovements), so the tip never rests at the hover. 0 = a vertical "
-                                     "descent from rest at the hover.")
-
-    def __post_init__(self) -> None:
-        check_dart_axes(self.dart_axes)
-        check_descent_lead(self.descent_lead_s)
 
 
 def min_jerk(tau: np.ndarray) -> np.ndarray:
@@ -82,22 +56,6 @@ def min_jerk_path(points: Sequence[np.ndarray], durations: Sequence[float], dt: 
         tau = np.arange(1, n + 1) / n
         out.append(a + (b - a) * min_jerk(tau)[:, None])
     return np.concatenate(out) if out else np.zeros((0, len(points[0])))
-
-
-def submovement_path(points: Sequence[np.ndarray], durations: Sequence[float], starts: Sequence[float],
-                     dt: float) -> np.ndarray:
-    """Samples every dt (from dt on) of minimum-jerk submovements from points[k] to points[k+1]
-    that begin at starts[k] and last durations[k], superposed (Flash & Hogan 1985): each adds
-    its displacement, so where they overlap the tip moves along both at once. With each start
-    where the previous one ends this is min_jerk_path up to rounding."""
-    p = np.asarray(points, float)
-    end = max(s + T for s, T in zip(starts, durations))
-    t = np.arange(1, int(round(end / dt)) + 1) * dt
-    out = np.repeat(p[:1], len(t), axis=0)
-    for k, (s0, T) in enumerate(zip(starts, durations)):
-        tau = np.clip((t - s0) / T, 0.0, 1.0)
-        out += (p[k + 1] - p[k]) * min_jerk(tau)[:, None]
-    return out
 
 
 def wrap_angle(x: float) -> float:
@@ -192,14 +150,7 @@ def plan_task(env, rng: np.random.Generator, cfg: ExpertConfig) -> tuple[np.ndar
            q(T, zr, th, 0), q(T, zr, th, 0), q(T, zh, th, 0), q(start[:2], start[2], th, 0)]
     base = [3.0, 0.6, 2.5, 0.3, 0.8, 0.3, 2.0, 3.5, 0.6, 2.0, 0.3, 0.6, 0.5, 1.5, 2.0]
     durations = [b / speed for b in base]
-    if cfg.descent_lead_s > 0:
-        # The descent (segment 2) begins descent_lead_s before the approach (segment 0) ends,
-        # over the overshoot's correction; every later segment keeps its place after it.
-        starts = np.concatenate([[0.0], np.cumsum(durations)[:-1]])
-        starts[2:] -= durations[1] + cfg.descent_lead_s / speed
-        traj = submovement_path(wps, durations, starts, dt)
-    else:
-        traj = min_jerk_path(wps, durations, dt)  # (n, 5)
+    traj = min_jerk_path(wps, durations, dt)  # (n, 5)
     # Hand tremor, seen through the motion scaling: a few 7-12 Hz sinusoids per axis.
     t = np.arange(len(traj)) * dt
     amp = cfg.hand_tremor_mm * env.motion_scale / np.sqrt(3)
@@ -232,8 +183,7 @@ def dart_offsets(traj: np.ndarray, dt: float, cfg: ExpertConfig, rng: np.random.
     closing = np.flatnonzero(np.diff((traj[:, 4] > 0).astype(int)) == 1) + 1  # rows where closing starts
     for c in closing:
         gate = np.minimum(gate, np.where(t < t[c], dart_fade(t[c], t), 1.0))
-    axes = np.array([axis in cfg.dart_axes for axis in "xyz"], float)  # the draws stay those of xyz
-    return eps * gate[:, None] * axes
+    return eps * gate[:, None]
 
 
 def run_expert_episode(env, seed, cfg: ExpertConfig | None = None, recorder=None,

@@ -19,7 +19,6 @@ from rcmact_cli.core.folders import FolderOutput
 from rcmact_cli.core.config import ProgressFn, doc, progress_or_default, to_jsonable
 from rcmact_cli.core.errors import ConfigError
 from rcmact_cli.sim.rig import rig_profile
-from rcmact_cli.sim.expert import check_dart_axes, check_descent_lead
 
 STAGE = "simulate demos"
 
@@ -52,10 +51,6 @@ class DemosConfig:
     dart_noise_mm: float = doc(0.3, "DART noise: std of a smooth offset added to the executed tip position "
                                     "but not to the recorded action (mm; faded out at the grasp); 0 = off. "
                                     "0.3 is the recipe's (docs/results.md).")
-    dart_axes: str = doc("xyz", "Axes the DART offset pushes: 'xyz', or 'xy' (the same x, y offsets, the "
-                                "height left on the expert's path).")
-    descent_lead_s: float = doc(0.0, "How long before the approach ends the descent to the grasp begins (s): "
-                                     "the tip never rests at the hover; 0 = a vertical descent from rest there.")
     force: bool = doc(False, "Replace an existing --out that is not a complete output of this command.")
 
     def __post_init__(self) -> None:
@@ -76,8 +71,6 @@ class DemosConfig:
             raise ConfigError("camera_hz", self.camera_hz, "must be positive")
         if not 0 <= self.dart_noise_mm <= 1.0:
             raise ConfigError("dart_noise_mm", self.dart_noise_mm, "must be in 0..1 mm")
-        check_dart_axes(self.dart_axes)
-        check_descent_lead(self.descent_lead_s)
         for name in ("rcm_translation_mm", "rcm_rotation_deg"):
             if getattr(self, name) is not None and getattr(self, name) < 0:
                 raise ConfigError(name, getattr(self, name), "must be >= 0")
@@ -123,8 +116,7 @@ def simulate_episode(cfg: DemosConfig, index: int, env=None, dest: Optional[Path
 
     env = env or EyeSimEnv(env_config(cfg))
     rec = Recorder(cfg.encoding, cfg.jpeg_quality)
-    expert = ExpertConfig(dart_noise_mm=cfg.dart_noise_mm, dart_axes=cfg.dart_axes,
-                          descent_lead_s=cfg.descent_lead_s)
+    expert = ExpertConfig(dart_noise_mm=cfg.dart_noise_mm)
     res = run_expert_episode(env, [cfg.seed, index], expert, recorder=rec, drift=cfg.drift)
     out = res["outcome"]
     path = (dest or cfg.out) / f"ep_{index:03d}.h5"

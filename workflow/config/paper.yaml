@@ -6,8 +6,7 @@
 #   Fig. 6     the chunk sweep, 30 .. 150 (offline metrics)
 #   and beyond the paper: a fully relative action frame (Table I); drift with and without
 #   online re-calibration (`drift`, the paper's Sec. IV-B mis-reaches and its future work); the
-#   safety filter off and on (`safety`, the paper's Sec. V future work); DART's push on the
-#   height as the cause of the paper runtime's stall (`dart`).
+#   safety filter off and on (`safety`, the paper's Sec. V future work).
 # Every Table I row is trained at three seeds and deployed on three scene sets of 20 trials,
 # under both runtimes: the paper's (m = 0.8, N = 3, exponential weights, continuous gripper)
 # and rcmact's (binary gripper with early close and armed release, ACT weights over N = 15).
@@ -29,18 +28,12 @@ scene_sets: [1000, 2000, 3000]   # rollout --seed: three sets of 20 scenes
 # options (`args`) or a TOML file (`config`, relative to workflow/config/).
 rollout_args: []
 
-demo_sets:                   # the same demonstrations recorded another way (`demos` options), named
-  dart-xy: {config: demos/dart-xy.toml}    # DART on x, y only: the height left on the expert's path
-  descent-lead: {config: demos/descent-lead.toml}   # the descent begun before the approach ends
-
 episodes:                    # named episode sets: how they were synced, how many fiducials realign them
   synced: {sync: resample}                    # ACT: synced, not calibrated (robot frame)
   calibrated: {sync: resample, fiducials: 3}
   calibrated-index: {sync: index, fiducials: 3}   # sync --no-resample
   calibrated-f1: {sync: resample, fiducials: 1}
   calibrated-f2: {sync: resample, fiducials: 2}
-  calibrated-dart-xy: {demos: dart-xy, sync: resample, fiducials: 3}
-  calibrated-descent-lead: {demos: descent-lead, sync: resample, fiducials: 3}
 
 trainings:                   # name -> episode set, and options (`args`) or a TOML file (`config`)
   act: {episodes: synced}
@@ -54,8 +47,6 @@ trainings:                   # name -> episode set, and options (`args`) or a TO
   rcm-act-chunk60: {episodes: calibrated, args: [--chunk, "60"]}
   rcm-act-chunk120: {episodes: calibrated, args: [--chunk, "120"]}
   rcm-act-chunk150: {episodes: calibrated, args: [--chunk, "150"]}
-  rcm-act-dart-xy: {episodes: calibrated-dart-xy}
-  rcm-act-descent-lead: {episodes: calibrated-descent-lead}
 
 replays:                     # offline replay settings of `rcmact evaluate` (the buffer as deployed)
   paper: []                  # m = 0.8, N = 3, exponential weights, 5 Hz queries
@@ -126,11 +117,3 @@ experiments:
         training: rcm-act
         runtimes: [rcmact, rcmact-safety]
         scene_sets: [1000, 2000, 3000, 4000, 5000]   # 100 trials per runtime: contacts counted to 0/100
-  dart:                      # the paper runtime's stall: RCM-ACT on demonstrations whose DART push
-    rows:                    # leaves the height alone, next to the recipe's, under both runtimes
-      rcm-act: {label: "RCM-ACT (DART x, y, z)", training: rcm-act, runtimes: [paper, rcmact]}
-      dart-xy: {label: "RCM-ACT, DART x, y only", training: rcm-act-dart-xy, runtimes: [paper, rcmact]}
-  stall:                     # the paper runtime's stall at the hover: RCM-ACT on demonstrations whose
-    rows:                    # tip never rests there, next to the recipe's, under both runtimes
-      rcm-act: {label: "RCM-ACT (descent from rest at the hover)", training: rcm-act, runtimes: [paper, rcmact]}
-      descent-lead: {label: "RCM-ACT, descent begun 1 s before the approach ends", training: rcm-act-descent-lead, runtimes: [paper, rcmact]}
