@@ -236,11 +236,13 @@ def test_limits_and_the_switch_come_from_the_runtime_and_a_config_file(tmp_path)
     from rcmact_cli.core.errors import InputError
     from rcmact_cli.stages.rollout import resolve_config
 
-    assert resolve_config(tmp_path).runtime.safety is False  # off in both presets (docs/policy.md)
-    assert resolve_config(tmp_path, runtime="paper").runtime.safety is False
-    switch = tmp_path / "on.toml"
+    assert resolve_config(tmp_path).runtime.safety is True  # the rcmact preset filters (docs/policy.md)
+    assert resolve_config(tmp_path, runtime="paper").runtime.safety is False  # the paper's does not
+    switch, off = tmp_path / "on.toml", tmp_path / "off.toml"
     switch.write_text("[runtime]\nsafety = true\n")
+    off.write_text("[runtime]\nsafety = false\n")
     assert resolve_config(tmp_path, switch, runtime="paper").runtime.safety is True
+    assert resolve_config(tmp_path, off).runtime.safety is False
     good, bad = tmp_path / "good.toml", tmp_path / "bad.toml"
     good.write_text("[safety_limits]\nfloor_margin_mm = 0.1\n")
     bad.write_text("[safety_limits]\nfloor_margin_mm = -1\n")
