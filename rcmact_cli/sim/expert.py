@@ -42,11 +42,6 @@ class ExpertConfig:
     dart_tau_s: float = doc(0.5, "Correlation time of the DART offset (s; an Ornstein-Uhlenbeck process).")
 
 
-def min_jerk(tau: np.ndarray) -> np.ndarray:
-    """The minimum-jerk profile s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5 on [0, 1]."""
-    return 10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5
-
-
 def min_jerk_path(points: Sequence[np.ndarray], durations: Sequence[float], dt: float) -> np.ndarray:
     """Samples every dt of minimum-jerk segments through `points` (the start point excluded)."""
     out = []
@@ -54,7 +49,8 @@ def min_jerk_path(points: Sequence[np.ndarray], durations: Sequence[float], dt: 
         a, b = np.asarray(a, float), np.asarray(b, float)
         n = max(1, int(round(T / dt)))
         tau = np.arange(1, n + 1) / n
-        out.append(a + (b - a) * min_jerk(tau)[:, None])
+        s = 10 * tau ** 3 - 15 * tau ** 4 + 6 * tau ** 5  # (n,)
+        out.append(a + (b - a) * s[:, None])
     return np.concatenate(out) if out else np.zeros((0, len(points[0])))
 
 
