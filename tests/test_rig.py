@@ -80,6 +80,40 @@ def test_profiles_are_checked_and_named():
     assert PAPER.phantom_retina().height(3.0, 0.0) == pytest.approx(11.5 - np.sqrt(11.5 ** 2 - 9.0))
 
 
+def test_a_rig_file_sets_properties_over_its_base_and_bad_files_are_one_line_errors(tmp_path):
+    from rcmact_cli.core.errors import InputError
+
+    own = tmp_path / "exact.toml"
+    own.write_text('base = "paper"\ntouch_lateral_mm = 0\ntouch_compliance_mm = 0.0\n')
+    r = rig_profile(str(own))
+    assert r == dataclasses.replace(PAPER, name="exact", touch_lateral_mm=0.0, touch_compliance_mm=0.0)
+    assert isinstance(r.touch_lateral_mm, float)
+    named = tmp_path / "lab.toml"
+    named.write_text('base = "ideal"\nname = "our-lab"\ncamera_latency_ms = 35\n')
+    assert rig_profile(str(named)) == dataclasses.replace(IDEAL, name="our-lab", camera_latency_ms=35.0)
+    # the grid's own rig file: same scene draws as the paper rig, touches on the dimples' centres
+    grid = rig_profile(str(Path(__file__).parents[1] / "workflow/config/rig/exact-touches.toml"))
+    env_p, env_x = (EyeSimEnv(EnvConfig(render=False, rig=r)) for r in (PAPER, grid))
+    p = env_p.g.fiducials()[1]
+    e_p, e_x = (env.touch_error(1, p.copy(), np.random.default_rng(5)) for env in (env_p, env_x))
+    assert np.allclose(e_x, env_x.fiducial_errors[1]) and np.linalg.norm(e_p - e_x) > 0.05
+    for text, match in [('touch_lateral_mm = "wide"\n', "touch_lateral_mm: expected a number"),
+                        ("retina_radius = 3.0\n", "retina_radius: unknown key"),
+                        ('base = "lab"\n', "base: unknown base profile"),
+                        ("touch_lateral_mm = -1.0\n", "touch_lateral_mm"),
+                        ("touch_lateral_mm = \n", "not valid TOML")]:
+        bad = tmp_path / "bad.toml"
+        bad.write_text(text)
+        with pytest.raises(InputError, match=match):
+            rig_profile(str(bad))
+    with pytest.raises(InputError, match="config file not found"):
+        rig_profile(str(tmp_path / "missing.toml"))
+    bad.write_text("drift_model = \"jump\"\n")
+    r = CliRunner().invoke(__import__("rcmact_cli.cli", fromlist=["app"]).app,
+                           ["simulate", "demos", "--rig", str(bad), "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "drift_model" in r.output and "Traceback" not in r.output
+
+
 def test_rcm_rotation_override_sets_the_tilt_and_scales_the_turn():
     from rcmact_cli.stages.simulate import DemosConfig
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -28,6 +29,8 @@ def snakemake(workdir: Path, config: str, *args: str) -> subprocess.CompletedPro
 def expected_cells(config: dict) -> set[str]:
     cells = set()
     for exp, e in config["experiments"].items():
+        if config.get("rig", "paper") not in e.get("rigs", [config.get("rig", "paper")]):
+            continue  # an experiment of other rig profiles
         for row, r in e["rows"].items():
             if r.get("pending"):
                 continue
@@ -101,7 +104,8 @@ def test_paper_grid_plans_every_cell(tmp_path):
     assert counts["simulate_demos"] == 1  # every episode set comes from the grid's demonstrations
     rows = config["experiments"]["table1"]["rows"]
     assert not any(r.get("pending") for r in rows.values())  # every Table I row runs
-    assert len(expected_cells(config)) == 243  # docs/reproduce.md
+    assert len(expected_cells(config)) == 279  # docs/reproduce.md
+    assert len(expected_cells({**config, "rig": "ideal"})) == 243  # rig-costs runs on the paper rig alone
     assert config["trainings"][rows["relative-frame"]["training"]]["config"] == "train/relative-frame.toml"
     assert rows["encoder"]["training"] == rows["rcm-act"]["training"]  # the same runs, z sampled
 
@@ -130,6 +134,14 @@ def test_the_grids_config_files_load_through_their_stages(tmp_path):
               for n in config["experiments"]["drift"]["rows"]["rcm-act"]["runtimes"]}
     assert [(c.drift_on, c.runtime.recalibrate) for c in drifts.values()] == [
         (False, "off"), (True, "off"), (True, "online")]  # on either rig: the file decides
+    # a runtime's rig file: the paper rig with the touches exact, nothing else changed
+    from rcmact_cli.sim.rig import PAPER, rig_profile
+
+    rigs = {n: rig_profile(str(files / r["rig"])) for n, r in config["runtimes"].items() if r.get("rig")}
+    assert set(rigs) == {"rcmact-exact-touches", "rcmact-exact-nodrift"}
+    for r in rigs.values():
+        assert r == dataclasses.replace(PAPER, name="exact-touches", touch_lateral_mm=0.0, touch_compliance_mm=0.0)
+    assert config["experiments"]["rig-costs"]["rigs"] == ["paper"]
     replay = load_overrides(evaluate.EvaluateConfig(run=tmp_path, episodes=tmp_path),
                             files / config["replays"]["encoder"]["config"], skip=("run", "episodes", "rollouts", "out"))
     assert replay == evaluate.EvaluateConfig(run=tmp_path, episodes=tmp_path, latent="sample")

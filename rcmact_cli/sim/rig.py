@@ -4,17 +4,20 @@
 drift in deployment): files recorded with it are bit for bit what the simulator recorded
 before profiles existed. `PAPER` sets each property to what the paper reports or implies;
 the source of every value is beside it here and in docs/simulator.md ("Rig profiles").
-`simulate demos --rig NAME` and `simulate rollout --rig NAME` pick one (default: paper).
+`simulate demos --rig NAME` and `simulate rollout --rig NAME` pick one (default: paper), or
+`--rig FILE.toml` a rig of one's own: `base = "paper"` (or "ideal"), then any RigProfile fields
+over it, `name` (default: the file's stem) recorded with every file.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
-from rcmact_cli.core.config import doc
-from rcmact_cli.core.errors import ConfigError
+from rcmact_cli.core.config import apply_overrides, doc, read_toml
+from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.sim.scene import Retina
 
 DRIFT_MODELS = ("walk", "creep")
@@ -129,8 +132,16 @@ PAPER = RigProfile()
 RIGS = {r.name: r for r in (IDEAL, PAPER)}
 
 
-def rig_profile(name: str) -> RigProfile:
-    """The named profile ('paper' or 'ideal')."""
-    if name not in RIGS:
-        raise ConfigError("rig", name, f"use one of {', '.join(RIGS)}")
-    return RIGS[name]
+def rig_profile(spec: str) -> RigProfile:
+    """The named profile ('paper' or 'ideal'), or the profile a TOML file describes: its `base`
+    profile (default paper) with the file's fields over it, named after the file unless it says."""
+    if spec in RIGS:
+        return RIGS[spec]
+    path = Path(spec)
+    if path.suffix != ".toml":
+        raise ConfigError("rig", spec, f"use one of {', '.join(RIGS)} or a rig file (.toml)")
+    data = read_toml(path)
+    base = data.pop("base", "paper")
+    if base not in RIGS:
+        raise InputError(f"unknown base profile {base!r} (use one of {', '.join(RIGS)})", path, "base")
+    return apply_overrides(dataclasses.replace(RIGS[base], name=path.stem), data, path)

@@ -51,7 +51,8 @@ class RolloutConfig:
     trials: int = doc(20, help="Closed-loop trials (paper: 20).")
     seed: int = doc(1000, help="Seed of the first trial's scene; trial i uses the seed pair (seed, i).")
     workers: int = doc(1, help="Trials run in parallel processes.")
-    rig: str = doc("paper", help="Rig profile the trials run on: 'paper' or 'ideal' (docs/simulator.md).")
+    rig: str = doc("paper", help="Rig profile the trials run on: 'paper', 'ideal' or a rig file "
+                                       "(.toml: a base profile and the properties that differ; docs/simulator.md).")
     drift: Optional[bool] = doc(None, help="Mid-episode RCM drift (default: the rig's; on for 'paper').")
     time_limit_s: float = doc(25.0, help="Trial time limit after calibration (s).")
     runtime: RuntimeConfig = doc(RUNTIMES["rcmact"], help="How the policy is deployed: a preset of "

@@ -39,8 +39,9 @@ class DemosConfig:
     jpeg_quality: int = doc(90, "JPEG quality (1-100).")
     camera_hz: float = doc(30.0, "Camera frame rate (Hz).")
     rig: str = doc("paper", "Rig profile: 'paper' (calibration error, timing, drift, a curved retina and "
-                            "a microscope's looks as on the paper's rig) or 'ideal' (the original "
-                            "simulator's values); docs/simulator.md.")
+                            "a microscope's looks as on the paper's rig), 'ideal' (the original "
+                            "simulator's values) or a rig file (.toml: a base profile and the "
+                            "properties that differ); docs/simulator.md.")
     rcm_translation_mm: Optional[float] = doc(None, "Scale of the random per-episode robot/eye translation "
                                                     "(mm; default: the rig's).")
     rcm_rotation_deg: Optional[float] = doc(None, "Size of the random per-episode robot/eye rotation (deg): "

@@ -6,7 +6,8 @@
 #   Fig. 6     the chunk sweep, 30 .. 150 (offline metrics)
 #   and beyond the paper: a fully relative action frame (Table I); drift with and without
 #   online re-calibration (`drift`, the paper's Sec. IV-B mis-reaches and its future work); the
-#   safety filter off and on (`safety`, the paper's Sec. V future work).
+#   safety filter off and on (`safety`, the paper's Sec. V future work); on the paper rig, what its
+#   calibration touches and drift cost the deployed run (`rig-costs`).
 # Every Table I row is trained at three seeds and deployed on three scene sets of 20 trials,
 # under both runtimes: the paper's (m = 0.8, N = 3, exponential weights, continuous gripper)
 # and rcmact's (binary gripper with early close and armed release, ACT weights over N = 15).
@@ -69,6 +70,9 @@ runtimes:                    # deployment settings of `rcmact simulate rollout`:
   rcmact-drift: {config: runtime/rcmact-drift.toml}       # rcmact, mid-episode drift, the start fit kept
   rcmact-online-drift: {config: runtime/rcmact-online-drift.toml}   # drift, online re-calibration
   rcmact-safety: {config: runtime/rcmact-safety.toml}     # rcmact as its preset deploys: every target filtered
+  rcmact-exact-touches: {args: [--runtime, rcmact, --safety, "off"], rig: rig/exact-touches.toml}   # rcmact, the
+                          # paper rig's calibration touches on the dimples' centres (a rig file over the paper rig)
+  rcmact-exact-nodrift: {config: runtime/rcmact-nodrift.toml, rig: rig/exact-touches.toml}   # both, and no drift
 
 experiments:
   table1:                    # Table I: grasp, reach, full task /20, completion, MSE, grasp deviation, latency
@@ -117,3 +121,10 @@ experiments:
         training: rcm-act
         runtimes: [rcmact, rcmact-safety]
         scene_sets: [1000, 2000, 3000, 4000, 5000]   # 100 trials per runtime: contacts counted to 0/100
+  rig-costs:                 # beyond the paper: what the paper rig's calibration touches and its drift cost
+    rigs: [paper]            # RCM-ACT's deployed run: the same run on the same scenes, deployed with exact
+    rows:                    # touches, without drift, and both (docs/results.md)
+      rcm-act:
+        label: RCM-ACT
+        training: rcm-act
+        runtimes: [rcmact, rcmact-exact-touches, rcmact-nodrift, rcmact-exact-nodrift]
