@@ -41,6 +41,19 @@ def test_help_lists_every_stage():
     assert "--no-resample" in r.output and "--rate" in r.output
 
 
+def test_the_cli_starts_without_torch():
+    """torch is most of the start-up: importing the CLI (every command's --help, the data stages)
+    must not load it; the stages that build or run a model import it themselves."""
+    import subprocess
+    import sys
+
+    code = ("import sys, rcmact_cli.cli; from rcmact_cli.stages import train, rollout, evaluate, serve; "
+            "print(sorted(m for m in sys.modules if m == 'torch' or m.startswith('rcmact_cli.policy.modeling')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "[]"
+
+
 def test_no_option_help_holds_text_that_rich_markup_would_swallow():
     """`--help` renders through rich, which drops any [word ...] segment as a markup tag."""
     import re

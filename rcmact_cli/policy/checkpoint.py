@@ -10,20 +10,23 @@ from __future__ import annotations
 import sys
 import warnings
 from pathlib import Path
-from typing import Any
-
-import torch
+from typing import TYPE_CHECKING, Any
 
 from rcmact_cli import __version__
 from rcmact_cli.core.errors import InputError
 from rcmact_cli.core.formats import atomic_path, require
 from rcmact_cli.core.runs import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
 
+if TYPE_CHECKING:
+    import torch  # imported by the two functions that read and write: not with the CLI
+
 REQUIRED_KEYS = ("policy_config", "model", "stats", "cameras", "rate_hz", "state_dim", "action_dim")
 
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
     """Write `payload` (plus format stamps) to `path` atomically."""
+    import torch
+
     data = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION, "rcmact_version": __version__}
     data.update(payload)
     # Saved through a file object: torch names the zip's root folder after a path it is given
@@ -50,6 +53,8 @@ def _interned(obj: Any) -> Any:
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Read a checkpoint, refusing other formats, versions and damaged files with one InputError."""
+    import torch
+
     path = Path(path)
     if path.is_dir():  # a run directory: take its best checkpoint
         path = path / "checkpoints" / "best.pt"

@@ -36,19 +36,25 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
-import torch
 
 from rcmact_cli.core.config import doc
 from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.policy.buffer import WEIGHTINGS, ActionBuffer
-from rcmact_cli.policy.checkpoint import first_words, load_checkpoint
 from rcmact_cli.policy.configuration import PolicyConfig, policy_config_from_dict
 from rcmact_cli.policy.data import from_targets, state_input, state_input_dim
 from rcmact_cli.core.images import resize
-from rcmact_cli.policy.modeling import ACTModel
+
+if TYPE_CHECKING:
+    import torch
+
+    from rcmact_cli.policy.modeling import ACTModel
+
+# torch is imported where a model is built or run, not with this module: the runtime's settings
+# (RuntimeConfig, RUNTIMES) are what every command's --help and the data stages need, and torch
+# is most of the CLI's start-up.
 
 POS = slice(0, 3)  # x, y, z (mm) are the entries the RCM transform acts on; theta, gripper pass through
 GRIPPER_MODES = ("binary", "continuous")
@@ -155,23 +161,14 @@ def gripper_state(command: float, state: str, close_above: float = 0.5, open_bel
 
 def build_model(data: Mapping[str, Any]) -> tuple[ACTModel, PolicyConfig]:
     """The model of a loaded checkpoint dict, with its weights, in eval mode."""
+    from rcmact_cli.policy.modeling import ACTModel
+
     cfg = policy_config_from_dict(dict(data["policy_config"]))
     stats = data["stats"]
     model = ACTModel(cfg, state_input_dim(int(data["state_dim"]), cfg.action_mode), int(data["action_dim"]),
                      len(data["cameras"]), tuple(stats["image_mean"]), tuple(stats["image_std"]))
     model.load_state_dict(data["model"])
     return model.eval(), cfg
-
-
-class _Chunk(torch.nn.Module):
-    """The eval-mode model's chunk alone: (state input (B, S_in), images (B, N, H, W, 3), z (B, L)) -> (B, K, A)."""
-
-    def __init__(self, model: ACTModel):
-        super().__init__()
-        self.model = model
-
-    def forward(self, qpos: torch.Tensor, images: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        return self.model(qpos, images, latent=z)[0]
 
 
 def frozen_chunk(model: ACTModel, device: torch.device | str = "cpu") -> torch.jit.ScriptModule:
@@ -183,6 +180,18 @@ def frozen_chunk(model: ACTModel, device: torch.device | str = "cpu") -> torch.j
     on a batch of one; the inference config takes no data-dependent branch, so the trace is the
     model. The latent z is an input (0 unless the runtime samples it). Costs ~1-2 s at load,
     including two warm-up calls of TorchScript's profiling executor."""
+    import torch
+
+    class Chunk(torch.nn.Module):
+        """The eval-mode model's chunk alone: (state input (B, S_in), images (B, N, H, W, 3), z (B, L)) -> (B, K, A)."""
+
+        def __init__(self, model: ACTModel):
+            super().__init__()
+            self.model = model
+
+        def forward(self, qpos: torch.Tensor, images: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+            return self.model(qpos, images, latent=z)[0]
+
     cfg = model.cfg
     q = torch.zeros(1, model.state_dim, device=device)
     img = torch.zeros(1, model.n_cameras, cfg.image_height, cfg.image_width, 3, dtype=torch.uint8, device=device)
@@ -192,7 +201,7 @@ def frozen_chunk(model: ACTModel, device: torch.device | str = "cpu") -> torch.j
         # and torch 2.x marks TorchScript deprecated; the pinned torch has it and it pays here.
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
         warnings.filterwarnings("ignore", r"`torch\.jit\.\w+` is deprecated", DeprecationWarning)
-        frozen = torch.jit.freeze(torch.jit.trace(_Chunk(model.eval()).eval(), (q, img, z), check_trace=False))
+        frozen = torch.jit.freeze(torch.jit.trace(Chunk(model.eval()).eval(), (q, img, z), check_trace=False))
         for _ in range(2):
             frozen(q, img, z)
     return frozen
@@ -203,6 +212,8 @@ class Policy:
 
     def __init__(self, data: Mapping[str, Any], runtime: RuntimeConfig | None = None, device: str = "cpu",
                  act_k: float = 0.01):
+        import torch
+
         self.device = torch.device(device)
         self.model, self.config = build_model(data)
         self.model.to(self.device)
@@ -226,6 +237,8 @@ class Policy:
     @classmethod
     def load(cls, checkpoint: str | Path, runtime: RuntimeConfig | None = None, device: str = "cpu") -> "Policy":
         """Load a checkpoint file (or a run directory: its best.pt) to deploy with `runtime`."""
+        from rcmact_cli.policy.checkpoint import first_words, load_checkpoint
+
         data = load_checkpoint(checkpoint, map_location=device)
         try:
             return cls(data, runtime, device=device)
@@ -285,11 +298,12 @@ class Policy:
             per_cam.append(np.stack([resize(f, self.image_size) for f in frames]))  # (B, H, W, 3)
         return np.stack(per_cam, axis=1)  # (B, N, H, W, 3)
 
-    @torch.no_grad()
     def predict_chunk(self, qpos_c0: np.ndarray, images: Mapping[str, np.ndarray],
                       z: np.ndarray | None = None) -> np.ndarray:
         """Batched chunk prediction in C0: qpos (B, 5), images {cam: (B, H, W, 3)}, latent z (B, L)
         (None: z = 0) -> (B, K, 5)."""
+        import torch
+
         qpos_c0 = np.asarray(qpos_c0, dtype=np.float64)
         if qpos_c0.ndim != 2 or qpos_c0.shape[1] != self.state_dim:
             raise InputError(f"qpos must be (B, {self.state_dim}), got {qpos_c0.shape}", field="qpos")
@@ -298,7 +312,8 @@ class Policy:
         q = torch.as_tensor(q, dtype=torch.float32, device=self.device)
         latent = (torch.zeros(len(q), self.config.latent_dim, device=self.device) if z is None else
                   torch.as_tensor(z, dtype=torch.float32, device=self.device))  # (B, L)
-        pred = self.chunk_fn(q, img, latent).double().cpu().numpy()  # (B, K, A) normalised
+        with torch.no_grad():
+            pred = self.chunk_fn(q, img, latent).double().cpu().numpy()  # (B, K, A) normalised
         return from_targets(pred * self.a_std + self.a_mean, qpos_c0, self.config.action_mode)  # (B, K, A) in C0
 
     def act(self, observation: Mapping[str, Any], t_s: float | None = None) -> np.ndarray:

@@ -27,11 +27,9 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Optional
+from typing import TYPE_CHECKING, Any, Callable, Optional
 
 import numpy as np
-import torch
-import torch.distributed as dist
 
 from rcmact_cli import __version__
 from rcmact_cli.core import folders as FD
@@ -40,9 +38,13 @@ from rcmact_cli.core import runs as RN
 from rcmact_cli.core.config import apply_overrides, doc, read_toml, replace_given, to_jsonable
 from rcmact_cli.core.errors import ConfigError, InputError
 from rcmact_cli.policy import data as D
-from rcmact_cli.policy.checkpoint import load_checkpoint, save_checkpoint
 from rcmact_cli.policy.configuration import PRESET_STEPS, PRESETS, PolicyConfig, preset as policy_preset
-from rcmact_cli.policy.modeling import ACTModel, act_loss, count_parameters
+
+if TYPE_CHECKING:
+    import torch
+
+# torch (and the model, and checkpoints, which need it) are imported where training starts, not
+# with this module: TrainConfig is what `rcmact --help` and the workflow's checks read.
 
 N_FOLDS = 5
 
@@ -191,19 +193,25 @@ def batch_indices(step: int, n: int, batch: int, seed: int) -> np.ndarray:
 
 
 def to_tensors(b: dict[str, np.ndarray], device: torch.device) -> dict[str, torch.Tensor]:
+    import torch
+
     return {k: torch.from_numpy(v).to(device, non_blocking=True) for k, v in b.items()}
 
 
-@torch.no_grad()
 def validate(model: torch.nn.Module, ds: D.ChunkDataset, idx: np.ndarray, cfg: PolicyConfig,
              device: torch.device) -> float:
     """Reconstruction loss at z = 0 (as deployed) over fixed validation samples."""
+    import torch
+
+    from rcmact_cli.policy.modeling import act_loss
+
     was = model.training
     model.eval()
     num = den = 0.0
     for s in range(0, len(idx), 64):
         b = to_tensors(ds.batch(idx[s:s + 64]), device)
-        pred = model(b["qpos"], b["images"])[0]  # (B, K, A)
+        with torch.no_grad():
+            pred = model(b["qpos"], b["images"])[0]  # (B, K, A)
         n_valid = float((~b["is_pad"]).sum()) * pred.shape[-1]
         num += float(act_loss(pred, b["action"], b["is_pad"], None, None, cfg.loss)["recon"]) * n_valid
         den += n_valid
@@ -257,6 +265,9 @@ def is_main_process() -> bool:
 
 def start(config: TrainConfig) -> Setup:
     """The device, the process group under torchrun, and the CPU threads."""
+    import torch
+    import torch.distributed as dist
+
     world, rank = int(os.environ.get("WORLD_SIZE", "1")), int(os.environ.get("RANK", "0"))
     use_cuda = config.device == "cuda" or (config.device == "auto" and torch.cuda.is_available())
     if config.device == "cuda" and not torch.cuda.is_available():
@@ -284,6 +295,10 @@ def resolve_policy(config: TrainConfig, infos: list[D.EpisodeInfo]) -> PolicyCon
 def load_data(s: Setup, report: Callable[..., None]) -> tuple[Data, Optional[dict[str, Any]]]:
     """Scan and split the episodes, check them before anything is written, build the frame caches
     (rank 0; the others wait and map them) and the datasets; the resume checkpoint if resuming."""
+    import torch.distributed as dist
+
+    from rcmact_cli.policy.checkpoint import load_checkpoint
+
     config = s.config
     infos = D.scan_episodes(F.list_h5(config.episodes))
     by_id = {e.episode_id: e for e in infos}
@@ -330,6 +345,10 @@ def load_data(s: Setup, report: Callable[..., None]) -> tuple[Data, Optional[dic
 def build_model(s: Setup, d: Data, resume_data: Optional[dict[str, Any]]):
     """The seeded model, AdamW and the cosine schedule, restored from `resume_data` if resuming;
     returns them with the first step and the best validation loss so far."""
+    import torch
+
+    from rcmact_cli.policy.modeling import ACTModel
+
     cfg, ref = d.cfg, d.infos[0]
     torch.manual_seed(s.config.seed)
     model = ACTModel(cfg, D.state_input_dim(ref.state_dim, cfg.action_mode), ref.action_dim, len(ref.cameras),
@@ -355,6 +374,10 @@ def train_step(s: Setup, d: Data, net: torch.nn.Module, model: torch.nn.Module, 
 
     Exact resume needs no saved RNG state: the data order, the image shift and the torch seed
     of every step are pure functions of (seed, step, rank)."""
+    import torch
+
+    from rcmact_cli.policy.modeling import act_loss
+
     cfg, seed = d.cfg, s.config.seed
     torch.manual_seed(seed * 1_000_003 + step * 97 + s.rank)  # dropout and z noise of this step
     t0 = time.perf_counter()
@@ -384,6 +407,12 @@ def train_step(s: Setup, d: Data, net: torch.nn.Module, model: torch.nn.Module, 
 
 def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> TrainResult:
     """Train; returns a summary. Raises InputError on unusable inputs, never prints."""
+    import torch
+    import torch.distributed as dist
+
+    from rcmact_cli.policy.checkpoint import save_checkpoint
+    from rcmact_cli.policy.modeling import count_parameters
+
     t_start = time.perf_counter()
     report = progress or (lambda *a, **k: None)
     s = start(config)
