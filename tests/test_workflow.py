@@ -147,6 +147,20 @@ def test_the_grids_config_files_load_through_their_stages(tmp_path):
     assert replay == evaluate.EvaluateConfig(run=tmp_path, episodes=tmp_path, latent="sample")
 
 
+def test_a_grid_on_a_rig_file_names_its_outputs_and_records_after_it(tmp_path):
+    """`rig: FILE.toml` (relative to workflow/config/): every simulator command gets the file,
+    every output and record the file's stem; experiments limited to other rigs drop out."""
+    res = snakemake(tmp_path, "smoke.yaml", "--config", "rig=rig/exact-touches.toml", "--cores", "1",
+                    "--dry-run", "--printshellcmds", "results/exact-touches/table1/rcm-act--s0--paper--scenes1000.json")
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = res.stdout + res.stderr
+    demos = [line for line in out.splitlines() if "simulate demos" in line]
+    assert demos and all("workflow/config/rig/exact-touches.toml --workers" in line for line in demos), demos
+    assert "work/exact-touches/data/raw" in out and "work/paper/" not in out
+    missing = snakemake(tmp_path, "smoke.yaml", "--config", "rig=rig/none.toml", "--dry-run")
+    assert missing.returncode != 0 and "rig: no file" in missing.stdout + missing.stderr
+
+
 def test_a_pending_row_is_not_planned(tmp_path):
     config = yaml.safe_load((ROOT / "workflow" / "config" / "smoke.yaml").read_text())
     config["experiments"]["table1"]["rows"]["act"] = {"label": "ACT", "training": "act-typo", "pending": "why"}
