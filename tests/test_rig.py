@@ -101,7 +101,8 @@ def test_a_rig_file_sets_properties_over_its_base_and_bad_files_are_one_line_err
                         ("retina_radius = 3.0\n", "retina_radius: unknown key"),
                         ('base = "lab"\n', "base: unknown base profile"),
                         ("touch_lateral_mm = -1.0\n", "touch_lateral_mm"),
-                        ("touch_lateral_mm = \n", "not valid TOML")]:
+                        ("touch_lateral_mm = \n", "not valid TOML"),
+                        ('name = "ideal"\n', "name: a rig file's name must differ")]:
         bad = tmp_path / "bad.toml"
         bad.write_text(text)
         with pytest.raises(InputError, match=match):

@@ -144,4 +144,8 @@ def rig_profile(spec: str) -> RigProfile:
     base = data.pop("base", "paper")
     if base not in RIGS:
         raise InputError(f"unknown base profile {base!r} (use one of {', '.join(RIGS)})", path, "base")
-    return apply_overrides(dataclasses.replace(RIGS[base], name=path.stem), data, path)
+    rig = apply_overrides(dataclasses.replace(RIGS[base], name=path.stem), data, path)
+    if rig.name in RIGS:  # files and results are known by the name: it must say which rig made them
+        raise InputError(f"a rig file's name must differ from the built-in profiles ({', '.join(RIGS)}); "
+                         "rename the file or set name", path, "name")
+    return rig
