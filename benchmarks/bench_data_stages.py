@@ -84,6 +84,7 @@ def make_episode(path: Path, gb: float, w: int, h: int) -> None:
         f["fiducials/ids"] = ids
         f["fiducials/p"] = np.stack([REFERENCE_FIDUCIALS[k] for k in ids]) + 0.5
         f["fiducials/t_ns"] = t0 + np.arange(3, dtype=np.int64) * 10**8
+        f[F.PHANTOM_REF] = np.stack([REFERENCE_FIDUCIALS[k] for k in ids])  # C0, which calibrate requires
 
 
 def child(stage: str, **args) -> dict:

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from policy_helpers import make_episode  # noqa: E402
+from policy_helpers import make_episode, seal_episodes  # noqa: E402
 
 from rcmact_cli.policy.configuration import PRESETS, preset  # noqa: E402
 from rcmact_cli.policy.modeling import ACTModel, act_loss, count_parameters  # noqa: E402
@@ -93,6 +93,7 @@ def throughput_episodes(directory: Path) -> None:
     directory.mkdir()
     for i in range(6):
         make_episode(directory / f"e{i}.h5", rng, f"e{i}", rows=150, hw=(96, 128))
+    seal_episodes(directory)  # the manifest train requires of its episodes folder
 
 
 def throughput(name: str, steps: int, procs: int = 1) -> None:
@@ -361,6 +362,7 @@ def localise(steps: int, size: tuple[int, int]) -> None:
         train_dir.mkdir()
         for f in files[:30]:
             (train_dir / f.name).symlink_to(f)
+        seal_episodes(train_dir)
         t = time.perf_counter()
         res = T.run(T.TrainConfig(episodes=train_dir, out=tmp / "run", policy=cfg, steps=steps, val_fraction=0,
                                   eval_every=10 ** 6, checkpoint_every=10 ** 6, log_every=100))

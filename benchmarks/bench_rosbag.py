@@ -40,6 +40,7 @@ elif sys.argv[1] == "child":
 else:
     for sec in map(float, sys.argv[1:]):
         bag = Path(f"/tmp/rbench/b{sec:g}.bag"); out = Path(f"/tmp/rbench/b{sec:g}.h5")
+        bag.parent.mkdir(parents=True, exist_ok=True)
         for p in (bag, out):
             p.unlink(missing_ok=True)
         # Bags are built in their own process: Linux keeps ru_maxrss across fork+exec, so a

@@ -320,8 +320,10 @@ def z_follow(policy: Policy, q_c0: np.ndarray, images: dict[str, np.ndarray], en
     from the pose it is given; 0: at a height of its own, whatever pose it is given. (K = 2: entry 0
     and the executed entry.)"""
     out = np.full((len(q_c0), 2), np.nan)
+    if probe_every <= 0:
+        return out
     sel = np.arange(0, len(q_c0), probe_every)
-    if probe_every <= 0 or len(sel) == 0:
+    if len(sel) == 0:
         return out
     ims = {c: v[sel] for c, v in images.items()}
     up, down = q_c0[sel].copy(), q_c0[sel].copy()
