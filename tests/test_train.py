@@ -69,8 +69,10 @@ def test_train_writes_run_and_learns(eps, tmp_path):
     ck = load_checkpoint(run / "checkpoints" / "best.pt")
     assert ck["rate_hz"] == 15.0 and ck["cameras"] == ["left", "right"] and ck["method"] == "RCM-ACT"
     assert min(ck["stats"]["qpos_std"]) >= 1e-2  # clipped, theta/gripper vary little
-    assert list((run / "cache").glob("*_left_32x24.npy"))  # frames cached once, uint8
-    cache = np.load(next((run / "cache").glob("*_left_32x24.npy")), mmap_mode="r")
+    assert not (run / "cache").exists()  # the run's own frame cache goes when the training completes
+    T.run(cfg(eps, tmp_path / "run2", steps=2, cache_dir=tmp_path / "frames"))  # a given one stays
+    assert list((tmp_path / "frames").glob("*_left_32x24.npy"))  # frames cached once, uint8
+    cache = np.load(next((tmp_path / "frames").glob("*_left_32x24.npy")), mmap_mode="r")
     assert cache.dtype == np.uint8 and cache.shape == (40, 24, 32, 3)
     # the runtime loads the run and acts in the robot frame
     pol = Policy.load(run)

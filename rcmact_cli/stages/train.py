@@ -24,6 +24,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -71,7 +72,8 @@ class TrainConfig:
     eval_every: int = doc(500, help="Steps between validations (and best.pt updates).")
     checkpoint_every: int = doc(500, help="Steps between last.pt writes.")
     val_samples: int = doc(512, help="Validation samples per evaluation (evenly spaced over the val episodes).")
-    cache_dir: Optional[Path] = doc(None, help="Frame cache directory (default RUN/cache).")
+    cache_dir: Optional[Path] = doc(None, help="Frame cache directory, kept for other trainings (default RUN/cache, "
+                                               "removed when the training completes).")
     threads: Optional[int] = doc(None, help="torch CPU threads per process (default: all cores / processes).")
     shift_scene: str = doc("auto", help="The image shift as a move of the scene: 'auto' reads the floor's mm "
                                         "per pixel at the policy's image size from the episodes' camera "
@@ -319,7 +321,7 @@ def load_data(s: Setup, report: Callable[..., None]) -> tuple[Data, Optional[dic
         diff = sorted(k for k, v in to_jsonable(cfg).items() if old.get(k) != v)
         raise InputError(f"--resume with a different policy config ({', '.join(diff)}); use the run's settings",
                          s.last_path, diff[0])
-    cache_dir = Path(config.cache_dir) if config.cache_dir else s.out / "cache"
+    cache_dir = Path(config.cache_dir) if config.cache_dir else s.out / RN.CACHE_DIR
     if s.rank == 0:
         for i, e in enumerate(infos):
             D.build_cache(e, cfg.image_size, cache_dir)
@@ -468,6 +470,8 @@ def run(config: TrainConfig, progress: Optional[Callable[..., None]] = None) -> 
         report("train", done, d.total, loss=loss_val, lr=sched.get_last_lr()[0], sps=sps)
     if s.rank == 0:
         RN.seal_run(s.out, meta[F.A_CONFIG], meta[F.A_INPUTS])
+        if config.cache_dir is None:  # the run's own frame cache: derived, outside the manifest, and as
+            shutil.rmtree(s.out / RN.CACHE_DIR, ignore_errors=True)  # large as the episodes' frames
     if s.world > 1:
         dist.barrier()
     return TrainResult(out=s.out, method=method, steps=d.total, total_steps=d.total, epochs=d.total / d.per_epoch,
