@@ -142,6 +142,9 @@ def test_the_grids_config_files_load_through_their_stages(tmp_path):
     for r in rigs.values():
         assert r == dataclasses.replace(PAPER, name="exact-touches", touch_lateral_mm=0.0, touch_compliance_mm=0.0)
     assert config["experiments"]["rig-costs"]["rigs"] == ["paper"]
+    # the grid's other rig files, for `--config rig=rig/NAME.toml`: the paper rig with one thing changed
+    still = rig_profile(str(files / "rig" / "still-retina.toml"))
+    assert still == dataclasses.replace(PAPER, name="still-retina", retina_height_sd_mm=0.0, retina_shift_sd_mm=0.0)
     replay = load_overrides(evaluate.EvaluateConfig(run=tmp_path, episodes=tmp_path),
                             files / config["replays"]["encoder"]["config"], skip=("run", "episodes", "rollouts", "out"))
     assert replay == evaluate.EvaluateConfig(run=tmp_path, episodes=tmp_path, latent="sample")
