@@ -275,3 +275,15 @@ def test_index_paired_episodes_train_and_replay_on_the_nominal_clock(tmp_path):
     assert Policy.load(tmp_path / "run" / "checkpoints" / "last.pt").rate_hz == 60.0
     ev = evaluate.run(evaluate.EvaluateConfig(run=tmp_path / "run", episodes=tmp_path / "cal"))
     assert ev.offline["episodes"] and all(e["frames"] > 0 for e in ev.offline["episodes"])
+
+
+def test_a_finished_run_is_refused_on_resume_and_left_as_it_was(eps, tmp_path):
+    """By steps (refused before any frame is cached) and by epochs (the total needs the dataset: the
+    frames cached for it are removed with the refusal)."""
+    for name, kw in (("steps", dict(steps=4)), ("epochs", dict(steps=None, epochs=1))):
+        run = tmp_path / name
+        T.run(cfg(eps, run, **kw))
+        before = sorted(p.relative_to(run) for p in run.rglob("*"))
+        with pytest.raises(InputError, match="nothing to resume"):
+            T.run(cfg(eps, run, resume=True, **kw))
+        assert sorted(p.relative_to(run) for p in run.rglob("*")) == before and not (run / "cache").exists()

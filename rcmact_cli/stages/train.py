@@ -321,7 +321,10 @@ def load_data(s: Setup, report: Callable[..., None]) -> tuple[Data, Optional[dic
         diff = sorted(k for k, v in to_jsonable(cfg).items() if old.get(k) != v)
         raise InputError(f"--resume with a different policy config ({', '.join(diff)}); use the run's settings",
                          s.last_path, diff[0])
+    if resume_data is not None and not config.epochs:  # a finished run is refused before anything is written
+        refuse_finished(resume_data, config.steps or PRESET_STEPS[config.preset], s.last_path)
     cache_dir = Path(config.cache_dir) if config.cache_dir else s.out / RN.CACHE_DIR
+    made_cache = config.cache_dir is None and not cache_dir.exists()
     if s.rank == 0:
         for i, e in enumerate(infos):
             D.build_cache(e, cfg.image_size, cache_dir)
@@ -337,11 +340,21 @@ def load_data(s: Setup, report: Callable[..., None]) -> tuple[Data, Optional[dic
                if val_ds else None)
     per_epoch = max(1, len(train_ds) // cfg.batch_size)
     total = config.steps or (config.epochs * per_epoch if config.epochs else PRESET_STEPS[config.preset])
-    if resume_data is not None and int(resume_data["step"]) >= total:
-        raise InputError(f"the run finished at step {int(resume_data['step'])} of {total}: nothing to "
-                         "resume", s.last_path, "step")
+    if resume_data is not None:
+        try:
+            refuse_finished(resume_data, total, s.last_path)
+        except InputError:
+            if made_cache and s.rank == 0:  # the run's own cache, built for nothing: the run left as it was
+                shutil.rmtree(cache_dir, ignore_errors=True)
+            raise
     return Data(cfg, infos, train_ids, val_ids, test_ids, stats, train_ds, val_ds, val_idx, per_epoch,
                 total), resume_data
+
+
+def refuse_finished(resume_data: dict[str, Any], total: int, path: Path) -> None:
+    if int(resume_data["step"]) >= total:
+        raise InputError(f"the run finished at step {int(resume_data['step'])} of {total}: nothing to "
+                         "resume", path, "step")
 
 
 def build_model(s: Setup, d: Data, resume_data: Optional[dict[str, Any]]):
